@@ -1,0 +1,117 @@
+//! A classical reactive controller: go to the goal, slow down and steer away from what the
+//! four sectors show, back off when something is close ahead. It reads exactly the state
+//! the policy reads (SPEC §5), so it is a fair comparison row and drives the demos before a
+//! policy is trained.
+
+use serde::{Deserialize, Serialize};
+
+use crate::geometry::wrap_angle;
+use crate::world::STATE_DIM;
+
+/// Tuning of the baseline (m, m/s, rad/s, 1/s).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct BaselineConfig {
+    /// Cruise speed (m/s).
+    pub cruise_speed: f32,
+    /// Heading gain: commanded Wz per rad of heading error (1/s).
+    pub heading_gain: f32,
+    /// Front sectors below this slow the robot and turn it away (m).
+    pub caution_distance: f32,
+    /// Front sectors below this make the robot back off (m).
+    pub danger_distance: f32,
+    /// Reverse speed when backing off (m/s, positive).
+    pub reverse_speed: f32,
+    /// Velocity-increment scale of the environment (m/s or rad/s per action unit).
+    pub action_scale: f32,
+    /// Velocity limits the controller plans with (m/s, rad/s).
+    pub max_speed: [f32; 2],
+}
+
+impl Default for BaselineConfig {
+    fn default() -> Self {
+        Self {
+            cruise_speed: 0.2,
+            heading_gain: 1.0,
+            caution_distance: 0.45,
+            danger_distance: 0.25,
+            reverse_speed: 0.1,
+            action_scale: 0.05,
+            max_speed: [0.2, 0.2],
+        }
+    }
+}
+
+/// The baseline controller.
+#[derive(Clone, Debug, Default)]
+pub struct Baseline {
+    cfg: BaselineConfig,
+}
+
+impl Baseline {
+    /// A controller with `cfg`.
+    pub fn new(cfg: BaselineConfig) -> Self {
+        Self { cfg }
+    }
+
+    /// The target body velocity (Vx m/s, Wz rad/s) for state S(k).
+    pub fn target_velocity(&self, s: &[f32; STATE_DIM]) -> (f32, f32) {
+        let c = &self.cfg;
+        let [vmax, wmax] = c.max_speed;
+        let (theta1, heading) = (s[3], s[4]);
+        let [rear_left, front_left, front_right, rear_right] = [s[7], s[8], s[9], s[10]];
+        let error = wrap_angle(theta1 - heading);
+        let front = front_left.min(front_right);
+        let rear = rear_left.min(rear_right);
+        // Turn away from the nearer front side.
+        let away = if front_left < front_right { -wmax } else { wmax };
+        if front < c.danger_distance && rear > c.danger_distance {
+            return (-c.reverse_speed, away);
+        }
+        let steer = (c.heading_gain * error).clamp(-wmax, wmax);
+        let align = error.cos().max(0.0);
+        if front < c.caution_distance {
+            let slow = ((front - c.danger_distance) / (c.caution_distance - c.danger_distance)).clamp(0.0, 1.0);
+            return (c.cruise_speed * slow * align, away);
+        }
+        // Aligning in place is slow at 0.2 rad/s, so keep moving forward while turning.
+        ((c.cruise_speed * align * align).min(vmax), steer)
+    }
+
+    /// The action (policy units, [−1, 1]²) that moves the velocity towards the target.
+    pub fn act(&self, s: &[f32; STATE_DIM]) -> [f32; 2] {
+        let (vx, wz) = self.target_velocity(s);
+        let k = self.cfg.action_scale;
+        [((vx - s[5]) / k).clamp(-1.0, 1.0), ((wz - s[6]) / k).clamp(-1.0, 1.0)]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn state(theta1: f32, heading: f32, sectors: [f32; 4]) -> [f32; STATE_DIM] {
+        let mut s = [0.0; STATE_DIM];
+        s[3] = theta1;
+        s[4] = heading;
+        s[7..].copy_from_slice(&sectors);
+        s
+    }
+
+    #[test]
+    fn heads_for_the_goal_in_free_space() {
+        let b = Baseline::default();
+        let (v, w) = b.target_velocity(&state(0.3, 0.0, [0.5; 4]));
+        assert!(v > 0.15 && w > 0.0);
+        assert_eq!(b.act(&state(0.0, 0.0, [0.5; 4])), [1.0, 0.0]);
+    }
+
+    #[test]
+    fn backs_off_and_turns_away_from_a_close_obstacle() {
+        let b = Baseline::default();
+        let (v, w) = b.target_velocity(&state(0.0, 0.0, [0.5, 0.2, 0.4, 0.5]));
+        assert!(v < 0.0 && w < 0.0, "{v} {w}");
+        let (v, w) = b.target_velocity(&state(0.0, 0.0, [0.5, 0.5, 0.35, 0.5]));
+        assert!(v > 0.0 && v < 0.2 && w > 0.0, "{v} {w}");
+    }
+}
