@@ -7,6 +7,37 @@ use serde::{Deserialize, Serialize};
 use std::f32::consts::PI;
 
 use crate::error::ConfigError;
+use crate::reward::RewardConfig;
+
+/// A simulator config file: the world and the rewards (`configs/default.toml` spells out
+/// every default).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SimConfig {
+    /// The world.
+    pub world: WorldConfig,
+    /// The rewards.
+    pub reward: RewardConfig,
+}
+
+impl SimConfig {
+    /// Parses and validates a TOML config; missing keys take the SPEC defaults.
+    pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
+        let cfg: Self = toml::from_str(text).map_err(|e| ConfigError::Toml(e.to_string()))?;
+        cfg.world.validate()?;
+        Ok(cfg)
+    }
+
+    /// Reads, parses and validates a TOML config file.
+    pub fn load(path: &std::path::Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| ConfigError::Invalid { field: "config", reason: format!("cannot read `{}`: {e}", path.display()) })?;
+        Self::from_toml(&text).map_err(|e| match e {
+            ConfigError::Toml(m) => ConfigError::Toml(format!("{}: {m}", path.display())),
+            other => other,
+        })
+    }
+}
 
 /// The whole world: arena, time, robot, LiDAR, obstacles, resets, termination, action scale.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

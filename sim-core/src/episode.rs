@@ -6,6 +6,7 @@ use rand_pcg::Pcg64Mcg;
 
 use crate::error::ConfigError;
 use crate::geometry::{Pose, Vec2};
+use crate::reward::RewardKind;
 use crate::vec_env::{EpisodeSummary, derive_seed};
 use crate::world::{ACTION_DIM, Outcome, STATE_DIM, StepInfo, World};
 
@@ -81,31 +82,53 @@ impl Trace {
     }
 }
 
-/// Runs `episodes` test episodes of a single-robot `world`, episode i on a layout drawn
-/// from (`seed`, i), with `policy` choosing every action.
+/// Runs `episodes` test episodes of `world` (one robot or several), episode i on a layout
+/// drawn from (`seed`, i), with `policy` choosing every running robot's action from its
+/// state. Returns one summary per robot per episode, episode-major; the return is of the
+/// reward model's training kind.
 pub fn evaluate(
     world: &mut World,
     episodes: usize,
     seed: u64,
     mut policy: impl FnMut(&[f32; STATE_DIM]) -> [f32; ACTION_DIM],
 ) -> Result<Vec<EpisodeSummary>, ConfigError> {
-    let mut out = Vec::with_capacity(episodes);
-    for i in 0..episodes {
-        let mut rng = Pcg64Mcg::seed_from_u64(derive_seed(seed, i as u64));
+    let n = world.robots().len();
+    let kind = world.rewards().config.kind;
+    let dt = world.config().dt;
+    let mut infos = vec![StepInfo::default(); n];
+    let mut actions = vec![[0.0; ACTION_DIM]; n];
+    let mut out = Vec::with_capacity(episodes * n);
+    for episode in 0..episodes {
+        let mut rng = Pcg64Mcg::seed_from_u64(derive_seed(seed, episode as u64));
         world.reset(&mut rng)?;
-        let trace = Trace::record(world, |s| Some(policy(s)));
-        let r = &world.robots()[0];
-        let outcome = trace.outcome();
-        out.push(EpisodeSummary {
-            env_index: i as u32,
-            env: world.env(),
-            outcome,
-            crash_cause: r.crash_cause,
-            episode_return: trace.steps.iter().map(|s| s.info.reward_fuzzy).sum(),
-            length: r.steps,
-            arrival_time: (outcome == Outcome::Arrived).then(|| r.steps as f32 * world.config().dt),
-            distance_travelled: r.distance_travelled,
-        });
+        let mut returns = vec![0.0f32; n];
+        while !world.is_done() {
+            for (r, a) in actions.iter_mut().enumerate() {
+                *a = if world.robots()[r].outcome == Outcome::Running { policy(&world.observe(r)) } else { [0.0; ACTION_DIM] };
+            }
+            world.step(&actions, &mut infos);
+            for (ret, info) in returns.iter_mut().zip(&infos) {
+                if info.active {
+                    *ret += match kind {
+                        RewardKind::Fuzzy => info.reward_fuzzy,
+                        RewardKind::Classic => info.reward_classic,
+                    };
+                }
+            }
+        }
+        for (r, robot) in world.robots().iter().enumerate() {
+            out.push(EpisodeSummary {
+                env_index: episode as u32,
+                robot: r as u32,
+                env: world.env(),
+                outcome: robot.outcome,
+                crash_cause: robot.crash_cause,
+                episode_return: returns[r],
+                length: robot.steps,
+                arrival_time: (robot.outcome == Outcome::Arrived).then(|| robot.steps as f32 * dt),
+                distance_travelled: robot.distance_travelled,
+            });
+        }
     }
     Ok(out)
 }

@@ -47,7 +47,7 @@ pub mod vec_env;
 pub mod world;
 
 pub use baseline::{Baseline, BaselineConfig};
-pub use config::{LidarConfig, ObstacleConfig, ResetConfig, RobotConfig, TerminationConfig, WorldConfig};
+pub use config::{SimConfig, LidarConfig, ObstacleConfig, ResetConfig, RobotConfig, TerminationConfig, WorldConfig};
 pub use episode::{Trace, TraceStep, evaluate};
 pub use error::{ConfigError, LayoutError};
 pub use fuzzy::{FuzzyError, FuzzySpec, MamdaniEngine};

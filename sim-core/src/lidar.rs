@@ -10,13 +10,14 @@
 //!
 //! Equality with noise on needs two things. The noise of a beam is a pure function of
 //! (episode noise seed, step, robot, beam) — a counter-based generator — so skipping a beam
-//! does not shift the noise of the others. And the Gaussian sample is bounded by
-//! construction (Box–Muller on 24-bit uniforms: |n| ≤ √(2·24·ln 2) < [`NOISE_BOUND`]), so a
-//! hit farther than `saturation + noise_std · NOISE_BOUND` can never read under the
-//! saturation. The truncation drops probability mass below 1e-8: invisible at σ = 1.5 cm.
+//! does not shift the noise of the others (the unit Gaussian is rand_distr's ziggurat drawn
+//! from a SplitMix64 stream started at the beam's hash). And the sample is clamped to
+//! |n| < [`NOISE_BOUND`] = 5.8, so a hit farther than `saturation + noise_std · NOISE_BOUND`
+//! can never read under the saturation. The clamp moves probability mass below 1e-8:
+//! invisible at σ = 1.5 cm.
 
 use parry2d::query::{Ray, RayCast};
-use parry2d::shape::{Ball, Cuboid};
+use parry2d::shape::{Ball, HalfSpace};
 use std::f32::consts::PI;
 
 use crate::config::LidarConfig;
@@ -27,6 +28,14 @@ pub const SECTORS: usize = 4;
 
 /// Upper bound on |n| for the unit Gaussian sample used as beam noise (see the module doc).
 pub const NOISE_BOUND: f32 = 5.8;
+
+/// Outward unit normals of the arena walls (+x, +y, −x, −y) with their world bearings (rad).
+const WALL_NORMALS: [(Vec2, f32); 4] = [
+    (Vec2::new(1.0, 0.0), 0.0),
+    (Vec2::new(0.0, 1.0), 0.5 * PI),
+    (Vec2::new(-1.0, 0.0), PI),
+    (Vec2::new(0.0, -1.0), -0.5 * PI),
+];
 
 /// A circle in the world frame: centre (m), radius (m). Obstacles and robot bodies.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -56,6 +65,8 @@ pub struct ScanInput<'a> {
     pub origin: Vec2,
     /// Robot heading (rad); the body-frame beam angles are rotated by it.
     pub heading: f32,
+    /// `heading.sin_cos()`, computed once by the caller.
+    pub heading_sin_cos: (f32, f32),
     /// Every circle the beams can hit (obstacles, other robots' bodies).
     pub circles: &'a [Circle],
     /// Index into `circles` of the scanning robot's own body, skipped.
@@ -80,6 +91,8 @@ pub struct Lidar {
     nearest: Vec<f32>,
     /// Beams whose `nearest` was written during the current scan.
     touched: Vec<u32>,
+    /// Sector index (0–3) of each beam.
+    sector_of: Vec<u8>,
 }
 
 #[inline]
@@ -90,14 +103,53 @@ pub(crate) fn splitmix(mut z: u64) -> u64 {
     z ^ (z >> 31)
 }
 
+/// The hash of one scan's noise key; beams are hashed on top of it.
+#[inline]
+fn scan_hash(key: NoiseKey) -> u64 {
+    splitmix(key.seed ^ splitmix(((key.step as u64) << 32) | key.robot as u64))
+}
+
 /// The unit Gaussian noise sample of one beam; |result| < [`NOISE_BOUND`].
 #[inline]
 pub fn beam_noise(key: NoiseKey, beam: usize) -> f32 {
-    let scan = splitmix(key.seed ^ splitmix(((key.step as u64) << 32) | key.robot as u64));
-    let h = splitmix(scan ^ beam as u64);
-    let u1 = ((h >> 40) as f32 + 1.0) * (1.0 / 16_777_216.0);
-    let u2 = ((h >> 16) & 0xFF_FFFF) as f32 * (1.0 / 16_777_216.0);
-    (-2.0 * u1.ln()).sqrt() * (2.0 * PI * u2).cos()
+    noise_from_hash(scan_hash(key), beam)
+}
+
+/// A SplitMix64 stream started at one beam's hash: the source its Gaussian is drawn from.
+struct BeamStream(u64);
+
+impl rand::TryRng for BeamStream {
+    type Error = std::convert::Infallible;
+
+    #[inline]
+    fn try_next_u64(&mut self) -> Result<u64, Self::Error> {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        Ok(splitmix(self.0))
+    }
+
+    #[inline]
+    fn try_next_u32(&mut self) -> Result<u32, Self::Error> {
+        Ok((self.try_next_u64()? >> 32) as u32)
+    }
+
+    fn try_fill_bytes(&mut self, dst: &mut [u8]) -> Result<(), Self::Error> {
+        for chunk in dst.chunks_mut(8) {
+            let bytes = self.try_next_u64()?.to_le_bytes();
+            chunk.copy_from_slice(&bytes[..chunk.len()]);
+        }
+        Ok(())
+    }
+}
+
+/// The largest |n| a beam's unit sample may take: the ziggurat's draw is clamped here,
+/// just inside [`NOISE_BOUND`].
+const NOISE_CLAMP: f32 = NOISE_BOUND - 0.01;
+
+#[inline(always)]
+fn noise_from_hash(scan: u64, beam: usize) -> f32 {
+    use rand_distr::Distribution;
+    let n: f32 = rand_distr::StandardNormal.sample(&mut BeamStream(scan ^ beam as u64));
+    n.clamp(-NOISE_CLAMP, NOISE_CLAMP)
 }
 
 impl Lidar {
@@ -117,6 +169,7 @@ impl Lidar {
             cull_radius: cfg.saturation + cfg.noise_std * NOISE_BOUND + 1e-4,
             nearest: vec![f32::INFINITY; cfg.beams],
             touched: Vec::with_capacity(cfg.beams),
+            sector_of: (0..cfg.beams).map(|j| (j * SECTORS / cfg.beams) as u8).collect(),
         }
     }
 
@@ -145,7 +198,7 @@ impl Lidar {
         self.cull_radius
     }
 
-    #[inline]
+    #[inline(always)]
     fn world_direction(&self, j: usize, sin_cos: (f32, f32)) -> Vec2 {
         let (s, c) = sin_cos;
         let d = self.directions[j];
@@ -154,31 +207,40 @@ impl Lidar {
 
     /// First-hit distance (m) along a world-frame ray against one circle (solid: a ray that
     /// starts inside hits at 0).
-    #[inline]
+    #[inline(always)]
     fn cast_circle(origin: Vec2, dir: Vec2, circle: &Circle) -> f32 {
         Ball::new(circle.radius)
             .cast_local_ray(&Ray::new(origin - circle.centre, dir), f32::MAX, true)
             .unwrap_or(f32::INFINITY)
     }
 
-    /// Distance (m) from inside the arena to its boundary along a world-frame ray.
+    /// Distance (m) along a world-frame ray to one arena wall, the line through
+    /// `normal · half` with outward unit `normal` (+∞ when the ray points away from it).
+    #[inline(always)]
+    fn cast_wall(origin: Vec2, dir: Vec2, normal: Vec2, half: f32) -> f32 {
+        HalfSpace::new(normal)
+            .cast_local_ray(&Ray::new(origin - normal * half, dir), f32::MAX, false)
+            .unwrap_or(f32::INFINITY)
+    }
+
+    /// Distance (m) from inside the arena to its boundary along a world-frame ray: the
+    /// nearest of the four walls.
     #[inline]
     fn cast_walls(origin: Vec2, dir: Vec2, half: f32) -> f32 {
-        Cuboid::new(Vec2::splat(half))
-            .cast_local_ray(&Ray::new(origin, dir), f32::MAX, false)
-            .unwrap_or(f32::INFINITY)
+        WALL_NORMALS.iter().fold(f32::INFINITY, |d, &(n, _)| d.min(Self::cast_wall(origin, dir, n, half)))
     }
 
     /// The reading of a beam whose first hit is `distance` m away: +∞ outside
     /// [min_range, max_range], otherwise the distance plus noise, clipped back into the range.
-    #[inline]
-    fn reading(&self, distance: f32, key: NoiseKey, j: usize) -> f32 {
+    /// `scan` is [`scan_hash`] of the scan's noise key.
+    #[inline(always)]
+    fn reading(&self, distance: f32, scan: u64, j: usize) -> f32 {
         let (lo, hi) = (self.cfg.min_range, self.cfg.max_range);
         if !(lo..=hi).contains(&distance) {
             return f32::INFINITY;
         }
         if self.cfg.noise_std > 0.0 {
-            (distance + self.cfg.noise_std * beam_noise(key, j)).clamp(lo, hi)
+            (distance + self.cfg.noise_std * noise_from_hash(scan, j)).clamp(lo, hi)
         } else {
             distance
         }
@@ -188,7 +250,8 @@ impl Lidar {
     /// (length = number of beams).
     pub fn scan(&self, input: &ScanInput<'_>, out: &mut [f32]) {
         assert_eq!(out.len(), self.cfg.beams, "scan buffer length");
-        let sc = input.heading.sin_cos();
+        let sc = input.heading_sin_cos;
+        let scan = scan_hash(input.noise);
         for (j, slot) in out.iter_mut().enumerate() {
             let dir = self.world_direction(j, sc);
             let mut d = Self::cast_walls(input.origin, dir, input.arena_half_size);
@@ -197,7 +260,7 @@ impl Lidar {
                     d = d.min(Self::cast_circle(input.origin, dir, circle));
                 }
             }
-            *slot = self.reading(d, input.noise, j);
+            *slot = self.reading(d, scan, j);
         }
     }
 
@@ -223,12 +286,20 @@ impl Lidar {
         let hi = ((PI - (bearing - half_width)) / self.beam_step - 0.5).ceil() as i64 + 1;
         if hi - lo + 1 >= n {
             (0..self.cfg.beams).for_each(f);
+            return;
+        }
+        // The range is shorter than a full turn: at most two runs once wrapped into [0, n).
+        let start = lo.rem_euclid(n);
+        let end = start + (hi - lo); // inclusive, < start + n
+        if end < n {
+            (start as usize..end as usize + 1).for_each(f);
         } else {
-            (lo..=hi).for_each(|j| f(j.rem_euclid(n) as usize));
+            (start as usize..n as usize).for_each(&mut f);
+            (0..(end - n) as usize + 1).for_each(f);
         }
     }
 
-    #[inline]
+    #[inline(always)]
     fn record(nearest: &mut [f32], touched: &mut Vec<u32>, j: usize, d: f32) {
         let slot = &mut nearest[j];
         if d < *slot {
@@ -242,7 +313,7 @@ impl Lidar {
     /// The four sectors (m, each in [min_range, saturation]) by the culled computation;
     /// bit-identical to `reduce(scan(..))`.
     pub fn sectors(&mut self, input: &ScanInput<'_>) -> [f32; SECTORS] {
-        let sc = input.heading.sin_cos();
+        let sc = input.heading_sin_cos;
         let r_cull = self.cull_radius;
         let o = input.origin;
         let mut nearest = std::mem::take(&mut self.nearest);
@@ -268,28 +339,48 @@ impl Lidar {
         }
 
         let half = input.arena_half_size;
-        // Outward normals of the four walls as world bearings, with the LiDAR's distance to each.
-        let walls = [(0.0, half - o.x), (0.5 * PI, half - o.y), (PI, half + o.x), (-0.5 * PI, half + o.y)];
-        for (normal, h) in walls {
+        for (normal, bearing) in WALL_NORMALS {
+            let h = half - normal.dot(o);
             if h >= r_cull {
                 continue;
             }
             let half_width = if h <= 0.0 { PI } else { (h / r_cull).acos() };
-            let bearing = crate::geometry::wrap_angle(normal - input.heading);
+            let bearing = crate::geometry::wrap_angle(bearing - input.heading);
             self.for_beams_around(bearing, half_width, |j| {
-                let d = Self::cast_walls(o, self.world_direction(j, sc), half);
+                let d = Self::cast_wall(o, self.world_direction(j, sc), normal, half);
                 Self::record(&mut nearest, &mut touched, j, d);
             });
         }
 
-        let per = self.cfg.beams / SECTORS;
         let mut sectors = [self.cfg.saturation; SECTORS];
+        let scan = scan_hash(input.noise);
+        // Noise moves a reading by less than σ·NOISE_BOUND, so a beam whose hit is farther
+        // than that beyond its sector's current minimum cannot lower it and needs no draw.
+        // Reading each sector's nearest beam first makes that bound tight at once.
+        let reach = self.cfg.noise_std * NOISE_BOUND;
+        let mut nearest_beam = [usize::MAX; SECTORS];
         for &j in &touched {
             let j = j as usize;
-            let r = self.reading(nearest[j], input.noise, j);
-            let s = &mut sectors[j / per];
-            *s = s.min(r);
+            let b = &mut nearest_beam[self.sector_of[j] as usize];
+            if *b == usize::MAX || nearest[j] < nearest[*b] {
+                *b = j;
+            }
+        }
+        for (s, &j) in sectors.iter_mut().zip(&nearest_beam) {
+            if j != usize::MAX {
+                *s = s.min(self.reading(nearest[j], scan, j));
+            }
+        }
+        for &j in &touched {
+            let j = j as usize;
+            let d = nearest[j];
             nearest[j] = f32::INFINITY;
+            let sector = self.sector_of[j] as usize;
+            let s = &mut sectors[sector];
+            if d - reach >= *s || j == nearest_beam[sector] {
+                continue;
+            }
+            *s = s.min(self.reading(d, scan, j));
         }
         touched.clear();
         self.nearest = nearest;
@@ -310,6 +401,7 @@ mod tests {
         ScanInput {
             origin,
             heading,
+            heading_sin_cos: heading.sin_cos(),
             circles,
             own_body: None,
             arena_half_size: 4.0,

@@ -211,6 +211,7 @@ mod tests {
     fn ep(outcome: Outcome, length: u32, dist: f32) -> EpisodeSummary {
         EpisodeSummary {
             env_index: 0,
+            robot: 0,
             env: EnvKind::Env1,
             outcome,
             crash_cause: None,

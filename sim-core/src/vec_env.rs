@@ -14,8 +14,11 @@ use crate::world::{ACTION_DIM, CrashCause, EnvKind, Outcome, STATE_DIM, StepInfo
 /// The summary of one finished episode (what Table 3 and Table 4 are computed from).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeSummary {
-    /// Index of the environment within its batch.
+    /// Index of the environment within its batch (of the episode, in an evaluation).
     pub env_index: u32,
+    /// Robot index within its world (0 unless multi-robot).
+    #[serde(default)]
+    pub robot: u32,
     /// Which environment.
     pub env: EnvKind,
     /// Arrived, crashed or timeout.
@@ -134,6 +137,7 @@ impl VecEnv {
             let r = &world.robots()[0];
             out.episodes.push(EpisodeSummary {
                 env_index: i as u32,
+                robot: 0,
                 env: world.env(),
                 outcome: info.outcome,
                 crash_cause: info.crash_cause,

@@ -245,7 +245,7 @@ pub fn gamma(velocity: Velocity, sectors: &[f32; SECTORS]) -> f32 {
 pub fn state_vector(pose: Pose, goal: Vec2, v: Velocity, sectors: &[f32; SECTORS]) -> ([f32; STATE_DIM], f32) {
     let dx = goal.x - pose.x;
     let dy = goal.y - pose.y;
-    let distance = dx.hypot(dy);
+    let distance = (dx * dx + dy * dy).sqrt();
     let theta1 = dy.atan2(dx);
     let state =
         [dx, dy, distance, theta1, pose.heading, v.vx, v.wz, sectors[0], sectors[1], sectors[2], sectors[3]];
@@ -282,9 +282,11 @@ fn scan_input<'a>(
 ) -> ScanInput<'a> {
     let r = &robots[i];
     let [ox, oy] = cfg.robot.lidar_offset;
+    let (sin, cos) = r.pose.heading.sin_cos();
     ScanInput {
-        origin: r.pose.body_to_world(Vec2::new(ox, oy)),
+        origin: r.pose.position() + Vec2::new(cos * ox - sin * oy, sin * ox + cos * oy),
         heading: r.pose.heading,
+        heading_sin_cos: (sin, cos),
         circles,
         own_body: Some(circles.len() - robots.len() + i),
         arena_half_size: cfg.arena_half_size,
