@@ -2,6 +2,11 @@
 //! four sectors show, back off when something is close ahead. It reads exactly the state
 //! the policy reads (SPEC §5), so it is a fair comparison row and drives the demos before a
 //! policy is trained.
+//!
+//! The front sectors also cover the robot's sides (each spans 90°), so an obstacle beside
+//! the robot looks like one ahead. The controller therefore keeps creeping forward while it
+//! turns away in the caution band — it follows the obstacle's boundary until the goal side
+//! clears, like a Bug algorithm — and only backs off inside the danger distance.
 
 use serde::{Deserialize, Serialize};
 
@@ -22,6 +27,8 @@ pub struct BaselineConfig {
     pub danger_distance: f32,
     /// Reverse speed when backing off (m/s, positive).
     pub reverse_speed: f32,
+    /// Forward speed kept while turning away in the caution band (m/s).
+    pub creep_speed: f32,
     /// Velocity-increment scale of the environment (m/s or rad/s per action unit).
     pub action_scale: f32,
     /// Velocity limits the controller plans with (m/s, rad/s).
@@ -34,8 +41,9 @@ impl Default for BaselineConfig {
             cruise_speed: 0.2,
             heading_gain: 1.0,
             caution_distance: 0.45,
-            danger_distance: 0.25,
-            reverse_speed: 0.1,
+            danger_distance: 0.2,
+            reverse_speed: 0.2,
+            creep_speed: 0.1,
             action_scale: 0.05,
             max_speed: [0.2, 0.2],
         }
@@ -71,8 +79,9 @@ impl Baseline {
         let steer = (c.heading_gain * error).clamp(-wmax, wmax);
         let align = error.cos().max(0.0);
         if front < c.caution_distance {
-            let slow = ((front - c.danger_distance) / (c.caution_distance - c.danger_distance)).clamp(0.0, 1.0);
-            return (c.cruise_speed * slow * align, away);
+            let closeness = ((c.caution_distance - front) / (c.caution_distance - c.danger_distance)).clamp(0.0, 1.0);
+            let speed = c.creep_speed + (c.cruise_speed - c.creep_speed) * (1.0 - closeness) * align;
+            return (speed, away);
         }
         // Aligning in place is slow at 0.2 rad/s, so keep moving forward while turning.
         ((c.cruise_speed * align * align).min(vmax), steer)
@@ -109,9 +118,10 @@ mod tests {
     #[test]
     fn backs_off_and_turns_away_from_a_close_obstacle() {
         let b = Baseline::default();
-        let (v, w) = b.target_velocity(&state(0.0, 0.0, [0.5, 0.2, 0.4, 0.5]));
+        let (v, w) = b.target_velocity(&state(0.0, 0.0, [0.5, 0.15, 0.4, 0.5]));
         assert!(v < 0.0 && w < 0.0, "{v} {w}");
+        // In the caution band it creeps forward while turning away from the nearer side.
         let (v, w) = b.target_velocity(&state(0.0, 0.0, [0.5, 0.5, 0.35, 0.5]));
-        assert!(v > 0.0 && v < 0.2 && w > 0.0, "{v} {w}");
+        assert!(v >= 0.1 && v < 0.2 && w > 0.0, "{v} {w}");
     }
 }

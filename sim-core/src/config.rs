@@ -303,6 +303,12 @@ mod tests {
     }
 
     #[test]
+    fn shipped_default_toml_is_the_default() {
+        let shipped = SimConfig::from_toml(include_str!("../../configs/default.toml")).unwrap();
+        assert_eq!(shipped, SimConfig::default());
+    }
+
+    #[test]
     fn bad_configs_name_the_field() {
         let e = WorldConfig::from_toml("[lidar]\nbeams = 362\n").unwrap_err().to_string();
         assert!(e.contains("lidar.beams"), "{e}");
