@@ -8,7 +8,10 @@ use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_m
 use rand::{RngExt, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 use sim_core::lidar::{Circle, Lidar, NoiseKey, ScanInput};
-use sim_core::{EnvKind, FuzzyReward, LidarConfig, RewardConfig, RewardModel, StepBatch, Vec2, VecEnv, WorldConfig};
+use sim_core::{
+    EnvKind, FuzzyReward, LidarConfig, RewardConfig, RewardModel, StepBatch, Vec2, VecEnv,
+    WorldConfig,
+};
 use std::hint::black_box;
 use std::sync::Arc;
 
@@ -19,11 +22,18 @@ fn env_step(c: &mut Criterion) {
     group.throughput(Throughput::Elements(ENVS as u64));
     for env in EnvKind::ALL {
         let rewards = Arc::new(RewardModel::new(RewardConfig::default()).unwrap());
-        let mut envs = VecEnv::new(Arc::new(WorldConfig::default()), rewards, env, ENVS, 1).unwrap();
+        let mut envs =
+            VecEnv::new(Arc::new(WorldConfig::default()), rewards, env, ENVS, 1).unwrap();
         let mut rng = Pcg64Mcg::seed_from_u64(2);
         // A long stream of random actions, replayed cyclically, keeps the RNG out of the timing.
-        let actions: Vec<[f32; 2]> =
-            (0..ENVS * 4096).map(|_| [rng.random::<f32>() * 2.0 - 1.0, rng.random::<f32>() * 2.0 - 1.0]).collect();
+        let actions: Vec<[f32; 2]> = (0..ENVS * 4096)
+            .map(|_| {
+                [
+                    rng.random::<f32>() * 2.0 - 1.0,
+                    rng.random::<f32>() * 2.0 - 1.0,
+                ]
+            })
+            .collect();
         let mut batch = StepBatch::default();
         let mut t = 0;
         group.bench_function(BenchmarkId::new("noise_on", env.number()), |b| {
@@ -42,12 +52,33 @@ fn lidar(c: &mut Criterion) {
     let mut group = c.benchmark_group("lidar");
     let mut lidar = Lidar::new(&LidarConfig::default());
     let crowded = [
-        Circle { centre: Vec2::new(3.4, 3.2), radius: 0.2 },
-        Circle { centre: Vec2::new(3.1, 3.7), radius: 0.2 },
-        Circle { centre: Vec2::new(3.5, 3.8), radius: 0.105 },
+        Circle {
+            centre: Vec2::new(3.4, 3.2),
+            radius: 0.2,
+        },
+        Circle {
+            centre: Vec2::new(3.1, 3.7),
+            radius: 0.2,
+        },
+        Circle {
+            centre: Vec2::new(3.5, 3.8),
+            radius: 0.105,
+        },
     ];
-    let far = [Circle { centre: Vec2::new(0.0, 0.0), radius: 0.2 }, Circle { centre: Vec2::new(1.0, 1.0), radius: 0.2 }];
-    for (name, origin, circles) in [("free", Vec2::new(-1.5, -1.0), &far[..]), ("crowded", Vec2::new(3.55, 3.45), &crowded[..])] {
+    let far = [
+        Circle {
+            centre: Vec2::new(0.0, 0.0),
+            radius: 0.2,
+        },
+        Circle {
+            centre: Vec2::new(1.0, 1.0),
+            radius: 0.2,
+        },
+    ];
+    for (name, origin, circles) in [
+        ("free", Vec2::new(-1.5, -1.0), &far[..]),
+        ("crowded", Vec2::new(3.55, 3.45), &crowded[..]),
+    ] {
         let mut step = 0u32;
         let mut input = ScanInput {
             origin,
@@ -56,7 +87,11 @@ fn lidar(c: &mut Criterion) {
             circles,
             own_body: None,
             arena_half_size: 4.0,
-            noise: NoiseKey { seed: 9, step: 0, robot: 0 },
+            noise: NoiseKey {
+                seed: 9,
+                step: 0,
+                robot: 0,
+            },
         };
         group.bench_function(BenchmarkId::new("sectors_culled", name), |b| {
             b.iter(|| {
@@ -79,7 +114,12 @@ fn lidar(c: &mut Criterion) {
 fn fuzzy(c: &mut Criterion) {
     let mut group = c.benchmark_group("fuzzy_reward");
     let reward = FuzzyReward::paper();
-    let changes = [[-0.01f32, 0.0, 0.02], [0.01, -0.2, -0.01], [0.0, 0.0, 0.0], [0.3, 0.1, 0.2]];
+    let changes = [
+        [-0.01f32, 0.0, 0.02],
+        [0.01, -0.2, -0.01],
+        [0.0, 0.0, 0.0],
+        [0.3, 0.1, 0.2],
+    ];
     let mut i = 0;
     group.bench_function("table", |b| {
         b.iter(|| {
@@ -87,7 +127,9 @@ fn fuzzy(c: &mut Criterion) {
             black_box(reward.reward(black_box(changes[i])))
         })
     });
-    group.bench_function("direct_mamdani", |b| b.iter(|| black_box(reward.reward_direct(black_box(changes[1])).unwrap())));
+    group.bench_function("direct_mamdani", |b| {
+        b.iter(|| black_box(reward.reward_direct(black_box(changes[1])).unwrap()))
+    });
     group.finish();
 }
 

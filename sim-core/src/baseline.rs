@@ -72,15 +72,22 @@ impl Baseline {
         let front = front_left.min(front_right);
         let rear = rear_left.min(rear_right);
         // Turn away from the nearer front side.
-        let away = if front_left < front_right { -wmax } else { wmax };
+        let away = if front_left < front_right {
+            -wmax
+        } else {
+            wmax
+        };
         if front < c.danger_distance && rear > c.danger_distance {
             return (-c.reverse_speed, away);
         }
         let steer = (c.heading_gain * error).clamp(-wmax, wmax);
         let align = error.cos().max(0.0);
         if front < c.caution_distance {
-            let closeness = ((c.caution_distance - front) / (c.caution_distance - c.danger_distance)).clamp(0.0, 1.0);
-            let speed = c.creep_speed + (c.cruise_speed - c.creep_speed) * (1.0 - closeness) * align;
+            let closeness = ((c.caution_distance - front)
+                / (c.caution_distance - c.danger_distance))
+                .clamp(0.0, 1.0);
+            let speed =
+                c.creep_speed + (c.cruise_speed - c.creep_speed) * (1.0 - closeness) * align;
             return (speed, away);
         }
         // Aligning in place is slow at 0.2 rad/s, so keep moving forward while turning.
@@ -91,7 +98,10 @@ impl Baseline {
     pub fn act(&self, s: &[f32; STATE_DIM]) -> [f32; 2] {
         let (vx, wz) = self.target_velocity(s);
         let k = self.cfg.action_scale;
-        [((vx - s[5]) / k).clamp(-1.0, 1.0), ((wz - s[6]) / k).clamp(-1.0, 1.0)]
+        [
+            ((vx - s[5]) / k).clamp(-1.0, 1.0),
+            ((wz - s[6]) / k).clamp(-1.0, 1.0),
+        ]
     }
 }
 
@@ -122,6 +132,6 @@ mod tests {
         assert!(v < 0.0 && w < 0.0, "{v} {w}");
         // In the caution band it creeps forward while turning away from the nearer side.
         let (v, w) = b.target_velocity(&state(0.0, 0.0, [0.5, 0.5, 0.35, 0.5]));
-        assert!(v >= 0.1 && v < 0.2 && w > 0.0, "{v} {w}");
+        assert!((0.1..0.2).contains(&v) && w > 0.0, "{v} {w}");
     }
 }

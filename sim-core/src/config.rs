@@ -30,8 +30,10 @@ impl SimConfig {
 
     /// Reads, parses and validates a TOML config file.
     pub fn load(path: &std::path::Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| ConfigError::Invalid { field: "config", reason: format!("cannot read `{}`: {e}", path.display()) })?;
+        let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Invalid {
+            field: "config",
+            reason: format!("cannot read `{}`: {e}", path.display()),
+        })?;
         Self::from_toml(&text).map_err(|e| match e {
             ConfigError::Toml(m) => ConfigError::Toml(format!("{}: {m}", path.display())),
             other => other,
@@ -131,7 +133,13 @@ pub struct LidarConfig {
 
 impl Default for LidarConfig {
     fn default() -> Self {
-        Self { beams: 360, min_range: 0.12, max_range: 3.5, noise_std: 0.015, saturation: 0.5 }
+        Self {
+            beams: 360,
+            min_range: 0.12,
+            max_range: 3.5,
+            noise_std: 0.015,
+            saturation: 0.5,
+        }
     }
 }
 
@@ -151,7 +159,12 @@ pub struct ObstacleConfig {
 
 impl Default for ObstacleConfig {
     fn default() -> Self {
-        Self { radius: 0.2, dynamic_radius_min: 0.5, dynamic_radius_max: 1.0, angular_step: PI / 128.0 }
+        Self {
+            radius: 0.2,
+            dynamic_radius_min: 0.5,
+            dynamic_radius_max: 1.0,
+            angular_step: PI / 128.0,
+        }
     }
 }
 
@@ -169,7 +182,11 @@ pub struct ResetConfig {
 
 impl Default for ResetConfig {
     fn default() -> Self {
-        Self { spawn_half_size: 3.5, min_start_goal_distance: 3.0, max_attempts: 10_000 }
+        Self {
+            spawn_half_size: 3.5,
+            min_start_goal_distance: 3.0,
+            max_attempts: 10_000,
+        }
     }
 }
 
@@ -185,7 +202,10 @@ pub struct TerminationConfig {
 
 impl Default for TerminationConfig {
     fn default() -> Self {
-        Self { arrival_distance: 0.2, gamma_crash: 0.85 }
+        Self {
+            arrival_distance: 0.2,
+            gamma_crash: 0.85,
+        }
     }
 }
 
@@ -193,7 +213,10 @@ fn positive(field: &'static str, value: f32) -> Result<(), ConfigError> {
     if value.is_finite() && value > 0.0 {
         Ok(())
     } else {
-        Err(ConfigError::Invalid { field, reason: format!("must be a positive finite number, got {value}") })
+        Err(ConfigError::Invalid {
+            field,
+            reason: format!("must be a positive finite number, got {value}"),
+        })
     }
 }
 
@@ -211,7 +234,10 @@ impl WorldConfig {
         positive("dt", self.dt)?;
         positive("action_scale", self.action_scale)?;
         if self.max_steps == 0 {
-            return Err(ConfigError::Invalid { field: "max_steps", reason: "must be at least 1".into() });
+            return Err(ConfigError::Invalid {
+                field: "max_steps",
+                reason: "must be at least 1".into(),
+            });
         }
         let r = &self.robot;
         positive("robot.wheel_diameter", r.wheel_diameter)?;
@@ -229,23 +255,34 @@ impl WorldConfig {
             });
         }
         let l = &self.lidar;
-        if l.beams == 0 || l.beams % 4 != 0 {
+        if l.beams == 0 || !l.beams.is_multiple_of(4) {
             return Err(ConfigError::Invalid {
                 field: "lidar.beams",
-                reason: format!("must be a positive multiple of 4 (one quarter per sector), got {}", l.beams),
+                reason: format!(
+                    "must be a positive multiple of 4 (one quarter per sector), got {}",
+                    l.beams
+                ),
             });
         }
         positive("lidar.min_range", l.min_range)?;
         positive("lidar.saturation", l.saturation)?;
         if !(l.max_range.is_finite() && l.max_range > l.min_range) {
-            return Err(ConfigError::Invalid { field: "lidar.max_range", reason: "must exceed lidar.min_range".into() });
+            return Err(ConfigError::Invalid {
+                field: "lidar.max_range",
+                reason: "must exceed lidar.min_range".into(),
+            });
         }
         if !(l.noise_std.is_finite() && l.noise_std >= 0.0) {
-            return Err(ConfigError::Invalid { field: "lidar.noise_std", reason: "must be finite and ≥ 0".into() });
+            return Err(ConfigError::Invalid {
+                field: "lidar.noise_std",
+                reason: "must be finite and ≥ 0".into(),
+            });
         }
         let o = &self.obstacles;
         positive("obstacles.radius", o.radius)?;
-        if !(o.dynamic_radius_min.is_finite() && o.dynamic_radius_min >= 0.0 && o.dynamic_radius_max >= o.dynamic_radius_min)
+        if !(o.dynamic_radius_min.is_finite()
+            && o.dynamic_radius_min >= 0.0
+            && o.dynamic_radius_max >= o.dynamic_radius_min)
         {
             return Err(ConfigError::Invalid {
                 field: "obstacles.dynamic_radius_max",
@@ -253,7 +290,10 @@ impl WorldConfig {
             });
         }
         if !o.angular_step.is_finite() {
-            return Err(ConfigError::Invalid { field: "obstacles.angular_step", reason: "must be finite".into() });
+            return Err(ConfigError::Invalid {
+                field: "obstacles.angular_step",
+                reason: "must be finite".into(),
+            });
         }
         positive("reset.spawn_half_size", self.reset.spawn_half_size)?;
         if self.reset.spawn_half_size + r.body_radius >= self.arena_half_size {
@@ -262,8 +302,13 @@ impl WorldConfig {
                 reason: "robots would spawn touching a wall".into(),
             });
         }
-        if !(self.reset.min_start_goal_distance.is_finite() && self.reset.min_start_goal_distance >= 0.0) {
-            return Err(ConfigError::Invalid { field: "reset.min_start_goal_distance", reason: "must be finite and ≥ 0".into() });
+        if !(self.reset.min_start_goal_distance.is_finite()
+            && self.reset.min_start_goal_distance >= 0.0)
+        {
+            return Err(ConfigError::Invalid {
+                field: "reset.min_start_goal_distance",
+                reason: "must be finite and ≥ 0".into(),
+            });
         }
         if self.reset.min_start_goal_distance > 2.0 * 2f32.sqrt() * self.reset.spawn_half_size {
             return Err(ConfigError::Invalid {
@@ -271,9 +316,15 @@ impl WorldConfig {
                 reason: "is larger than the spawn square's diagonal".into(),
             });
         }
-        positive("termination.arrival_distance", self.termination.arrival_distance)?;
+        positive(
+            "termination.arrival_distance",
+            self.termination.arrival_distance,
+        )?;
         if !self.termination.gamma_crash.is_finite() {
-            return Err(ConfigError::Invalid { field: "termination.gamma_crash", reason: "must be finite".into() });
+            return Err(ConfigError::Invalid {
+                field: "termination.gamma_crash",
+                reason: "must be finite".into(),
+            });
         }
         Ok(())
     }
@@ -286,12 +337,40 @@ mod tests {
     #[test]
     fn defaults_are_the_spec_numbers() {
         let c = WorldConfig::default();
-        assert_eq!((c.arena_half_size, c.dt, c.max_steps, c.action_scale), (4.0, 0.128, 512, 0.05));
-        assert_eq!((c.robot.wheel_diameter, c.robot.wheel_separation, c.robot.body_radius), (0.066, 0.160, 0.105));
+        assert_eq!(
+            (c.arena_half_size, c.dt, c.max_steps, c.action_scale),
+            (4.0, 0.128, 512, 0.05)
+        );
+        assert_eq!(
+            (
+                c.robot.wheel_diameter,
+                c.robot.wheel_separation,
+                c.robot.body_radius
+            ),
+            (0.066, 0.160, 0.105)
+        );
         assert_eq!(c.robot.lidar_offset, [-0.032, 0.0]);
-        assert_eq!((c.lidar.beams, c.lidar.min_range, c.lidar.max_range, c.lidar.noise_std), (360, 0.12, 3.5, 0.015));
-        assert_eq!((c.obstacles.radius, c.termination.arrival_distance, c.termination.gamma_crash), (0.2, 0.2, 0.85));
-        assert_eq!((c.reset.spawn_half_size, c.reset.min_start_goal_distance), (3.5, 3.0));
+        assert_eq!(
+            (
+                c.lidar.beams,
+                c.lidar.min_range,
+                c.lidar.max_range,
+                c.lidar.noise_std
+            ),
+            (360, 0.12, 3.5, 0.015)
+        );
+        assert_eq!(
+            (
+                c.obstacles.radius,
+                c.termination.arrival_distance,
+                c.termination.gamma_crash
+            ),
+            (0.2, 0.2, 0.85)
+        );
+        assert_eq!(
+            (c.reset.spawn_half_size, c.reset.min_start_goal_distance),
+            (3.5, 3.0)
+        );
         c.validate().unwrap();
     }
 
@@ -310,13 +389,19 @@ mod tests {
 
     #[test]
     fn bad_configs_name_the_field() {
-        let e = WorldConfig::from_toml("[lidar]\nbeams = 362\n").unwrap_err().to_string();
+        let e = WorldConfig::from_toml("[lidar]\nbeams = 362\n")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("lidar.beams"), "{e}");
         let e = WorldConfig::from_toml("dt = -1.0").unwrap_err().to_string();
         assert!(e.contains("dt"), "{e}");
-        let e = WorldConfig::from_toml("[robot]\nwheel_diamter = 1.0").unwrap_err().to_string();
+        let e = WorldConfig::from_toml("[robot]\nwheel_diamter = 1.0")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("wheel_diamter"), "{e}");
-        let e = WorldConfig::from_toml("[reset]\nmin_start_goal_distance = 50.0").unwrap_err().to_string();
+        let e = WorldConfig::from_toml("[reset]\nmin_start_goal_distance = 50.0")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("min_start_goal_distance"), "{e}");
     }
 }

@@ -47,7 +47,10 @@ pub struct Trace {
 impl Trace {
     /// Runs robot 0 of `world` from its current state, asking `policy` for each action,
     /// until the episode ends or `policy` returns None.
-    pub fn record(world: &mut World, mut policy: impl FnMut(&[f32; STATE_DIM]) -> Option<[f32; ACTION_DIM]>) -> Self {
+    pub fn record(
+        world: &mut World,
+        mut policy: impl FnMut(&[f32; STATE_DIM]) -> Option<[f32; ACTION_DIM]>,
+    ) -> Self {
         let r = &world.robots()[0];
         let mut trace = Trace {
             start: r.pose,
@@ -78,7 +81,9 @@ impl Trace {
 
     /// The last outcome (running when no step was taken or the actions ran out).
     pub fn outcome(&self) -> Outcome {
-        self.steps.last().map_or(Outcome::Running, |s| s.info.outcome)
+        self.steps
+            .last()
+            .map_or(Outcome::Running, |s| s.info.outcome)
     }
 }
 
@@ -104,7 +109,11 @@ pub fn evaluate(
         let mut returns = vec![0.0f32; n];
         while !world.is_done() {
             for (r, a) in actions.iter_mut().enumerate() {
-                *a = if world.robots()[r].outcome == Outcome::Running { policy(&world.observe(r)) } else { [0.0; ACTION_DIM] };
+                *a = if world.robots()[r].outcome == Outcome::Running {
+                    policy(&world.observe(r))
+                } else {
+                    [0.0; ACTION_DIM]
+                };
             }
             world.step(&actions, &mut infos);
             for (ret, info) in returns.iter_mut().zip(&infos) {
@@ -125,7 +134,8 @@ pub fn evaluate(
                 crash_cause: robot.crash_cause,
                 episode_return: returns[r],
                 length: robot.steps,
-                arrival_time: (robot.outcome == Outcome::Arrived).then(|| robot.steps as f32 * dt),
+                arrival_time: (robot.outcome == Outcome::Arrived)
+                    .then_some(robot.steps as f32 * dt),
                 distance_travelled: robot.distance_travelled,
             });
         }

@@ -17,7 +17,9 @@ pub enum ConfigError {
         reason: String,
     },
     /// Resets kept failing to find a valid layout.
-    #[error("reset: no valid layout after {attempts} draws; the reset and obstacle settings leave no room")]
+    #[error(
+        "reset: no valid layout after {attempts} draws; the reset and obstacle settings leave no room"
+    )]
     NoValidLayout {
         /// Draws tried.
         attempts: u32,

@@ -172,7 +172,9 @@ impl Membership {
                     (d - x) / (d - c)
                 }
             }
-            Membership::Gaussian { mean, sigma } => (-(x - mean).powi(2) / (2.0 * sigma * sigma)).exp(),
+            Membership::Gaussian { mean, sigma } => {
+                (-(x - mean).powi(2) / (2.0 * sigma * sigma)).exp()
+            }
         }
     }
 }
@@ -208,7 +210,10 @@ fn invalid(msg: impl Into<String>) -> FuzzyError {
 fn build_variable(spec: &VariableSpec, role: &str) -> Result<Variable, FuzzyError> {
     let [lo, hi] = spec.universe;
     if !(lo.is_finite() && hi.is_finite() && lo < hi) {
-        return Err(invalid(format!("{role} `{}`: empty universe [{lo}, {hi}] (need min < max)", spec.name)));
+        return Err(invalid(format!(
+            "{role} `{}`: empty universe [{lo}, {hi}] (need min < max)",
+            spec.name
+        )));
     }
     if spec.sets.is_empty() {
         return Err(invalid(format!("{role} `{}` has no sets", spec.name)));
@@ -229,7 +234,12 @@ fn build_variable(spec: &VariableSpec, role: &str) -> Result<Variable, FuzzyErro
             ShapeKind::Gaussian => 2,
         };
         if s.params.len() != want {
-            return Err(invalid(format!("{}: {:?} needs {want} parameters, got {}", ctx(), s.shape, s.params.len())));
+            return Err(invalid(format!(
+                "{}: {:?} needs {want} parameters, got {}",
+                ctx(),
+                s.shape,
+                s.params.len()
+            )));
         }
         let p = &s.params;
         let m = match s.shape {
@@ -239,18 +249,30 @@ fn build_variable(spec: &VariableSpec, role: &str) -> Result<Variable, FuzzyErro
                 if p[1] <= 0.0 {
                     return Err(invalid(format!("{}: sigma must be > 0", ctx())));
                 }
-                Membership::Gaussian { mean: p[0], sigma: p[1] }
+                Membership::Gaussian {
+                    mean: p[0],
+                    sigma: p[1],
+                }
             }
         };
         if let Membership::Trapezoid(q) = m
             && !q.windows(2).all(|w| w[0] <= w[1])
         {
-            return Err(invalid(format!("{}: parameters must be non-decreasing, got {:?}", ctx(), s.params)));
+            return Err(invalid(format!(
+                "{}: parameters must be non-decreasing, got {:?}",
+                ctx(),
+                s.params
+            )));
         }
         set_names.push(s.name.clone());
         sets.push(m);
     }
-    Ok(Variable { name: spec.name.clone(), universe: spec.universe, set_names, sets })
+    Ok(Variable {
+        name: spec.name.clone(),
+        universe: spec.universe,
+        set_names,
+        sets,
+    })
 }
 
 impl MamdaniEngine {
@@ -265,7 +287,10 @@ impl MamdaniEngine {
     pub fn new(spec: &FuzzySpec) -> Result<Self, FuzzyError> {
         let o = &spec.engine;
         if o.aggregation != "max" {
-            return Err(invalid(format!("engine.aggregation `{}` is not supported (use `max`)", o.aggregation)));
+            return Err(invalid(format!(
+                "engine.aggregation `{}` is not supported (use `max`)",
+                o.aggregation
+            )));
         }
         if o.defuzzification != "centroid" {
             return Err(invalid(format!(
@@ -279,7 +304,11 @@ impl MamdaniEngine {
         if spec.input.is_empty() {
             return Err(invalid("no inputs"));
         }
-        let inputs = spec.input.iter().map(|v| build_variable(v, "input")).collect::<Result<Vec<_>, _>>()?;
+        let inputs = spec
+            .input
+            .iter()
+            .map(|v| build_variable(v, "input"))
+            .collect::<Result<Vec<_>, _>>()?;
         for (i, v) in inputs.iter().enumerate() {
             if inputs[..i].iter().any(|w| w.name == v.name) {
                 return Err(invalid(format!("input `{}` defined twice", v.name)));
@@ -289,7 +318,10 @@ impl MamdaniEngine {
         if spec.rule.is_empty() {
             return Err(invalid("no rules"));
         }
-        let mut used = inputs.iter().map(|v| vec![false; v.sets.len()]).collect::<Vec<_>>();
+        let mut used = inputs
+            .iter()
+            .map(|v| vec![false; v.sets.len()])
+            .collect::<Vec<_>>();
         let mut rules = Vec::new();
         for (r, rs) in spec.rule.iter().enumerate() {
             let mut antecedent = vec![None; inputs.len()];
@@ -298,35 +330,61 @@ impl MamdaniEngine {
                     .iter()
                     .position(|v| &v.name == var)
                     .ok_or_else(|| invalid(format!("rule {}: unknown input `{var}`", r + 1)))?;
-                let si = inputs[vi].set_names.iter().position(|s| s == set).ok_or_else(|| {
-                    invalid(format!("rule {}: input `{var}` has no set `{set}` (it has {:?})", r + 1, inputs[vi].set_names))
-                })?;
+                let si = inputs[vi]
+                    .set_names
+                    .iter()
+                    .position(|s| s == set)
+                    .ok_or_else(|| {
+                        invalid(format!(
+                            "rule {}: input `{var}` has no set `{set}` (it has {:?})",
+                            r + 1,
+                            inputs[vi].set_names
+                        ))
+                    })?;
                 antecedent[vi] = Some(si);
                 used[vi][si] = true;
             }
             if antecedent.iter().all(Option::is_none) {
                 return Err(invalid(format!("rule {}: empty antecedent", r + 1)));
             }
-            let consequent = output.set_names.iter().position(|s| s == &rs.consequent).ok_or_else(|| {
-                invalid(format!(
-                    "rule {}: output `{}` has no set `{}` (it has {:?})",
-                    r + 1,
-                    output.name,
-                    rs.consequent,
-                    output.set_names
-                ))
-            })?;
-            rules.push(Rule { antecedent, consequent });
+            let consequent = output
+                .set_names
+                .iter()
+                .position(|s| s == &rs.consequent)
+                .ok_or_else(|| {
+                    invalid(format!(
+                        "rule {}: output `{}` has no set `{}` (it has {:?})",
+                        r + 1,
+                        output.name,
+                        rs.consequent,
+                        output.set_names
+                    ))
+                })?;
+            rules.push(Rule {
+                antecedent,
+                consequent,
+            });
         }
         for (v, u) in inputs.iter().zip(&used) {
             if !u.iter().any(|&b| b) {
-                return Err(invalid(format!("input `{}` is not covered by any rule", v.name)));
+                return Err(invalid(format!(
+                    "input `{}` is not covered by any rule",
+                    v.name
+                )));
             }
             if let Some(si) = u.iter().position(|&b| !b) {
-                return Err(invalid(format!("input `{}`, set `{}` is not covered by any rule", v.name, v.set_names[si])));
+                return Err(invalid(format!(
+                    "input `{}`, set `{}` is not covered by any rule",
+                    v.name, v.set_names[si]
+                )));
             }
         }
-        Ok(Self { inputs, output, rules, options: spec.engine.clone() })
+        Ok(Self {
+            inputs,
+            output,
+            rules,
+            options: spec.engine.clone(),
+        })
     }
 
     /// Input variable names, in evaluation order.
@@ -342,24 +400,36 @@ impl MamdaniEngine {
     /// Each rule's firing strength for `inputs` (clamped into their universes).
     pub fn firing_strengths(&self, inputs: &[f64]) -> Result<Vec<f64>, FuzzyError> {
         if inputs.len() != self.inputs.len() {
-            return Err(FuzzyError::BadInput(format!("expected {} inputs, got {}", self.inputs.len(), inputs.len())));
+            return Err(FuzzyError::BadInput(format!(
+                "expected {} inputs, got {}",
+                self.inputs.len(),
+                inputs.len()
+            )));
         }
         if let Some(i) = inputs.iter().position(|x| !x.is_finite()) {
-            return Err(FuzzyError::BadInput(format!("input `{}` is not finite", self.inputs[i].name)));
+            return Err(FuzzyError::BadInput(format!(
+                "input `{}` is not finite",
+                self.inputs[i].name
+            )));
         }
         Ok(self
             .rules
             .iter()
             .map(|rule| {
-                rule.antecedent.iter().enumerate().filter_map(|(vi, s)| s.map(|s| (vi, s))).fold(
-                    f64::NAN,
-                    |acc, (vi, si)| {
+                rule.antecedent
+                    .iter()
+                    .enumerate()
+                    .filter_map(|(vi, s)| s.map(|s| (vi, s)))
+                    .fold(f64::NAN, |acc, (vi, si)| {
                         let v = &self.inputs[vi];
                         let x = inputs[vi].clamp(v.universe[0], v.universe[1]);
                         let mu = v.sets[si].degree(x);
-                        if acc.is_nan() { mu } else { self.options.and.apply(acc, mu) }
-                    },
-                )
+                        if acc.is_nan() {
+                            mu
+                        } else {
+                            self.options.and.apply(acc, mu)
+                        }
+                    })
             })
             .collect())
     }
@@ -377,9 +447,17 @@ impl MamdaniEngine {
         let (mut area, mut moment) = (0.0, 0.0);
         for i in 0..n {
             let y = lo + i as f64 * h;
-            let mu = self.rules.iter().zip(&strengths).fold(0.0f64, |acc, (rule, &w)| {
-                acc.max(self.options.implication.apply(w, self.output.sets[rule.consequent].degree(y)))
-            });
+            let mu = self
+                .rules
+                .iter()
+                .zip(&strengths)
+                .fold(0.0f64, |acc, (rule, &w)| {
+                    acc.max(
+                        self.options
+                            .implication
+                            .apply(w, self.output.sets[rule.consequent].degree(y)),
+                    )
+                });
             let weight = if i == 0 || i == n - 1 { 0.5 } else { 1.0 };
             area += weight * mu;
             moment += weight * mu * y;
@@ -443,7 +521,11 @@ sets = [{output_sets}]
         let area_n = 0.4375;
         let moment_n = 0.5 * (0.0625 - 1.0) / 2.0 - 2.0 * (0.25f64.powi(3)) / 3.0;
         let expected = (moment_n + 0.375 * 0.5) / (area_n + 0.375);
-        assert!((e.evaluate(&[0.5]).unwrap() - expected).abs() < 1e-6, "{} vs {expected}", e.evaluate(&[0.5]).unwrap());
+        assert!(
+            (e.evaluate(&[0.5]).unwrap() - expected).abs() < 1e-6,
+            "{} vs {expected}",
+            e.evaluate(&[0.5]).unwrap()
+        );
     }
 
     #[test]
@@ -480,15 +562,54 @@ sets = [{output_sets}]
         let good_sets = r#"{ name = "A", shape = "triangle", params = [-1.0, -1.0, 0.0] }"#;
         let r_lo_hi = "[[rule]]\nif = { x = \"Lo\" }\nthen = \"A\"\n[[rule]]\nif = { x = \"Hi\" }\nthen = \"A\"\n";
         let cases = [
-            (one_input_spec(good_sets, "[[rule]]\nif = { x = \"Middle\" }\nthen = \"A\"\n"), "has no set `Middle`"),
-            (one_input_spec(good_sets, "[[rule]]\nif = { x = \"Lo\" }\nthen = \"Z\"\n"), "has no set `Z`"),
-            (one_input_spec(good_sets, "[[rule]]\nif = { q = \"Lo\" }\nthen = \"A\"\n"), "unknown input `q`"),
-            (one_input_spec(good_sets, "[[rule]]\nif = { x = \"Lo\" }\nthen = \"A\"\n"), "set `Hi` is not covered"),
-            (one_input_spec(r#"{ name = "A", shape = "circle", params = [] }"#, r_lo_hi), "unknown variant `circle`"),
-            (one_input_spec(r#"{ name = "A", shape = "triangle", params = [0.0, 1.0] }"#, r_lo_hi), "needs 3 parameters"),
-            (one_input_spec(r#"{ name = "A", shape = "triangle", params = [1.0, 0.0, 2.0] }"#, r_lo_hi), "non-decreasing"),
-            (one_input_spec(r#"{ name = "A", shape = "gaussian", params = [0.0, 0.0] }"#, r_lo_hi), "sigma"),
-            (one_input_spec(good_sets, r_lo_hi).replace("[-1.0, 1.0]", "[1.0, 1.0]"), "empty universe"),
+            (
+                one_input_spec(
+                    good_sets,
+                    "[[rule]]\nif = { x = \"Middle\" }\nthen = \"A\"\n",
+                ),
+                "has no set `Middle`",
+            ),
+            (
+                one_input_spec(good_sets, "[[rule]]\nif = { x = \"Lo\" }\nthen = \"Z\"\n"),
+                "has no set `Z`",
+            ),
+            (
+                one_input_spec(good_sets, "[[rule]]\nif = { q = \"Lo\" }\nthen = \"A\"\n"),
+                "unknown input `q`",
+            ),
+            (
+                one_input_spec(good_sets, "[[rule]]\nif = { x = \"Lo\" }\nthen = \"A\"\n"),
+                "set `Hi` is not covered",
+            ),
+            (
+                one_input_spec(r#"{ name = "A", shape = "circle", params = [] }"#, r_lo_hi),
+                "unknown variant `circle`",
+            ),
+            (
+                one_input_spec(
+                    r#"{ name = "A", shape = "triangle", params = [0.0, 1.0] }"#,
+                    r_lo_hi,
+                ),
+                "needs 3 parameters",
+            ),
+            (
+                one_input_spec(
+                    r#"{ name = "A", shape = "triangle", params = [1.0, 0.0, 2.0] }"#,
+                    r_lo_hi,
+                ),
+                "non-decreasing",
+            ),
+            (
+                one_input_spec(
+                    r#"{ name = "A", shape = "gaussian", params = [0.0, 0.0] }"#,
+                    r_lo_hi,
+                ),
+                "sigma",
+            ),
+            (
+                one_input_spec(good_sets, r_lo_hi).replace("[-1.0, 1.0]", "[1.0, 1.0]"),
+                "empty universe",
+            ),
             (one_input_spec(good_sets, ""), "missing field `rule`"),
         ];
         for (text, needle) in cases {
@@ -499,8 +620,13 @@ sets = [{output_sets}]
             "[output]",
             "[[input]]\nname = \"z\"\nuniverse = [0.0, 1.0]\nsets = [{ name = \"S\", shape = \"triangle\", params = [0.0, 0.5, 1.0] }]\n[output]",
         );
-        let err = MamdaniEngine::from_toml(&two_inputs).unwrap_err().to_string();
-        assert!(err.contains("input `z` is not covered by any rule"), "{err}");
+        let err = MamdaniEngine::from_toml(&two_inputs)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("input `z` is not covered by any rule"),
+            "{err}"
+        );
     }
 
     #[test]
@@ -512,9 +638,18 @@ sets = [{output_sets}]
         .replace("[0.2, 0.8, 1.0, 1.0]", "[0.9, 0.95, 1.0, 1.0]")
         .replace("[0.0, 0.0, 0.2, 0.8]", "[0.0, 0.0, 0.1, 0.2]");
         let e = MamdaniEngine::from_toml(&spec).unwrap();
-        assert!(matches!(e.evaluate(&[0.5]), Err(FuzzyError::NoRuleFired(_))));
-        assert!(matches!(e.evaluate(&[f64::NAN]), Err(FuzzyError::BadInput(_))));
-        assert!(matches!(e.evaluate(&[0.1, 0.2]), Err(FuzzyError::BadInput(_))));
+        assert!(matches!(
+            e.evaluate(&[0.5]),
+            Err(FuzzyError::NoRuleFired(_))
+        ));
+        assert!(matches!(
+            e.evaluate(&[f64::NAN]),
+            Err(FuzzyError::BadInput(_))
+        ));
+        assert!(matches!(
+            e.evaluate(&[0.1, 0.2]),
+            Err(FuzzyError::BadInput(_))
+        ));
         // Inputs outside the universe are clamped into it.
         assert_eq!(e.evaluate(&[-5.0]).unwrap(), e.evaluate(&[0.0]).unwrap());
     }

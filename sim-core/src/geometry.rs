@@ -12,7 +12,11 @@ use std::f32::consts::PI;
 pub fn wrap_angle(angle: f32) -> f32 {
     let wrapped = angle - (2.0 * PI) * ((angle + PI) / (2.0 * PI)).floor();
     // `wrapped` is in [−π, π); the interval is half-open on the other side.
-    if wrapped <= -PI { wrapped + 2.0 * PI } else { wrapped }
+    if wrapped <= -PI {
+        wrapped + 2.0 * PI
+    } else {
+        wrapped
+    }
 }
 
 /// A planar pose in the world frame: position (m) and heading (rad, wrapped to (−π, π]).
@@ -29,7 +33,11 @@ pub struct Pose {
 impl Pose {
     /// A pose at world position (`x`, `y`) m with `heading` rad (wrapped).
     pub fn new(x: f32, y: f32, heading: f32) -> Self {
-        Self { x, y, heading: wrap_angle(heading) }
+        Self {
+            x,
+            y,
+            heading: wrap_angle(heading),
+        }
     }
 
     /// The position as a world-frame vector (m).
@@ -42,14 +50,20 @@ impl Pose {
     #[inline]
     pub fn body_to_world(&self, body: Vec2) -> Vec2 {
         let (s, c) = self.heading.sin_cos();
-        Vec2::new(self.x + c * body.x - s * body.y, self.y + s * body.x + c * body.y)
+        Vec2::new(
+            self.x + c * body.x - s * body.y,
+            self.y + s * body.x + c * body.y,
+        )
     }
 
     /// Rotates a body-frame direction into the world frame.
     #[inline]
     pub fn rotate_to_world(&self, body_dir: Vec2, sin_cos: (f32, f32)) -> Vec2 {
         let (s, c) = sin_cos;
-        Vec2::new(c * body_dir.x - s * body_dir.y, s * body_dir.x + c * body_dir.y)
+        Vec2::new(
+            c * body_dir.x - s * body_dir.y,
+            s * body_dir.x + c * body_dir.y,
+        )
     }
 }
 

@@ -47,7 +47,10 @@ pub mod vec_env;
 pub mod world;
 
 pub use baseline::{Baseline, BaselineConfig};
-pub use config::{SimConfig, LidarConfig, ObstacleConfig, ResetConfig, RobotConfig, TerminationConfig, WorldConfig};
+pub use config::{
+    LidarConfig, ObstacleConfig, ResetConfig, RobotConfig, SimConfig, TerminationConfig,
+    WorldConfig,
+};
 pub use episode::{Trace, TraceStep, evaluate};
 pub use error::{ConfigError, LayoutError};
 pub use fuzzy::{FuzzyError, FuzzySpec, MamdaniEngine};
@@ -57,4 +60,6 @@ pub use robot::Velocity;
 pub use scenario::Scenario;
 pub use stats::{Counts, MeanSd, MinMaxMedian, Table3, Table4, table3, table4};
 pub use vec_env::{EpisodeSummary, StepBatch, VecEnv, derive_seed};
-pub use world::{ACTION_DIM, CrashCause, EnvKind, Layout, Outcome, RobotLayout, STATE_DIM, StepInfo, World};
+pub use world::{
+    ACTION_DIM, CrashCause, EnvKind, Layout, Outcome, RobotLayout, STATE_DIM, StepInfo, World,
+};

@@ -169,7 +169,9 @@ impl Lidar {
             cull_radius: cfg.saturation + cfg.noise_std * NOISE_BOUND + 1e-4,
             nearest: vec![f32::INFINITY; cfg.beams],
             touched: Vec::with_capacity(cfg.beams),
-            sector_of: (0..cfg.beams).map(|j| (j * SECTORS / cfg.beams) as u8).collect(),
+            sector_of: (0..cfg.beams)
+                .map(|j| (j * SECTORS / cfg.beams) as u8)
+                .collect(),
         }
     }
 
@@ -227,7 +229,9 @@ impl Lidar {
     /// nearest of the four walls.
     #[inline]
     fn cast_walls(origin: Vec2, dir: Vec2, half: f32) -> f32 {
-        WALL_NORMALS.iter().fold(f32::INFINITY, |d, &(n, _)| d.min(Self::cast_wall(origin, dir, n, half)))
+        WALL_NORMALS.iter().fold(f32::INFINITY, |d, &(n, _)| {
+            d.min(Self::cast_wall(origin, dir, n, half))
+        })
     }
 
     /// The reading of a beam whose first hit is `distance` m away: +∞ outside
@@ -330,7 +334,11 @@ impl Lidar {
                 continue;
             }
             let c = c2.sqrt();
-            let half_width = if c <= circle.radius { PI } else { (circle.radius / c).asin() };
+            let half_width = if c <= circle.radius {
+                PI
+            } else {
+                (circle.radius / c).asin()
+            };
             let bearing = rel.y.atan2(rel.x) - input.heading;
             self.for_beams_around(crate::geometry::wrap_angle(bearing), half_width, |j| {
                 let d = Self::cast_circle(o, self.world_direction(j, sc), circle);
@@ -394,7 +402,10 @@ mod tests {
     use super::*;
 
     fn lidar(noise: f32) -> Lidar {
-        Lidar::new(&LidarConfig { noise_std: noise, ..LidarConfig::default() })
+        Lidar::new(&LidarConfig {
+            noise_std: noise,
+            ..LidarConfig::default()
+        })
     }
 
     fn input(origin: Vec2, heading: f32, circles: &[Circle]) -> ScanInput<'_> {
@@ -405,7 +416,11 @@ mod tests {
             circles,
             own_body: None,
             arena_half_size: 4.0,
-            noise: NoiseKey { seed: 7, step: 3, robot: 0 },
+            noise: NoiseKey {
+                seed: 7,
+                step: 3,
+                robot: 0,
+            },
         }
     }
 
@@ -444,9 +459,16 @@ mod tests {
             let phi = l.beam_angle(j);
             for heading in [0.0, 1.0, -2.5] {
                 let dir = Vec2::new((phi + heading).cos(), (phi + heading).sin());
-                let circles = [Circle { centre: dir * 0.5, radius: 0.2 }];
+                let circles = [Circle {
+                    centre: dir * 0.5,
+                    radius: 0.2,
+                }];
                 l.scan(&input(Vec2::ZERO, heading, &circles), &mut out);
-                assert!((out[j] - 0.3).abs() < 1e-5, "beam {j} heading {heading}: {}", out[j]);
+                assert!(
+                    (out[j] - 0.3).abs() < 1e-5,
+                    "beam {j} heading {heading}: {}",
+                    out[j]
+                );
                 let sectors = l.reduce(&out);
                 let hit_sector = j / 90;
                 for (i, s) in sectors.iter().enumerate() {
@@ -466,7 +488,16 @@ mod tests {
         let mut out = vec![0.0; 360];
         // A circle 0.15 m ahead (surface at 0.05 m) hides a farther one: the beam reads +∞.
         let ahead = Vec2::new(l.beam_angle(180).cos(), l.beam_angle(180).sin());
-        let circles = [Circle { centre: ahead * 0.15, radius: 0.1 }, Circle { centre: ahead * 1.0, radius: 0.2 }];
+        let circles = [
+            Circle {
+                centre: ahead * 0.15,
+                radius: 0.1,
+            },
+            Circle {
+                centre: ahead * 1.0,
+                radius: 0.2,
+            },
+        ];
         l.scan(&input(Vec2::ZERO, 0.0, &circles), &mut out);
         assert!(out[180].is_infinite());
         assert_eq!(l.reduce(&out)[2], 0.5);
@@ -485,23 +516,50 @@ mod tests {
         assert!((a[180] - exact).abs() < 0.015 * NOISE_BOUND && a[180] != exact);
         let mut max = 0.0f32;
         for beam in 0..200_000 {
-            let n = beam_noise(NoiseKey { seed: 1, step: beam as u32 / 360, robot: 0 }, beam % 360);
+            let n = beam_noise(
+                NoiseKey {
+                    seed: 1,
+                    step: beam as u32 / 360,
+                    robot: 0,
+                },
+                beam % 360,
+            );
             max = max.max(n.abs());
         }
         assert!(max < NOISE_BOUND && max > 4.0, "{max}");
         // Statistics of the sample: mean ≈ 0, variance ≈ 1.
-        let xs: Vec<f32> = (0..100_000).map(|j| beam_noise(NoiseKey { seed: 9, step: 0, robot: 1 }, j)).collect();
+        let xs: Vec<f32> = (0..100_000)
+            .map(|j| {
+                beam_noise(
+                    NoiseKey {
+                        seed: 9,
+                        step: 0,
+                        robot: 1,
+                    },
+                    j,
+                )
+            })
+            .collect();
         let mean = xs.iter().sum::<f32>() / xs.len() as f32;
         let var = xs.iter().map(|x| (x - mean) * (x - mean)).sum::<f32>() / xs.len() as f32;
-        assert!(mean.abs() < 0.02 && (var - 1.0).abs() < 0.03, "{mean} {var}");
+        assert!(
+            mean.abs() < 0.02 && (var - 1.0).abs() < 0.03,
+            "{mean} {var}"
+        );
     }
 
     #[test]
     fn culled_sectors_equal_the_full_scan_on_a_crowded_layout() {
         let mut l = lidar(0.015);
         let circles = [
-            Circle { centre: Vec2::new(3.6, 3.55), radius: 0.2 },
-            Circle { centre: Vec2::new(3.2, 3.9), radius: 0.105 },
+            Circle {
+                centre: Vec2::new(3.6, 3.55),
+                radius: 0.2,
+            },
+            Circle {
+                centre: Vec2::new(3.2, 3.9),
+                radius: 0.105,
+            },
         ];
         let mut out = vec![0.0; 360];
         for k in 0..50 {

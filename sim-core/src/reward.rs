@@ -41,7 +41,13 @@ pub struct RewardConfig {
 
 impl Default for RewardConfig {
     fn default() -> Self {
-        Self { kind: RewardKind::Fuzzy, arrival: 1500.0, crash: -1000.0, alpha: [8.0, 20.0, 15.0], fuzzy: "paper".into() }
+        Self {
+            kind: RewardKind::Fuzzy,
+            arrival: 1500.0,
+            crash: -1000.0,
+            alpha: [8.0, 20.0, 15.0],
+            fuzzy: "paper".into(),
+        }
     }
 }
 
@@ -82,7 +88,11 @@ pub struct SwitchSpec {
 
 impl Default for SwitchSpec {
     fn default() -> Self {
-        Self { magnitude: 99.0, scale: 1.0, zero: ZeroPolicies::default() }
+        Self {
+            magnitude: 99.0,
+            scale: 1.0,
+            zero: ZeroPolicies::default(),
+        }
     }
 }
 
@@ -104,34 +114,50 @@ impl FuzzyReward {
     /// Parses a fuzzy reward TOML: a `[reward]` switch table plus a Mamdani system whose
     /// inputs are named `de`, `dgamma` and `dtheta`.
     pub fn from_toml(text: &str) -> Result<Self, FuzzyError> {
-        let mut table: toml::Table = toml::from_str(text).map_err(|e| FuzzyError::Toml(e.to_string()))?;
+        let mut table: toml::Table =
+            toml::from_str(text).map_err(|e| FuzzyError::Toml(e.to_string()))?;
         let switch: SwitchSpec = match table.remove("reward") {
-            Some(v) => v.try_into().map_err(|e: toml::de::Error| FuzzyError::Toml(format!("[reward]: {e}")))?,
+            Some(v) => v
+                .try_into()
+                .map_err(|e: toml::de::Error| FuzzyError::Toml(format!("[reward]: {e}")))?,
             None => SwitchSpec::default(),
         };
-        let spec: FuzzySpec = toml::Value::Table(table).try_into().map_err(|e: toml::de::Error| FuzzyError::Toml(e.to_string()))?;
+        let spec: FuzzySpec = toml::Value::Table(table)
+            .try_into()
+            .map_err(|e: toml::de::Error| FuzzyError::Toml(e.to_string()))?;
         Self::new(MamdaniEngine::new(&spec)?, switch)
     }
 
     /// Builds the reward and tabulates its corners with the engine's direct computation.
     pub fn new(engine: MamdaniEngine, switch: SwitchSpec) -> Result<Self, FuzzyError> {
         if !(switch.magnitude.is_finite() && switch.magnitude > 0.0) {
-            return Err(FuzzyError::Invalid("[reward] magnitude must be a positive finite number".into()));
+            return Err(FuzzyError::Invalid(
+                "[reward] magnitude must be a positive finite number".into(),
+            ));
         }
         if !switch.scale.is_finite() {
             return Err(FuzzyError::Invalid("[reward] scale must be finite".into()));
         }
         let names: Vec<&str> = engine.input_names().collect();
         if names.len() != 3 {
-            return Err(FuzzyError::Invalid(format!("the fuzzy reward needs exactly the inputs {FUZZY_INPUTS:?}, got {names:?}")));
+            return Err(FuzzyError::Invalid(format!(
+                "the fuzzy reward needs exactly the inputs {FUZZY_INPUTS:?}, got {names:?}"
+            )));
         }
         let mut order = [0; 3];
         for (slot, want) in order.iter_mut().zip(FUZZY_INPUTS) {
             *slot = names.iter().position(|n| *n == want).ok_or_else(|| {
-                FuzzyError::Invalid(format!("the fuzzy reward needs an input named `{want}`, got {names:?}"))
+                FuzzyError::Invalid(format!(
+                    "the fuzzy reward needs an input named `{want}`, got {names:?}"
+                ))
             })?;
         }
-        let mut reward = Self { engine, switch, order, table: [0.0; 8] };
+        let mut reward = Self {
+            engine,
+            switch,
+            order,
+            table: [0.0; 8],
+        };
         for idx in 0..8 {
             reward.table[idx] = reward.evaluate_corner(idx)? as f32;
         }
@@ -148,11 +174,15 @@ impl FuzzyReward {
         let text = match name_or_path {
             "paper" => PAPER_FUZZY_TOML.to_string(),
             "strict" => STRICT_FUZZY_TOML.to_string(),
-            path => std::fs::read_to_string(Path::new(path))
-                .map_err(|e| ConfigError::Invalid { field: "reward.fuzzy", reason: format!("cannot read `{path}`: {e}") })?,
+            path => std::fs::read_to_string(Path::new(path)).map_err(|e| ConfigError::Invalid {
+                field: "reward.fuzzy",
+                reason: format!("cannot read `{path}`: {e}"),
+            })?,
         };
-        Self::from_toml(&text)
-            .map_err(|e| ConfigError::Invalid { field: "reward.fuzzy", reason: format!("`{name_or_path}`: {e}") })
+        Self::from_toml(&text).map_err(|e| ConfigError::Invalid {
+            field: "reward.fuzzy",
+            reason: format!("`{name_or_path}`: {e}"),
+        })
     }
 
     /// The switch settings.
@@ -252,13 +282,22 @@ pub struct RewardModel {
 impl RewardModel {
     /// Builds both rewards, loading the fuzzy spec named in `config`.
     pub fn new(config: RewardConfig) -> Result<Self, ConfigError> {
-        for (field, v) in [("reward.arrival", config.arrival), ("reward.crash", config.crash)] {
+        for (field, v) in [
+            ("reward.arrival", config.arrival),
+            ("reward.crash", config.crash),
+        ] {
             if !v.is_finite() {
-                return Err(ConfigError::Invalid { field, reason: "must be finite".into() });
+                return Err(ConfigError::Invalid {
+                    field,
+                    reason: "must be finite".into(),
+                });
             }
         }
         if config.alpha.iter().any(|a| !a.is_finite()) {
-            return Err(ConfigError::Invalid { field: "reward.alpha", reason: "must be finite".into() });
+            return Err(ConfigError::Invalid {
+                field: "reward.alpha",
+                reason: "must be finite".into(),
+            });
         }
         let fuzzy = FuzzyReward::load(&config.fuzzy)?;
         Ok(Self { config, fuzzy })
@@ -295,7 +334,13 @@ impl RewardModel {
 
     /// The reward of `kind`.
     #[inline]
-    pub fn of_kind(&self, kind: RewardKind, previous: &Progress, now: &Progress, outcome: Outcome) -> f32 {
+    pub fn of_kind(
+        &self,
+        kind: RewardKind,
+        previous: &Progress,
+        now: &Progress,
+        outcome: Outcome,
+    ) -> f32 {
         match kind {
             RewardKind::Fuzzy => self.fuzzy(previous, now, outcome),
             RewardKind::Classic => self.classic(now, outcome),
@@ -326,7 +371,10 @@ mod tests {
 
     #[test]
     fn the_table_equals_the_direct_computation() {
-        for f in [FuzzyReward::paper(), FuzzyReward::from_toml(STRICT_FUZZY_TOML).unwrap()] {
+        for f in [
+            FuzzyReward::paper(),
+            FuzzyReward::from_toml(STRICT_FUZZY_TOML).unwrap(),
+        ] {
             for de in [-0.1f32, 0.0, 0.1] {
                 for dg in [-0.1f32, 0.0, 0.1] {
                     for dt in [-0.1f32, 0.0, 0.1] {
@@ -353,7 +401,11 @@ mod tests {
     #[test]
     fn classic_reward_is_eq_9() {
         let m = RewardModel::new(RewardConfig::default()).unwrap();
-        let p = Progress { distance: 2.0, gamma: 0.3, abs_theta: 0.5 };
+        let p = Progress {
+            distance: 2.0,
+            gamma: 0.3,
+            abs_theta: 0.5,
+        };
         assert!((m.classic(&p, Outcome::Running) - (-16.0 - 6.0 - 7.5)).abs() < 1e-5);
         assert!((m.classic(&p, Outcome::Timeout) + 29.5).abs() < 1e-5);
         assert_eq!(m.classic(&p, Outcome::Arrived), 1500.0);
@@ -366,14 +418,25 @@ mod tests {
         let scaled = PAPER_FUZZY_TOML.replace("scale = 1.0", "scale = 10.0");
         let f = FuzzyReward::from_toml(&scaled).unwrap();
         assert!((f.reward([-1.0; 3]) - 10.0 * PERFECT).abs() < 1e-5);
-        let renamed = PAPER_FUZZY_TOML.replace("name = \"dtheta\"", "name = \"dphi\"").replace("dtheta = ", "dphi = ");
+        let renamed = PAPER_FUZZY_TOML
+            .replace("name = \"dtheta\"", "name = \"dphi\"")
+            .replace("dtheta = ", "dphi = ");
         let e = FuzzyReward::from_toml(&renamed).unwrap_err().to_string();
         assert!(e.contains("`dtheta`"), "{e}");
-        let e = FuzzyReward::from_toml(&PAPER_FUZZY_TOML.replace("magnitude = 99.0", "magnitude = -1.0")).unwrap_err();
+        let e = FuzzyReward::from_toml(
+            &PAPER_FUZZY_TOML.replace("magnitude = 99.0", "magnitude = -1.0"),
+        )
+        .unwrap_err();
         assert!(e.to_string().contains("magnitude"));
-        let e = FuzzyReward::from_toml(&PAPER_FUZZY_TOML.replace("zero = {", "zeros = {")).unwrap_err();
+        let e =
+            FuzzyReward::from_toml(&PAPER_FUZZY_TOML.replace("zero = {", "zeros = {")).unwrap_err();
         assert!(e.to_string().contains("zeros"), "{e}");
-        let e = FuzzyReward::load("/nonexistent/spec.toml").unwrap_err().to_string();
-        assert!(e.contains("reward.fuzzy") && e.contains("/nonexistent/spec.toml"), "{e}");
+        let e = FuzzyReward::load("/nonexistent/spec.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("reward.fuzzy") && e.contains("/nonexistent/spec.toml"),
+            "{e}"
+        );
     }
 }

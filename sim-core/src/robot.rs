@@ -25,7 +25,12 @@ pub struct WheelSpeeds {
 /// Eq. 13–14: adds the increments (ΔVx m/s, ΔWz rad/s) to the previous reported velocities
 /// and clamps them to the configured limits.
 #[inline]
-pub fn command_velocity(previous: Velocity, delta_vx: f32, delta_wz: f32, cfg: &RobotConfig) -> Velocity {
+pub fn command_velocity(
+    previous: Velocity,
+    delta_vx: f32,
+    delta_wz: f32,
+    cfg: &RobotConfig,
+) -> Velocity {
     Velocity {
         vx: (previous.vx + delta_vx).clamp(-cfg.max_linear_speed, cfg.max_linear_speed),
         wz: (previous.wz + delta_wz).clamp(-cfg.max_angular_speed, cfg.max_angular_speed),
@@ -36,7 +41,11 @@ pub fn command_velocity(previous: Velocity, delta_vx: f32, delta_wz: f32, cfg: &
 /// limit.
 #[inline]
 pub fn wheel_speeds(v: Velocity, cfg: &RobotConfig) -> WheelSpeeds {
-    let (d, l, limit) = (cfg.wheel_diameter, cfg.wheel_separation, cfg.max_wheel_speed);
+    let (d, l, limit) = (
+        cfg.wheel_diameter,
+        cfg.wheel_separation,
+        cfg.max_wheel_speed,
+    );
     WheelSpeeds {
         left: ((2.0 * v.vx - v.wz * l) / d).clamp(-limit, limit),
         right: ((2.0 * v.vx + v.wz * l) / d).clamp(-limit, limit),
@@ -47,14 +56,25 @@ pub fn wheel_speeds(v: Velocity, cfg: &RobotConfig) -> WheelSpeeds {
 #[inline]
 pub fn body_velocity(w: WheelSpeeds, cfg: &RobotConfig) -> Velocity {
     let (d, l) = (cfg.wheel_diameter, cfg.wheel_separation);
-    Velocity { vx: d * (w.left + w.right) / 4.0, wz: d * (w.right - w.left) / (2.0 * l) }
+    Velocity {
+        vx: d * (w.left + w.right) / 4.0,
+        wz: d * (w.right - w.left) / (2.0 * l),
+    }
 }
 
 /// One control step of the velocity chain: command (Eq. 13–14) then the wheel round trip
 /// (Eq. 15). The result is what the state reports and what moves the robot.
 #[inline]
-pub fn step_velocity(previous: Velocity, delta_vx: f32, delta_wz: f32, cfg: &RobotConfig) -> Velocity {
-    body_velocity(wheel_speeds(command_velocity(previous, delta_vx, delta_wz, cfg), cfg), cfg)
+pub fn step_velocity(
+    previous: Velocity,
+    delta_vx: f32,
+    delta_wz: f32,
+    cfg: &RobotConfig,
+) -> Velocity {
+    body_velocity(
+        wheel_speeds(command_velocity(previous, delta_vx, delta_wz, cfg), cfg),
+        cfg,
+    )
 }
 
 /// Exact unicycle integration over `dt` seconds at constant (Vx, Wz): the robot follows a
@@ -69,7 +89,11 @@ pub fn integrate_pose(pose: Pose, v: Velocity, dt: f32) -> Pose {
         2.0 * v.vx / v.wz * (0.5 * dtheta).sin()
     };
     let (s, c) = (pose.heading + 0.5 * dtheta).sin_cos();
-    Pose { x: pose.x + chord * c, y: pose.y + chord * s, heading: wrap_angle(pose.heading + dtheta) }
+    Pose {
+        x: pose.x + chord * c,
+        y: pose.y + chord * s,
+        heading: wrap_angle(pose.heading + dtheta),
+    }
 }
 
 #[cfg(test)]
@@ -83,7 +107,11 @@ mod tests {
 
     #[test]
     fn straight_motion_is_velocity_times_time() {
-        let p = integrate_pose(Pose::new(0.5, -1.0, PI / 3.0), Velocity { vx: 0.2, wz: 0.0 }, 0.128);
+        let p = integrate_pose(
+            Pose::new(0.5, -1.0, PI / 3.0),
+            Velocity { vx: 0.2, wz: 0.0 },
+            0.128,
+        );
         assert!((p.x - (0.5 + 0.2 * 0.128 * 0.5)).abs() < 1e-6);
         assert!((p.y - (-1.0 + 0.2 * 0.128 * (PI / 3.0).sin())).abs() < 1e-6);
         assert!((p.heading - PI / 3.0).abs() < 1e-6);
@@ -113,8 +141,16 @@ mod tests {
 
     #[test]
     fn tiny_turn_rate_matches_the_straight_limit() {
-        let a = integrate_pose(Pose::new(0.0, 0.0, 0.3), Velocity { vx: 0.2, wz: 1e-6 }, 0.128);
-        let b = integrate_pose(Pose::new(0.0, 0.0, 0.3), Velocity { vx: 0.2, wz: 0.0 }, 0.128);
+        let a = integrate_pose(
+            Pose::new(0.0, 0.0, 0.3),
+            Velocity { vx: 0.2, wz: 1e-6 },
+            0.128,
+        );
+        let b = integrate_pose(
+            Pose::new(0.0, 0.0, 0.3),
+            Velocity { vx: 0.2, wz: 0.0 },
+            0.128,
+        );
         assert!((a.x - b.x).abs() < 1e-7 && (a.y - b.y).abs() < 1e-7);
     }
 
@@ -125,7 +161,10 @@ mod tests {
         for _ in 0..10 {
             v = step_velocity(v, 0.05, -0.05, &c);
         }
-        assert!((v.vx - 0.2).abs() < 1e-6 && (v.wz + 0.2).abs() < 1e-6, "{v:?}");
+        assert!(
+            (v.vx - 0.2).abs() < 1e-6 && (v.wz + 0.2).abs() < 1e-6,
+            "{v:?}"
+        );
         let v = step_velocity(Velocity { vx: 0.19, wz: 0.0 }, 0.05, 0.0, &c);
         assert!((v.vx - 0.2).abs() < 1e-6);
         let v = step_velocity(Velocity { vx: -0.2, wz: 0.2 }, -0.05, 0.05, &c);
@@ -144,7 +183,11 @@ mod tests {
 
     #[test]
     fn motor_limit_binds_when_the_velocity_limits_are_raised() {
-        let c = RobotConfig { max_linear_speed: 1.0, max_angular_speed: 2.0, ..cfg() };
+        let c = RobotConfig {
+            max_linear_speed: 1.0,
+            max_angular_speed: 2.0,
+            ..cfg()
+        };
         // 1 m/s straight needs 2/0.066 = 30.3 rad/s per wheel: both clamp to 6.67.
         let v = step_velocity(Velocity::default(), 1.0, 0.0, &c);
         assert!((v.vx - 0.066 * 6.67 / 2.0).abs() < 1e-6 && v.wz.abs() < 1e-6);

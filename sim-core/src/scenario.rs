@@ -31,11 +31,16 @@ pub struct Scenario {
 }
 
 fn err(field: &str, reason: impl Into<String>) -> LayoutError {
-    LayoutError { field: field.into(), reason: reason.into() }
+    LayoutError {
+        field: field.into(),
+        reason: reason.into(),
+    }
 }
 
 fn number(v: &Value, field: &str) -> Result<f32, LayoutError> {
-    let x = v.as_f64().ok_or_else(|| err(field, format!("must be a number, got {v}")))?;
+    let x = v
+        .as_f64()
+        .ok_or_else(|| err(field, format!("must be a number, got {v}")))?;
     if !x.is_finite() || x.abs() > f32::MAX as f64 {
         return Err(err(field, "must be a finite number"));
     }
@@ -43,9 +48,14 @@ fn number(v: &Value, field: &str) -> Result<f32, LayoutError> {
 }
 
 fn numbers<const N: usize>(v: &Value, field: &str) -> Result<[f32; N], LayoutError> {
-    let a = v.as_array().ok_or_else(|| err(field, format!("must be an array of {N} numbers, got {v}")))?;
+    let a = v
+        .as_array()
+        .ok_or_else(|| err(field, format!("must be an array of {N} numbers, got {v}")))?;
     if a.len() != N {
-        return Err(err(field, format!("must have {N} numbers, got {}", a.len())));
+        return Err(err(
+            field,
+            format!("must have {N} numbers, got {}", a.len()),
+        ));
     }
     let mut out = [0.0; N];
     for (i, (o, x)) in out.iter_mut().zip(a).enumerate() {
@@ -70,11 +80,19 @@ fn list<const N: usize>(v: Option<&Value>, field: &str) -> Result<Vec<[f32; N]>,
 impl Scenario {
     /// Parses a scenario; every error names the offending field.
     pub fn from_json(text: &str) -> Result<Self, LayoutError> {
-        let v: Value = serde_json::from_str(text).map_err(|e| err("scenario", format!("is not valid JSON: {e}")))?;
-        let obj = v.as_object().ok_or_else(|| err("scenario", "must be a JSON object"))?;
-        const KNOWN: [&str; 7] = ["env", "robot", "goal", "dynamic", "noise", "seed", "actions"];
+        let v: Value = serde_json::from_str(text)
+            .map_err(|e| err("scenario", format!("is not valid JSON: {e}")))?;
+        let obj = v
+            .as_object()
+            .ok_or_else(|| err("scenario", "must be a JSON object"))?;
+        const KNOWN: [&str; 7] = [
+            "env", "robot", "goal", "dynamic", "noise", "seed", "actions",
+        ];
         if let Some(k) = obj.keys().find(|k| !KNOWN.contains(&k.as_str())) {
-            return Err(err(k, format!("is not a scenario field (known: {})", KNOWN.join(", "))));
+            return Err(err(
+                k,
+                format!("is not a scenario field (known: {})", KNOWN.join(", ")),
+            ));
         }
         let required = |name: &str| obj.get(name).ok_or_else(|| err(name, "is missing"));
         let env_v = required("env")?;
@@ -92,7 +110,12 @@ impl Scenario {
         if dynamic.len() != env.dynamic_centres().len() {
             return Err(err(
                 "dynamic",
-                format!("Env {} has {} dynamic obstacle(s), got {}", env.number(), env.dynamic_centres().len(), dynamic.len()),
+                format!(
+                    "Env {} has {} dynamic obstacle(s), got {}",
+                    env.number(),
+                    env.dynamic_centres().len(),
+                    dynamic.len()
+                ),
             ));
         }
         let noise = match obj.get("noise") {
@@ -104,11 +127,25 @@ impl Scenario {
         }
         let seed = match obj.get("seed") {
             None => 0,
-            Some(v) => v.as_u64().ok_or_else(|| err("seed", format!("must be a non-negative integer, got {v}")))?,
+            Some(v) => v
+                .as_u64()
+                .ok_or_else(|| err("seed", format!("must be a non-negative integer, got {v}")))?,
         };
         let actions = list::<2>(Some(required("actions")?), "actions")?;
-        let layout = Layout { robots: vec![RobotLayout { start: Pose::new(x, y, heading), goal: Vec2::new(gx, gy), dynamic }] };
-        Ok(Self { env, layout, noise, seed, actions })
+        let layout = Layout {
+            robots: vec![RobotLayout {
+                start: Pose::new(x, y, heading),
+                goal: Vec2::new(gx, gy),
+                dynamic,
+            }],
+        };
+        Ok(Self {
+            env,
+            layout,
+            noise,
+            seed,
+            actions,
+        })
     }
 }
 
@@ -123,7 +160,10 @@ mod tests {
     fn parses_a_full_scenario() {
         let s = Scenario::from_json(GOOD).unwrap();
         assert_eq!(s.env, EnvKind::Env2);
-        assert_eq!(s.layout.robots[0].dynamic, vec![DynamicParams { r1: 0.7, s: -1.0 }]);
+        assert_eq!(
+            s.layout.robots[0].dynamic,
+            vec![DynamicParams { r1: 0.7, s: -1.0 }]
+        );
         assert_eq!((s.noise, s.seed, s.actions.len()), (0.01, 4, 2));
     }
 
@@ -135,11 +175,17 @@ mod tests {
             (GOOD.replace("[-2, 0, 0.5]", "[-2, 0]"), "robot"),
             (GOOD.replace("[2, 0]", "[2, \"x\"]"), "goal[1]"),
             (GOOD.replace("[[0.7, -1]]", "[]"), "dynamic"),
-            (GOOD.replace("[[1, 0], [0.5, -0.5]]", "[[1, 0], [0.5]]"), "actions[1]"),
+            (
+                GOOD.replace("[[1, 0], [0.5, -0.5]]", "[[1, 0], [0.5]]"),
+                "actions[1]",
+            ),
             (GOOD.replace("\"noise\": 0.01", "\"noise\": -1"), "noise"),
             (GOOD.replace("\"seed\": 4", "\"seed\": -4"), "seed"),
             (GOOD.replace("\"seed\"", "\"sed\""), "sed"),
-            (GOOD.replace(", \"actions\": [[1, 0], [0.5, -0.5]]", ""), "actions"),
+            (
+                GOOD.replace(", \"actions\": [[1, 0], [0.5, -0.5]]", ""),
+                "actions",
+            ),
             ("[1, 2]".to_string(), "scenario"),
             ("{\"env\": ".to_string(), "scenario"),
         ];

@@ -22,7 +22,11 @@ impl Counts {
     pub fn of(outcomes: &[Outcome]) -> Self {
         let crashes = outcomes.iter().filter(|o| **o == Outcome::Crashed).count() as u32;
         let arrivals = outcomes.iter().filter(|o| **o == Outcome::Arrived).count() as u32;
-        Self { crashes, arrivals, score: arrivals as i64 - crashes as i64 }
+        Self {
+            crashes,
+            arrivals,
+            score: arrivals as i64 - crashes as i64,
+        }
     }
 }
 
@@ -44,7 +48,10 @@ impl MeanSd {
         let n = xs.len() as f64;
         let mean = xs.iter().sum::<f64>() / n;
         let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n;
-        Self { mean, sd: var.sqrt() }
+        Self {
+            mean,
+            sd: var.sqrt(),
+        }
     }
 }
 
@@ -90,12 +97,21 @@ pub fn table3(outcomes: &[Outcome], window: usize) -> Table3 {
                 }
             }
             if a - c > best.score {
-                best = Counts { crashes: c as u32, arrivals: a as u32, score: a - c };
+                best = Counts {
+                    crashes: c as u32,
+                    arrivals: a as u32,
+                    score: a - c,
+                };
                 best_start = start;
             }
         }
     }
-    let disjoint: Vec<Counts> = outcomes.get(window..).unwrap_or(&[]).chunks_exact(window).map(Counts::of).collect();
+    let disjoint: Vec<Counts> = outcomes
+        .get(window..)
+        .unwrap_or(&[])
+        .chunks_exact(window)
+        .map(Counts::of)
+        .collect();
     let stat = |f: fn(&Counts) -> f64| MeanSd::of(&disjoint.iter().map(f).collect::<Vec<_>>());
     Table3 {
         episodes: e,
@@ -130,8 +146,16 @@ impl MinMaxMedian {
         let mut v = xs.to_vec();
         v.sort_by(f64::total_cmp);
         let n = v.len();
-        let median = if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) };
-        Some(Self { min: v[0], max: v[n - 1], median })
+        let median = if n % 2 == 1 {
+            v[n / 2]
+        } else {
+            0.5 * (v[n / 2 - 1] + v[n / 2])
+        };
+        Some(Self {
+            min: v[0],
+            max: v[n - 1],
+            median,
+        })
     }
 }
 
@@ -158,9 +182,18 @@ pub struct Table4 {
 pub fn table4(episodes: &[EpisodeSummary]) -> Table4 {
     let outcomes: Vec<Outcome> = episodes.iter().map(|e| e.outcome).collect();
     let c = Counts::of(&outcomes);
-    let arrived: Vec<&EpisodeSummary> = episodes.iter().filter(|e| e.outcome == Outcome::Arrived).collect();
-    let times: Vec<f64> = arrived.iter().filter_map(|e| e.arrival_time.map(f64::from)).collect();
-    let dists: Vec<f64> = arrived.iter().map(|e| e.distance_travelled as f64).collect();
+    let arrived: Vec<&EpisodeSummary> = episodes
+        .iter()
+        .filter(|e| e.outcome == Outcome::Arrived)
+        .collect();
+    let times: Vec<f64> = arrived
+        .iter()
+        .filter_map(|e| e.arrival_time.map(f64::from))
+        .collect();
+    let dists: Vec<f64> = arrived
+        .iter()
+        .map(|e| e.distance_travelled as f64)
+        .collect();
     Table4 {
         episodes: episodes.len(),
         crashed: c.crashes,
@@ -183,10 +216,34 @@ mod tests {
         // 10 episodes, window 4: windows after the first are [4..8) only (8..10 is partial).
         let run = [C, C, T, A, A, A, C, A, A, T];
         let t = table3(&run, 4);
-        assert_eq!(t.all, Counts { crashes: 3, arrivals: 5, score: 2 });
-        assert_eq!(t.last, Counts { crashes: 1, arrivals: 2, score: 1 }); // C A A T
+        assert_eq!(
+            t.all,
+            Counts {
+                crashes: 3,
+                arrivals: 5,
+                score: 2
+            }
+        );
+        assert_eq!(
+            t.last,
+            Counts {
+                crashes: 1,
+                arrivals: 2,
+                score: 1
+            }
+        ); // C A A T
         // Sliding windows' S: −1, 0, 2, 2, 2, 2, 1 → first best at start 2 (T A A A).
-        assert_eq!((t.best, t.best_start), (Counts { crashes: 0, arrivals: 3, score: 3 }, 2));
+        assert_eq!(
+            (t.best, t.best_start),
+            (
+                Counts {
+                    crashes: 0,
+                    arrivals: 3,
+                    score: 3
+                },
+                2
+            )
+        );
         assert_eq!(t.windows, 1);
         assert_eq!(t.window_arrivals, MeanSd { mean: 3.0, sd: 0.0 });
         assert_eq!(t.window_score, MeanSd { mean: 2.0, sd: 0.0 });
@@ -194,7 +251,9 @@ mod tests {
 
     #[test]
     fn table3_nine_windows_for_a_thousand_episodes() {
-        let run: Vec<Outcome> = (0..1000).map(|i| if i % 10 < (i / 100) as usize { A } else { C }).collect();
+        let run: Vec<Outcome> = (0..1000)
+            .map(|i| if i % 10 < i / 100 { A } else { C })
+            .collect();
         let t = table3(&run, 100);
         assert_eq!(t.windows, 9);
         // Window w (1…9) has 10·w arrivals and 100 − 10·w crashes.
@@ -224,12 +283,33 @@ mod tests {
 
     #[test]
     fn table4_on_hand_made_episodes() {
-        let eps = [ep(A, 100, 4.0), ep(C, 30, 1.0), ep(A, 300, 6.0), ep(T, 512, 2.0), ep(A, 200, 5.0), ep(A, 150, 4.5)];
+        let eps = [
+            ep(A, 100, 4.0),
+            ep(C, 30, 1.0),
+            ep(A, 300, 6.0),
+            ep(T, 512, 2.0),
+            ep(A, 200, 5.0),
+            ep(A, 150, 4.5),
+        ];
         let t = table4(&eps);
-        assert_eq!((t.episodes, t.crashed, t.arrived, t.timeouts, t.score), (6, 1, 4, 1, 3));
+        assert_eq!(
+            (t.episodes, t.crashed, t.arrived, t.timeouts, t.score),
+            (6, 1, 4, 1, 3)
+        );
         let at = t.arrival_time.unwrap();
-        assert!((at.min - 12.8).abs() < 1e-4 && (at.max - 38.4).abs() < 1e-4 && (at.median - 22.4).abs() < 1e-4);
-        assert_eq!(t.distance.unwrap(), MinMaxMedian { min: 4.0, max: 6.0, median: 4.75 });
+        assert!(
+            (at.min - 12.8).abs() < 1e-4
+                && (at.max - 38.4).abs() < 1e-4
+                && (at.median - 22.4).abs() < 1e-4
+        );
+        assert_eq!(
+            t.distance.unwrap(),
+            MinMaxMedian {
+                min: 4.0,
+                max: 6.0,
+                median: 4.75
+            }
+        );
         assert!(table4(&[ep(C, 1, 0.0)]).arrival_time.is_none());
     }
 }

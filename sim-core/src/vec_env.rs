@@ -69,18 +69,35 @@ pub struct VecEnv {
 
 impl VecEnv {
     /// `n` worlds of `env`; world i is seeded from (`seed`, i) and reset at once.
-    pub fn new(cfg: Arc<WorldConfig>, rewards: Arc<RewardModel>, env: EnvKind, n: usize, seed: u64) -> Result<Self, ConfigError> {
+    pub fn new(
+        cfg: Arc<WorldConfig>,
+        rewards: Arc<RewardModel>,
+        env: EnvKind,
+        n: usize,
+        seed: u64,
+    ) -> Result<Self, ConfigError> {
         if n == 0 {
-            return Err(ConfigError::Invalid { field: "envs", reason: "must be at least 1".into() });
+            return Err(ConfigError::Invalid {
+                field: "envs",
+                reason: "must be at least 1".into(),
+            });
         }
         let kind = rewards.config.kind;
         let template = World::new(cfg, rewards, env, 1)?;
         let mut worlds = vec![template; n];
-        let mut rngs: Vec<Pcg64Mcg> = (0..n).map(|i| Pcg64Mcg::seed_from_u64(derive_seed(seed, i as u64))).collect();
+        let mut rngs: Vec<Pcg64Mcg> = (0..n)
+            .map(|i| Pcg64Mcg::seed_from_u64(derive_seed(seed, i as u64)))
+            .collect();
         for (w, rng) in worlds.iter_mut().zip(&mut rngs) {
             w.reset(rng)?;
         }
-        Ok(Self { worlds, rngs, returns: vec![0.0; n], kind, scratch: [StepInfo::default()] })
+        Ok(Self {
+            worlds,
+            rngs,
+            returns: vec![0.0; n],
+            kind,
+            scratch: [StepInfo::default()],
+        })
     }
 
     /// Number of environments.
@@ -107,8 +124,16 @@ impl VecEnv {
     }
 
     /// Steps every world with its action (policy units), resetting those that end.
-    pub fn step(&mut self, actions: &[[f32; ACTION_DIM]], out: &mut StepBatch) -> Result<(), ConfigError> {
-        assert_eq!(actions.len(), self.worlds.len(), "one action per environment");
+    pub fn step(
+        &mut self,
+        actions: &[[f32; ACTION_DIM]],
+        out: &mut StepBatch,
+    ) -> Result<(), ConfigError> {
+        assert_eq!(
+            actions.len(),
+            self.worlds.len(),
+            "one action per environment"
+        );
         let n = self.worlds.len();
         out.observations.resize(n * STATE_DIM, 0.0);
         out.final_observations.resize(n * STATE_DIM, 0.0);
@@ -116,9 +141,8 @@ impl VecEnv {
         out.terminated.resize(n, false);
         out.truncated.resize(n, false);
         out.episodes.clear();
-        for i in 0..n {
-            let world = &mut self.worlds[i];
-            world.step(std::slice::from_ref(&actions[i]), &mut self.scratch);
+        for (i, (world, action)) in self.worlds.iter_mut().zip(actions).enumerate() {
+            world.step(std::slice::from_ref(action), &mut self.scratch);
             let info = &self.scratch[0];
             let reward = match self.kind {
                 RewardKind::Fuzzy => info.reward_fuzzy,
@@ -143,7 +167,8 @@ impl VecEnv {
                 crash_cause: info.crash_cause,
                 episode_return: self.returns[i],
                 length: r.steps,
-                arrival_time: (info.outcome == Outcome::Arrived).then(|| r.steps as f32 * world.config().dt),
+                arrival_time: (info.outcome == Outcome::Arrived)
+                    .then(|| r.steps as f32 * world.config().dt),
                 distance_travelled: r.distance_travelled,
             });
             self.returns[i] = 0.0;
@@ -171,7 +196,14 @@ mod tests {
         let mut all = Vec::new();
         let mut trace = Vec::new();
         for k in 0..1500 {
-            let actions: Vec<[f32; 2]> = (0..8).map(|i| [((k * 7 + i) % 5) as f32 / 2.0 - 1.0, ((k + 3 * i) % 3) as f32 - 1.0]).collect();
+            let actions: Vec<[f32; 2]> = (0..8)
+                .map(|i| {
+                    [
+                        ((k * 7 + i) % 5) as f32 / 2.0 - 1.0,
+                        ((k + 3 * i) % 3) as f32 - 1.0,
+                    ]
+                })
+                .collect();
             v.step(&actions, &mut out).unwrap();
             trace.extend_from_slice(&out.observations);
             all.extend(out.episodes.iter().cloned());

@@ -52,7 +52,10 @@ impl EnvKind {
             2 => Ok(EnvKind::Env2),
             3 => Ok(EnvKind::Env3),
             4 => Ok(EnvKind::Env4),
-            _ => Err(ConfigError::Invalid { field: "env", reason: format!("must be 1, 2, 3 or 4, got {n}") }),
+            _ => Err(ConfigError::Invalid {
+                field: "env",
+                reason: format!("must be 1, 2, 3 or 4, got {n}"),
+            }),
         }
     }
 
@@ -242,13 +245,29 @@ pub fn gamma(velocity: Velocity, sectors: &[f32; SECTORS]) -> f32 {
 
 /// S(k) of Eq. 3–8: [ΔEx, ΔEy, ΔE, Θ1, Θ2, Vx, Wz, Sensor1…4], and θ(k) = wrap(Θ2 − Θ1).
 #[inline]
-pub fn state_vector(pose: Pose, goal: Vec2, v: Velocity, sectors: &[f32; SECTORS]) -> ([f32; STATE_DIM], f32) {
+pub fn state_vector(
+    pose: Pose,
+    goal: Vec2,
+    v: Velocity,
+    sectors: &[f32; SECTORS],
+) -> ([f32; STATE_DIM], f32) {
     let dx = goal.x - pose.x;
     let dy = goal.y - pose.y;
     let distance = (dx * dx + dy * dy).sqrt();
     let theta1 = dy.atan2(dx);
-    let state =
-        [dx, dy, distance, theta1, pose.heading, v.vx, v.wz, sectors[0], sectors[1], sectors[2], sectors[3]];
+    let state = [
+        dx,
+        dy,
+        distance,
+        theta1,
+        pose.heading,
+        v.vx,
+        v.wz,
+        sectors[0],
+        sectors[1],
+        sectors[2],
+        sectors[3],
+    ];
     (state, wrap_angle(pose.heading - theta1))
 }
 
@@ -290,7 +309,11 @@ fn scan_input<'a>(
         circles,
         own_body: Some(circles.len() - robots.len() + i),
         arena_half_size: cfg.arena_half_size,
-        noise: NoiseKey { seed: noise_seed, step: k, robot: i as u32 },
+        noise: NoiseKey {
+            seed: noise_seed,
+            step: k,
+            robot: i as u32,
+        },
     }
 }
 
@@ -301,13 +324,23 @@ fn uniform(rng: &mut impl Rng, lo: f32, hi: f32) -> f32 {
 impl World {
     /// A world of `env` with `robots` robots (1 for the paper's Environments 1–4); call
     /// [`World::reset`] or [`World::reset_to`] before stepping.
-    pub fn new(cfg: Arc<WorldConfig>, rewards: Arc<RewardModel>, env: EnvKind, robots: usize) -> Result<Self, ConfigError> {
+    pub fn new(
+        cfg: Arc<WorldConfig>,
+        rewards: Arc<RewardModel>,
+        env: EnvKind,
+        robots: usize,
+    ) -> Result<Self, ConfigError> {
         cfg.validate()?;
         if robots == 0 {
-            return Err(ConfigError::Invalid { field: "robots", reason: "must be at least 1".into() });
+            return Err(ConfigError::Invalid {
+                field: "robots",
+                reason: "must be at least 1".into(),
+            });
         }
         let omega = cfg.obstacles.angular_step;
-        let trajectory = (0..=cfg.max_steps).map(|k| ((omega * k as f32).cos(), (omega * k as f32).sin())).collect();
+        let trajectory = (0..=cfg.max_steps)
+            .map(|k| ((omega * k as f32).cos(), (omega * k as f32).sin()))
+            .collect();
         let nd = env.dynamic_centres().len();
         let zero = RobotState {
             pose: Pose::default(),
@@ -321,9 +354,18 @@ impl World {
             distance_travelled: 0.0,
             steps: 0,
         };
-        let circle = Circle { centre: Vec2::ZERO, radius: cfg.obstacles.radius };
+        let circle = Circle {
+            centre: Vec2::ZERO,
+            radius: cfg.obstacles.radius,
+        };
         let mut circles = vec![circle; robots * (1 + nd)];
-        circles.extend(std::iter::repeat_n(Circle { centre: Vec2::ZERO, radius: cfg.robot.body_radius }, robots));
+        circles.extend(std::iter::repeat_n(
+            Circle {
+                centre: Vec2::ZERO,
+                radius: cfg.robot.body_radius,
+            },
+            robots,
+        ));
         Ok(Self {
             lidar: Lidar::new(&cfg.lidar),
             cfg,
@@ -376,7 +418,9 @@ impl World {
     /// Dynamic obstacle centres now (world frame, m), robot-major in SPEC order.
     pub fn dynamic_obstacles(&self) -> impl Iterator<Item = Vec2> + '_ {
         let n = self.robots.len();
-        self.circles[n..n + self.dynamics.len()].iter().map(|c| c.centre)
+        self.circles[n..n + self.dynamics.len()]
+            .iter()
+            .map(|c| c.centre)
     }
 
     /// The trajectory centre and parameters of each dynamic obstacle.
@@ -388,7 +432,11 @@ impl World {
     pub fn reset(&mut self, rng: &mut impl Rng) -> Result<(), ConfigError> {
         let layout = self.sample_layout(rng)?;
         let noise_seed = rng.next_u64();
-        self.reset_to(&layout, noise_seed).map_err(|e| ConfigError::Invalid { field: "reset", reason: e.to_string() })
+        self.reset_to(&layout, noise_seed)
+            .map_err(|e| ConfigError::Invalid {
+                field: "reset",
+                reason: e.to_string(),
+            })
     }
 
     /// Draws a layout: start uniform in the spawn square with a uniform heading, goal
@@ -396,7 +444,10 @@ impl World {
     /// With several robots each start must also keep clear of the other robots' starts and
     /// of every obstacle at k = 0 (a choice of fuzzynav's, see docs/paper-to-code.md).
     pub fn sample_layout(&self, rng: &mut impl Rng) -> Result<Layout, ConfigError> {
-        let (h, min_d) = (self.cfg.reset.spawn_half_size, self.cfg.reset.min_start_goal_distance);
+        let (h, min_d) = (
+            self.cfg.reset.spawn_half_size,
+            self.cfg.reset.min_start_goal_distance,
+        );
         let o = &self.cfg.obstacles;
         let body = self.cfg.robot.body_radius;
         let mut robots: Vec<RobotLayout> = Vec::with_capacity(self.robots.len());
@@ -404,7 +455,9 @@ impl World {
         while robots.len() < self.robots.len() {
             attempts += 1;
             if attempts > self.cfg.reset.max_attempts {
-                return Err(ConfigError::NoValidLayout { attempts: attempts - 1 });
+                return Err(ConfigError::NoValidLayout {
+                    attempts: attempts - 1,
+                });
             }
             let start = Vec2::new(uniform(rng, -h, h), uniform(rng, -h, h));
             let heading = PI - 2.0 * PI * rng.random::<f32>();
@@ -418,11 +471,19 @@ impl World {
                 .iter()
                 .map(|_| {
                     let r1 = uniform(rng, o.dynamic_radius_min, o.dynamic_radius_max);
-                    let s = if rng.random::<f32>() >= 0.5 { 1.0 } else { -1.0 };
+                    let s = if rng.random::<f32>() >= 0.5 {
+                        1.0
+                    } else {
+                        -1.0
+                    };
                     DynamicParams { r1, s }
                 })
                 .collect();
-            let candidate = RobotLayout { start: Pose::new(start.x, start.y, heading), goal, dynamic };
+            let candidate = RobotLayout {
+                start: Pose::new(start.x, start.y, heading),
+                goal,
+                dynamic,
+            };
             if self.robots.len() > 1 && !self.clear_of_others(&candidate, &robots, body) {
                 continue;
             }
@@ -450,16 +511,31 @@ impl World {
         placed.iter().all(|other| {
             let robot_gap = candidate.start.position().distance(other.start.position());
             robot_gap >= 2.0 * body + self.cfg.lidar.saturation
-                && self.obstacles_at_reset(other).iter().all(|o| o.distance(candidate.start.position()) >= clearance)
-                && own.iter().all(|o| o.distance(other.start.position()) >= clearance)
+                && self
+                    .obstacles_at_reset(other)
+                    .iter()
+                    .all(|o| o.distance(candidate.start.position()) >= clearance)
+                && own
+                    .iter()
+                    .all(|o| o.distance(other.start.position()) >= clearance)
         })
     }
 
     /// Resets to a given layout and episode noise seed (scenarios, tests, evaluation).
     pub fn reset_to(&mut self, layout: &Layout, noise_seed: u64) -> Result<(), LayoutError> {
-        let err = |field: &str, reason: String| LayoutError { field: field.into(), reason };
+        let err = |field: &str, reason: String| LayoutError {
+            field: field.into(),
+            reason,
+        };
         if layout.robots.len() != self.robots.len() {
-            return Err(err("robots", format!("expected {} robots, got {}", self.robots.len(), layout.robots.len())));
+            return Err(err(
+                "robots",
+                format!(
+                    "expected {} robots, got {}",
+                    self.robots.len(),
+                    layout.robots.len()
+                ),
+            ));
         }
         let nd = self.env.dynamic_centres().len();
         for r in &layout.robots {
@@ -469,20 +545,39 @@ impl World {
             }
             let half = self.cfg.arena_half_size;
             if r.start.x.abs() >= half || r.start.y.abs() >= half {
-                return Err(err("robot", format!("start ({}, {}) is outside the arena (|x|, |y| < {half})", r.start.x, r.start.y)));
+                return Err(err(
+                    "robot",
+                    format!(
+                        "start ({}, {}) is outside the arena (|x|, |y| < {half})",
+                        r.start.x, r.start.y
+                    ),
+                ));
             }
             if r.goal.x.abs() >= half || r.goal.y.abs() >= half {
-                return Err(err("goal", format!("({}, {}) is outside the arena (|x|, |y| < {half})", r.goal.x, r.goal.y)));
+                return Err(err(
+                    "goal",
+                    format!(
+                        "({}, {}) is outside the arena (|x|, |y| < {half})",
+                        r.goal.x, r.goal.y
+                    ),
+                ));
             }
             if r.dynamic.len() != nd {
                 return Err(err(
                     "dynamic",
-                    format!("Env {} has {nd} dynamic obstacle(s), got {} entries", self.env.number(), r.dynamic.len()),
+                    format!(
+                        "Env {} has {nd} dynamic obstacle(s), got {} entries",
+                        self.env.number(),
+                        r.dynamic.len()
+                    ),
                 ));
             }
             for d in &r.dynamic {
                 if !(d.r1.is_finite() && d.r1 >= 0.0) {
-                    return Err(err("dynamic", format!("r1 must be a finite radius ≥ 0 m, got {}", d.r1)));
+                    return Err(err(
+                        "dynamic",
+                        format!("r1 must be a finite radius ≥ 0 m, got {}", d.r1),
+                    ));
                 }
                 if d.s != 1.0 && d.s != -1.0 {
                     return Err(err("dynamic", format!("s must be 1 or -1, got {}", d.s)));
@@ -504,7 +599,13 @@ impl World {
             robot.distance_travelled = 0.0;
             robot.steps = 0;
             self.circles[i].centre = midpoint;
-            for (j, (centre, p)) in self.env.dynamic_centres().iter().zip(&r.dynamic).enumerate() {
+            for (j, (centre, p)) in self
+                .env
+                .dynamic_centres()
+                .iter()
+                .zip(&r.dynamic)
+                .enumerate()
+            {
                 let c = match centre {
                     DynamicCentre::StaticObstacle => midpoint,
                     DynamicCentre::Goal => r.goal,
@@ -519,7 +620,11 @@ impl World {
             let robot = &mut self.robots[i];
             robot.sectors = sectors;
             let (state, theta) = state_vector(robot.pose, robot.goal, robot.velocity, &sectors);
-            robot.progress = Progress { distance: state[2], gamma: gamma(robot.velocity, &sectors), abs_theta: theta.abs() };
+            robot.progress = Progress {
+                distance: state[2],
+                gamma: gamma(robot.velocity, &sectors),
+                abs_theta: theta.abs(),
+            };
         }
         Ok(())
     }
@@ -528,7 +633,10 @@ impl World {
     fn place_dynamics(&mut self) {
         let (c, s) = self.trajectory[self.k as usize];
         let n = self.robots.len();
-        for (slot, (centre, p)) in self.circles[n..n + self.dynamics.len()].iter_mut().zip(&self.dynamics) {
+        for (slot, (centre, p)) in self.circles[n..n + self.dynamics.len()]
+            .iter_mut()
+            .zip(&self.dynamics)
+        {
             slot.centre = *centre + Vec2::new(p.r1 * c, p.s * p.r1 * s);
         }
     }
@@ -541,12 +649,26 @@ impl World {
     }
 
     fn scan_input(&self, i: usize) -> ScanInput<'_> {
-        scan_input(&self.cfg, &self.robots, &self.circles, self.noise_seed, self.k, i)
+        scan_input(
+            &self.cfg,
+            &self.robots,
+            &self.circles,
+            self.noise_seed,
+            self.k,
+            i,
+        )
     }
 
     fn scan_sectors(&mut self, i: usize) -> [f32; SECTORS] {
         // Disjoint field borrows: the LiDAR's scratch mutably, the geometry shared.
-        let input = scan_input(&self.cfg, &self.robots, &self.circles, self.noise_seed, self.k, i);
+        let input = scan_input(
+            &self.cfg,
+            &self.robots,
+            &self.circles,
+            self.noise_seed,
+            self.k,
+            i,
+        );
         self.lidar.sectors(&input)
     }
 
@@ -582,8 +704,14 @@ impl World {
     /// [`StepInfo`] per robot into `out`.
     pub fn step(&mut self, actions: &[[f32; ACTION_DIM]], out: &mut [StepInfo]) {
         let n = self.robots.len();
-        assert!(actions.len() == n && out.len() == n, "one action and one output slot per robot");
-        assert!(self.k < self.cfg.max_steps && !self.is_done(), "step after the episode ended; reset first");
+        assert!(
+            actions.len() == n && out.len() == n,
+            "one action and one output slot per robot"
+        );
+        assert!(
+            self.k < self.cfg.max_steps && !self.is_done(),
+            "step after the episode ended; reset first"
+        );
         let scale = self.cfg.action_scale;
         let dt = self.cfg.dt;
         for (r, a) in self.robots.iter_mut().zip(actions) {
@@ -601,9 +729,14 @@ impl World {
         self.place_bodies();
 
         let term = self.cfg.termination.clone();
-        for i in 0..n {
+        for (i, slot) in out.iter_mut().enumerate() {
             if self.robots[i].outcome != Outcome::Running {
-                out[i] = StepInfo { state: self.observe(i), outcome: self.robots[i].outcome, active: false, ..StepInfo::default() };
+                *slot = StepInfo {
+                    state: self.observe(i),
+                    outcome: self.robots[i].outcome,
+                    active: false,
+                    ..StepInfo::default()
+                };
                 continue;
             }
             // Positions are final for this step, so contact can be judged robot by robot.
@@ -613,7 +746,11 @@ impl World {
             r.sectors = sectors;
             let (state, theta) = state_vector(r.pose, r.goal, r.velocity, &sectors);
             let g = gamma(r.velocity, &sectors);
-            let now = Progress { distance: state[2], gamma: g, abs_theta: theta.abs() };
+            let now = Progress {
+                distance: state[2],
+                gamma: g,
+                abs_theta: theta.abs(),
+            };
             let gamma_crash = g > term.gamma_crash;
             let (outcome, cause) = if now.distance < term.arrival_distance {
                 (Outcome::Arrived, None)
@@ -634,7 +771,16 @@ impl World {
             r.progress = now;
             r.outcome = outcome;
             r.crash_cause = cause;
-            out[i] = StepInfo { state, gamma: g, theta, reward_fuzzy, reward_classic, outcome, crash_cause: cause, active: true };
+            *slot = StepInfo {
+                state,
+                gamma: g,
+                theta,
+                reward_fuzzy,
+                reward_classic,
+                outcome,
+                crash_cause: cause,
+                active: true,
+            };
         }
     }
 }
@@ -647,11 +793,23 @@ mod tests {
     fn world(env: EnvKind, noise: f32) -> World {
         let mut cfg = WorldConfig::default();
         cfg.lidar.noise_std = noise;
-        World::new(Arc::new(cfg), Arc::new(RewardModel::new(RewardConfig::default()).unwrap()), env, 1).unwrap()
+        World::new(
+            Arc::new(cfg),
+            Arc::new(RewardModel::new(RewardConfig::default()).unwrap()),
+            env,
+            1,
+        )
+        .unwrap()
     }
 
     fn layout(start: Pose, goal: Vec2, dynamic: Vec<DynamicParams>) -> Layout {
-        Layout { robots: vec![RobotLayout { start, goal, dynamic }] }
+        Layout {
+            robots: vec![RobotLayout {
+                start,
+                goal,
+                dynamic,
+            }],
+        }
     }
 
     #[test]
@@ -669,7 +827,12 @@ mod tests {
 
     #[test]
     fn state_vector_is_eq_3_to_8() {
-        let (s, theta) = state_vector(Pose::new(1.0, 1.0, 0.5), Vec2::new(-2.0, 5.0), Velocity { vx: 0.1, wz: -0.1 }, &[0.5; 4]);
+        let (s, theta) = state_vector(
+            Pose::new(1.0, 1.0, 0.5),
+            Vec2::new(-2.0, 5.0),
+            Velocity { vx: 0.1, wz: -0.1 },
+            &[0.5; 4],
+        );
         assert_eq!(&s[..2], &[-3.0, 4.0]);
         assert!((s[2] - 5.0).abs() < 1e-6);
         assert!((s[3] - 4f32.atan2(-3.0)).abs() < 1e-6);
@@ -682,29 +845,54 @@ mod tests {
         // Goal 0.25 m ahead and an obstacle 0.1 m past it: one step reaches both.
         let mut w = world(EnvKind::Env1, 0.0);
         let mut out = [StepInfo::default()];
-        w.reset_to(&layout(Pose::new(0.0, 0.0, 0.0), Vec2::new(0.21, 0.0), vec![]), 0).unwrap();
+        w.reset_to(
+            &layout(Pose::new(0.0, 0.0, 0.0), Vec2::new(0.21, 0.0), vec![]),
+            0,
+        )
+        .unwrap();
         // The static obstacle sits at the midpoint (0.105, 0): the robot is already in contact.
         w.step(&[[1.0, 0.0]], &mut out);
         // ΔE = 0.21 − 0.05·0.128 ≈ 0.2036 ≥ 0.2 → not arrived; in contact → crashed.
         assert_eq!(out[0].outcome, Outcome::Crashed);
         assert_eq!(out[0].reward_fuzzy, -1000.0);
-        w.reset_to(&layout(Pose::new(0.0, 0.0, 0.0), Vec2::new(0.2 + 0.05 * 0.128 * 0.5, 0.0), vec![]), 0).unwrap();
+        w.reset_to(
+            &layout(
+                Pose::new(0.0, 0.0, 0.0),
+                Vec2::new(0.2 + 0.05 * 0.128 * 0.5, 0.0),
+                vec![],
+            ),
+            0,
+        )
+        .unwrap();
         w.step(&[[1.0, 0.0]], &mut out);
         assert_eq!(out[0].outcome, Outcome::Arrived, "{:?}", out[0]);
-        assert_eq!((out[0].reward_fuzzy, out[0].reward_classic), (1500.0, 1500.0));
+        assert_eq!(
+            (out[0].reward_fuzzy, out[0].reward_classic),
+            (1500.0, 1500.0)
+        );
     }
 
     #[test]
     fn timeout_on_the_last_step_is_a_truncation() {
-        let mut cfg = WorldConfig::default();
-        cfg.max_steps = 5;
+        let cfg = WorldConfig {
+            max_steps: 5,
+            ..WorldConfig::default()
+        };
         let rewards = Arc::new(RewardModel::new(RewardConfig::default()).unwrap());
         let mut w = World::new(Arc::new(cfg), rewards, EnvKind::Env1, 1).unwrap();
-        w.reset_to(&layout(Pose::new(-3.0, 0.0, PI / 2.0), Vec2::new(3.0, 0.0), vec![]), 0).unwrap();
+        w.reset_to(
+            &layout(Pose::new(-3.0, 0.0, PI / 2.0), Vec2::new(3.0, 0.0), vec![]),
+            0,
+        )
+        .unwrap();
         let mut out = [StepInfo::default()];
         for k in 1..=5 {
             w.step(&[[0.0, 0.0]], &mut out);
-            let want = if k == 5 { Outcome::Timeout } else { Outcome::Running };
+            let want = if k == 5 {
+                Outcome::Timeout
+            } else {
+                Outcome::Running
+            };
             assert_eq!(out[0].outcome, want, "k = {k}");
         }
         assert!(!out[0].outcome.is_terminal());
@@ -718,7 +906,11 @@ mod tests {
         // Drive straight at an obstacle: γ looks at Sensor3 (front-right) with Wz = 0; the
         // beam through the obstacle centre is beam 179/180, both in the front sectors.
         let mut w = world(EnvKind::Env1, 0.0);
-        w.reset_to(&layout(Pose::new(-2.0, 0.0, 0.0), Vec2::new(2.0, 0.0), vec![]), 0).unwrap();
+        w.reset_to(
+            &layout(Pose::new(-2.0, 0.0, 0.0), Vec2::new(2.0, 0.0), vec![]),
+            0,
+        )
+        .unwrap();
         let mut out = [StepInfo::default()];
         let mut last = out[0];
         // One increment to Vx = 0.05 m/s, then hold: 6.4 mm per step, finer than the 1.3 cm
@@ -743,8 +935,15 @@ mod tests {
     #[test]
     fn dynamic_obstacles_follow_eq_1_2() {
         let mut w = world(EnvKind::Env4, 0.0);
-        let dynamic = vec![DynamicParams { r1: 0.7, s: 1.0 }, DynamicParams { r1: 0.5, s: -1.0 }];
-        w.reset_to(&layout(Pose::new(-3.0, -3.0, 0.0), Vec2::new(3.0, 3.0), dynamic), 0).unwrap();
+        let dynamic = vec![
+            DynamicParams { r1: 0.7, s: 1.0 },
+            DynamicParams { r1: 0.5, s: -1.0 },
+        ];
+        w.reset_to(
+            &layout(Pose::new(-3.0, -3.0, 0.0), Vec2::new(3.0, 3.0), dynamic),
+            0,
+        )
+        .unwrap();
         let mut out = [StepInfo::default()];
         for k in 1..=64u32 {
             w.step(&[[0.0, 0.0]], &mut out);
@@ -763,7 +962,12 @@ mod tests {
         for _ in 0..2000 {
             let l = w.sample_layout(&mut rng).unwrap();
             let r = &l.robots[0];
-            assert!(r.start.x.abs() <= 3.5 && r.start.y.abs() <= 3.5 && r.goal.x.abs() <= 3.5 && r.goal.y.abs() <= 3.5);
+            assert!(
+                r.start.x.abs() <= 3.5
+                    && r.start.y.abs() <= 3.5
+                    && r.goal.x.abs() <= 3.5
+                    && r.goal.y.abs() <= 3.5
+            );
             assert!(r.start.position().distance(r.goal) >= 3.0);
             assert!(r.start.heading > -PI && r.start.heading <= PI);
             for d in &r.dynamic {
@@ -775,11 +979,34 @@ mod tests {
     #[test]
     fn bad_layouts_are_refused() {
         let mut w = world(EnvKind::Env2, 0.0);
-        let e = w.reset_to(&layout(Pose::new(0.0, 0.0, 0.0), Vec2::new(2.0, 0.0), vec![]), 0).unwrap_err();
+        let e = w
+            .reset_to(
+                &layout(Pose::new(0.0, 0.0, 0.0), Vec2::new(2.0, 0.0), vec![]),
+                0,
+            )
+            .unwrap_err();
         assert_eq!(e.field, "dynamic");
-        let e = w.reset_to(&layout(Pose::new(4.5, 0.0, 0.0), Vec2::new(2.0, 0.0), vec![DynamicParams { r1: 0.5, s: 1.0 }]), 0).unwrap_err();
+        let e = w
+            .reset_to(
+                &layout(
+                    Pose::new(4.5, 0.0, 0.0),
+                    Vec2::new(2.0, 0.0),
+                    vec![DynamicParams { r1: 0.5, s: 1.0 }],
+                ),
+                0,
+            )
+            .unwrap_err();
         assert_eq!(e.field, "robot");
-        let e = w.reset_to(&layout(Pose::new(0.0, 0.0, 0.0), Vec2::new(2.0, 0.0), vec![DynamicParams { r1: 0.5, s: 0.5 }]), 0).unwrap_err();
+        let e = w
+            .reset_to(
+                &layout(
+                    Pose::new(0.0, 0.0, 0.0),
+                    Vec2::new(2.0, 0.0),
+                    vec![DynamicParams { r1: 0.5, s: 0.5 }],
+                ),
+                0,
+            )
+            .unwrap_err();
         assert!(e.reason.contains("s must be"));
     }
 
@@ -791,8 +1018,16 @@ mod tests {
         // Two robots facing each other 0.3 m apart; their goals and obstacles are far away.
         let l = Layout {
             robots: vec![
-                RobotLayout { start: Pose::new(-0.15, -2.0, 0.0), goal: Vec2::new(-0.15, 2.0), dynamic: vec![] },
-                RobotLayout { start: Pose::new(0.15, -2.0, PI), goal: Vec2::new(0.15, 2.0), dynamic: vec![] },
+                RobotLayout {
+                    start: Pose::new(-0.15, -2.0, 0.0),
+                    goal: Vec2::new(-0.15, 2.0),
+                    dynamic: vec![],
+                },
+                RobotLayout {
+                    start: Pose::new(0.15, -2.0, PI),
+                    goal: Vec2::new(0.15, 2.0),
+                    dynamic: vec![],
+                },
             ],
         };
         w.reset_to(&l, 0).unwrap();

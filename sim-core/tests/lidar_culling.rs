@@ -6,7 +6,9 @@ use proptest::prelude::*;
 use rand::{RngExt, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 use sim_core::lidar::{Circle, Lidar, NoiseKey, ScanInput};
-use sim_core::{EnvKind, LidarConfig, RewardConfig, RewardModel, Vec2, World, WorldConfig, derive_seed};
+use sim_core::{
+    EnvKind, LidarConfig, RewardConfig, RewardModel, Vec2, World, WorldConfig, derive_seed,
+};
 use std::f32::consts::PI;
 use std::sync::Arc;
 
@@ -25,7 +27,11 @@ struct LayoutCase {
 /// (many inside the cull radius), origins near walls and corners, overlapping shapes.
 fn layout() -> impl Strategy<Value = LayoutCase> {
     let coord = prop_oneof![-3.99f32..3.99, 3.3f32..3.99, -3.99f32..-3.3];
-    let circle = (-1.0f32..1.0, -1.0f32..1.0, prop_oneof![Just(0.2f32), Just(0.105f32), 0.02f32..0.5]);
+    let circle = (
+        -1.0f32..1.0,
+        -1.0f32..1.0,
+        prop_oneof![Just(0.2f32), Just(0.105f32), 0.02f32..0.5],
+    );
     (
         (coord.clone(), coord),
         -PI..PI,
@@ -36,9 +42,20 @@ fn layout() -> impl Strategy<Value = LayoutCase> {
         0u32..600,
     )
         .prop_map(|(origin, heading, rel, own, noise_std, seed, step)| {
-            let circles: Vec<_> = rel.iter().map(|&(dx, dy, r)| (origin.0 + dx, origin.1 + dy, r)).collect();
+            let circles: Vec<_> = rel
+                .iter()
+                .map(|&(dx, dy, r)| (origin.0 + dx, origin.1 + dy, r))
+                .collect();
             let own_body = (own && !circles.is_empty()).then_some(0);
-            LayoutCase { origin, heading, circles, own_body, noise_std, seed, step }
+            LayoutCase {
+                origin,
+                heading,
+                circles,
+                own_body,
+                noise_std,
+                seed,
+                step,
+            }
         })
 }
 
@@ -77,7 +94,13 @@ fn world_sectors_equal_the_full_scan_along_episodes() {
     let mut checked = 0;
     for env in EnvKind::ALL {
         for robots in [1, 2] {
-            let mut world = World::new(Arc::new(WorldConfig::default()), rewards.clone(), env, robots).unwrap();
+            let mut world = World::new(
+                Arc::new(WorldConfig::default()),
+                rewards.clone(),
+                env,
+                robots,
+            )
+            .unwrap();
             let mut rng = Pcg64Mcg::seed_from_u64(derive_seed(env.number() as u64, robots as u64));
             let mut out = vec![sim_core::StepInfo::default(); robots];
             let mut scan = vec![0.0; 360];
@@ -85,12 +108,23 @@ fn world_sectors_equal_the_full_scan_along_episodes() {
             for _ in 0..6 {
                 world.reset(&mut rng).unwrap();
                 while !world.is_done() {
-                    let actions: Vec<[f32; 2]> =
-                        (0..robots).map(|_| [rng.random::<f32>() * 2.0 - 0.8, rng.random::<f32>() * 2.0 - 1.0]).collect();
+                    let actions: Vec<[f32; 2]> = (0..robots)
+                        .map(|_| {
+                            [
+                                rng.random::<f32>() * 2.0 - 0.8,
+                                rng.random::<f32>() * 2.0 - 1.0,
+                            ]
+                        })
+                        .collect();
                     world.step(&actions, &mut out);
                     for (i, info) in out.iter().enumerate().filter(|(_, o)| o.active) {
                         world.full_scan(i, &mut scan);
-                        assert_eq!(world.robots()[i].sectors, lidar.reduce(&scan), "{env:?} robot {i} k {}", world.step_index());
+                        assert_eq!(
+                            world.robots()[i].sectors,
+                            lidar.reduce(&scan),
+                            "{env:?} robot {i} k {}",
+                            world.step_index()
+                        );
                         assert_eq!(&info.state[7..], &world.robots()[i].sectors[..]);
                         checked += 1;
                     }

@@ -4,7 +4,10 @@ use std::path::PathBuf;
 use std::process::{Command, Output, Stdio};
 
 fn navsim(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_navsim")).args(args).output().expect("navsim runs")
+    Command::new(env!("CARGO_BIN_EXE_navsim"))
+        .args(args)
+        .output()
+        .expect("navsim runs")
 }
 
 fn stdout(o: &Output) -> String {
@@ -36,7 +39,9 @@ fn fuzzy_prints_the_crisp_output_alone() {
     assert_eq!(lines.len(), 1);
     let y: f64 = lines[0].parse().unwrap();
     assert!((y - 2.5 / 3.0).abs() < 1e-6, "{y}");
-    let o = navsim(&["fuzzy", "--de", "99", "--dgamma", "-99", "--dtheta", "99", "--spec", "strict"]);
+    let o = navsim(&[
+        "fuzzy", "--de", "99", "--dgamma", "-99", "--dtheta", "99", "--spec", "strict",
+    ]);
     assert!((stdout(&o).trim().parse::<f64>().unwrap() + 0.5).abs() < 1e-6);
 }
 
@@ -47,7 +52,9 @@ fn fuzzy_table_prints_the_eight_corners() {
     let out = stdout(&o);
     let mut lines = out.lines();
     assert_eq!(lines.next(), Some("de\tdgamma\tdtheta\toutput"));
-    let rows: Vec<Vec<f64>> = lines.map(|l| l.split('\t').map(|x| x.parse().unwrap()).collect()).collect();
+    let rows: Vec<Vec<f64>> = lines
+        .map(|l| l.split('\t').map(|x| x.parse().unwrap()).collect())
+        .collect();
     assert_eq!(rows.len(), 8);
     for r in &rows {
         let bad = r[..3].iter().filter(|x| **x > 0.0).count();
@@ -59,12 +66,20 @@ fn fuzzy_table_prints_the_eight_corners() {
 #[test]
 fn fuzzy_rejects_a_bad_spec_with_status_2() {
     let dir = temp_dir("fuzzy");
-    let spec = write(&dir, "bad.toml", &sim_core::reward::PAPER_FUZZY_TOML.replace("then = \"Perfect\"", "then = \"Superb\""));
+    let spec = write(
+        &dir,
+        "bad.toml",
+        &sim_core::reward::PAPER_FUZZY_TOML.replace("then = \"Perfect\"", "then = \"Superb\""),
+    );
     let o = navsim(&["fuzzy", "--table", "--spec", &spec]);
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("no set `Superb`"), "{}", stderr(&o));
     let o = navsim(&["fuzzy", "--de", "1"]);
-    assert_eq!(o.status.code(), Some(2), "clap usage errors are status 2 as well");
+    assert_eq!(
+        o.status.code(),
+        Some(2),
+        "clap usage errors are status 2 as well"
+    );
 }
 
 const SCENARIO: &str = r#"{"env": 4, "robot": [-2.0, -1.0, 0.3], "goal": [1.5, 1.0],
@@ -79,7 +94,10 @@ fn replay_prints_one_json_object_per_step_and_is_deterministic() {
     assert!(a.status.success(), "{}", stderr(&a));
     let b = navsim(&["replay", &path]);
     assert_eq!(a.stdout, b.stdout, "same scenario, same output");
-    let lines: Vec<serde_json::Value> = stdout(&a).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let lines: Vec<serde_json::Value> = stdout(&a)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
     assert_eq!(lines.len(), 10);
     for (i, l) in lines.iter().enumerate() {
         assert_eq!(l["k"], i as u64 + 1);
@@ -102,7 +120,12 @@ fn replay_prints_one_json_object_per_step_and_is_deterministic() {
         .spawn()
         .unwrap();
     use std::io::Write;
-    child.stdin.take().unwrap().write_all(SCENARIO.as_bytes()).unwrap();
+    child
+        .stdin
+        .take()
+        .unwrap()
+        .write_all(SCENARIO.as_bytes())
+        .unwrap();
     assert_eq!(child.wait_with_output().unwrap().stdout, a.stdout);
 }
 
@@ -112,16 +135,25 @@ fn replay_stops_at_the_first_terminal_step() {
     // Straight at the static obstacle 1 m ahead, at full speed: it crashes long before the
     // 200 actions run out.
     let actions = vec!["[1, 0]"; 200].join(", ");
-    let s = format!(r#"{{"env": 1, "robot": [-1.0, 0.0, 0.0], "goal": [1.0, 0.0], "actions": [{actions}]}}"#);
+    let s = format!(
+        r#"{{"env": 1, "robot": [-1.0, 0.0, 0.0], "goal": [1.0, 0.0], "actions": [{actions}]}}"#
+    );
     let path = write(&dir, "crash.json", &s);
     let o = navsim(&["replay", &path]);
     assert!(o.status.success(), "{}", stderr(&o));
-    let lines: Vec<serde_json::Value> = stdout(&o).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let lines: Vec<serde_json::Value> = stdout(&o)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
     assert!(lines.len() < 200);
     let last = lines.last().unwrap();
     assert_eq!(last["outcome"], "crashed");
     assert_eq!(last["reward_fuzzy"], -1000.0);
-    assert!(lines[..lines.len() - 1].iter().all(|l| l["outcome"] == "running"));
+    assert!(
+        lines[..lines.len() - 1]
+            .iter()
+            .all(|l| l["outcome"] == "running")
+    );
 }
 
 #[test]
@@ -129,12 +161,24 @@ fn bad_scenarios_exit_2_and_name_the_field() {
     let dir = temp_dir("bad");
     let cases = [
         (SCENARIO.replace("\"env\": 4", "\"env\": 9"), "`env`"),
-        (SCENARIO.replace("[-2.0, -1.0, 0.3]", "[-2.0, -1.0]"), "`robot`"),
+        (
+            SCENARIO.replace("[-2.0, -1.0, 0.3]", "[-2.0, -1.0]"),
+            "`robot`",
+        ),
         (SCENARIO.replace("[1.5, 1.0]", "[15.0, 1.0]"), "`goal`"),
-        (SCENARIO.replace("[[0.6, 1], [0.8, -1]]", "[[0.6, 1]]"), "`dynamic`"),
+        (
+            SCENARIO.replace("[[0.6, 1], [0.8, -1]]", "[[0.6, 1]]"),
+            "`dynamic`",
+        ),
         (SCENARIO.replace("[0.8, -1]", "[0.8, 0]"), "`dynamic`"),
-        (SCENARIO.replace("[0, -1], [0, -1]", "[0, -1], [0, \"left\"]"), "`actions[5][1]`"),
-        (SCENARIO.replace("\"noise\": 0.015", "\"noise\": -0.1"), "`noise`"),
+        (
+            SCENARIO.replace("[0, -1], [0, -1]", "[0, -1], [0, \"left\"]"),
+            "`actions[5][1]`",
+        ),
+        (
+            SCENARIO.replace("\"noise\": 0.015", "\"noise\": -0.1"),
+            "`noise`",
+        ),
         (SCENARIO.replace("\"seed\"", "\"speed\""), "`speed`"),
         ("{not json".to_string(), "`scenario`"),
     ];
@@ -142,7 +186,11 @@ fn bad_scenarios_exit_2_and_name_the_field() {
         let path = write(&dir, &format!("bad{i}.json"), text);
         let o = navsim(&["replay", &path]);
         assert_eq!(o.status.code(), Some(2), "case {i}");
-        assert!(stderr(&o).contains(field), "case {i}: expected {field} in {}", stderr(&o));
+        assert!(
+            stderr(&o).contains(field),
+            "case {i}: expected {field} in {}",
+            stderr(&o)
+        );
         assert!(o.stdout.is_empty());
     }
     let o = navsim(&["replay", "/nonexistent/scenario.json"]);
@@ -171,7 +219,9 @@ fn bad_config_files_exit_2_and_name_the_key() {
 
 #[test]
 fn bench_json_reports_steps_per_second() {
-    let o = navsim(&["bench", "--env", "4", "--envs", "8", "--steps", "20000", "--json"]);
+    let o = navsim(&[
+        "bench", "--env", "4", "--envs", "8", "--steps", "20000", "--json",
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let v: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
     assert_eq!(v["env"], 4);
@@ -184,11 +234,24 @@ fn bench_json_reports_steps_per_second() {
 
 #[test]
 fn eval_prints_table4_figures() {
-    let o = navsim(&["eval", "--controller", "baseline", "--env", "1", "--episodes", "20", "--json"]);
+    let o = navsim(&[
+        "eval",
+        "--controller",
+        "baseline",
+        "--env",
+        "1",
+        "--episodes",
+        "20",
+        "--json",
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let v: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
     let t = &v["table4"];
-    let (c, a, to) = (t["crashed"].as_i64().unwrap(), t["arrived"].as_i64().unwrap(), t["timeouts"].as_i64().unwrap());
+    let (c, a, to) = (
+        t["crashed"].as_i64().unwrap(),
+        t["arrived"].as_i64().unwrap(),
+        t["timeouts"].as_i64().unwrap(),
+    );
     assert_eq!(c + a + to, 20);
     assert_eq!(t["score"].as_i64().unwrap(), a - c);
     assert!(a > 0, "the baseline reaches some goals in Env 1");
@@ -196,13 +259,28 @@ fn eval_prints_table4_figures() {
     assert!(at["min"].as_f64().unwrap() <= at["median"].as_f64().unwrap());
     assert!(at["median"].as_f64().unwrap() <= at["max"].as_f64().unwrap());
     // Multi-robot: one summary per robot per episode.
-    let o = navsim(&["eval", "--env", "4", "--episodes", "5", "--robots", "2", "--json"]);
+    let o = navsim(&[
+        "eval",
+        "--env",
+        "4",
+        "--episodes",
+        "5",
+        "--robots",
+        "2",
+        "--json",
+    ]);
     let v: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
     assert_eq!(v["table4"]["episodes"], 10);
     // Text output names the figures.
     let o = navsim(&["eval", "--env", "2", "--episodes", "3"]);
     let text = stdout(&o);
-    for needle in ["crashed", "arrived", "score", "arrival time (s)", "distance (m)"] {
+    for needle in [
+        "crashed",
+        "arrived",
+        "score",
+        "arrival time (s)",
+        "distance (m)",
+    ] {
         assert!(text.contains(needle), "{needle} in {text}");
     }
 }
@@ -211,15 +289,37 @@ fn eval_prints_table4_figures() {
 fn render_writes_png_and_svg() {
     let dir = temp_dir("render");
     let stem = dir.join("env4");
-    let o = navsim(&["render", "--controller", "baseline", "--env", "4", "--seed", "3", "--out", stem.to_str().unwrap()]);
+    let o = navsim(&[
+        "render",
+        "--controller",
+        "baseline",
+        "--env",
+        "4",
+        "--seed",
+        "3",
+        "--out",
+        stem.to_str().unwrap(),
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let png = std::fs::read(stem.with_extension("png")).unwrap();
     assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
-    assert!(png.len() > 20_000, "a real figure, not an empty canvas: {} bytes", png.len());
+    assert!(
+        png.len() > 20_000,
+        "a real figure, not an empty canvas: {} bytes",
+        png.len()
+    );
     let svg = std::fs::read_to_string(stem.with_extension("svg")).unwrap();
-    assert!(svg.starts_with("<svg") && svg.contains("Sensor signals") && svg.contains("robot path"));
+    assert!(
+        svg.starts_with("<svg") && svg.contains("Sensor signals") && svg.contains("robot path")
+    );
     let scenario = write(&dir, "s.json", SCENARIO);
-    let o = navsim(&["render", "--scenario", &scenario, "--out", dir.join("scn").to_str().unwrap()]);
+    let o = navsim(&[
+        "render",
+        "--scenario",
+        &scenario,
+        "--out",
+        dir.join("scn").to_str().unwrap(),
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(dir.join("scn.png").exists() && dir.join("scn.svg").exists());
 }

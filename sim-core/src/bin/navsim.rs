@@ -14,8 +14,8 @@ use std::time::Instant;
 
 use sim_core::render::{FigureGeometry, render_episode};
 use sim_core::{
-    Baseline, EnvKind, EpisodeSummary, FuzzyReward, RewardModel, Scenario, SimConfig, StepBatch, Table4, Trace, VecEnv,
-    World, derive_seed, evaluate, table4,
+    Baseline, EnvKind, EpisodeSummary, FuzzyReward, RewardModel, Scenario, SimConfig, StepBatch,
+    Table4, Trace, VecEnv, World, derive_seed, evaluate, table4,
 };
 
 /// The fuzzynav simulator: the Bingol (2025) navigation world in 2D.
@@ -174,7 +174,9 @@ fn load_config(arg: &ConfigArg) -> Result<SimConfig> {
 }
 
 fn model(cfg: &SimConfig) -> Result<Arc<RewardModel>> {
-    Ok(Arc::new(RewardModel::new(cfg.reward.clone()).map_err(input_err)?))
+    Ok(Arc::new(
+        RewardModel::new(cfg.reward.clone()).map_err(input_err)?,
+    ))
 }
 
 fn env_kind(n: u8) -> EnvKind {
@@ -185,7 +187,12 @@ fn fuzzy(args: FuzzyArgs) -> Result<()> {
     let reward = FuzzyReward::load(&args.spec).map_err(input_err)?;
     let engine = reward.engine();
     let names: Vec<&str> = engine.input_names().collect();
-    let by_name = |want: &str, x: &[f64; 3]| x[["de", "dgamma", "dtheta"].iter().position(|n| *n == want).expect("known input")];
+    let by_name = |want: &str, x: &[f64; 3]| {
+        x[["de", "dgamma", "dtheta"]
+            .iter()
+            .position(|n| *n == want)
+            .expect("known input")]
+    };
     let ordered = |x: [f64; 3]| names.iter().map(|n| by_name(n, &x)).collect::<Vec<f64>>();
     if args.table {
         println!("de\tdgamma\tdtheta\toutput");
@@ -194,7 +201,11 @@ fn fuzzy(args: FuzzyArgs) -> Result<()> {
             println!("{}\t{}\t{}\t{y}", x[0], x[1], x[2]);
         }
     } else {
-        let x = [args.de.expect("clap"), args.dgamma.expect("clap"), args.dtheta.expect("clap")];
+        let x = [
+            args.de.expect("clap"),
+            args.dgamma.expect("clap"),
+            args.dtheta.expect("clap"),
+        ];
         println!("{}", engine.evaluate(&ordered(x)).map_err(input_err)?);
     }
     Ok(())
@@ -218,17 +229,22 @@ struct ReplayLine {
 
 fn read_scenario(path: &Path) -> Result<Scenario> {
     let text = if path == Path::new("-") {
-        std::io::read_to_string(std::io::stdin()).context("reading the scenario from standard input")?
+        std::io::read_to_string(std::io::stdin())
+            .context("reading the scenario from standard input")?
     } else {
-        std::fs::read_to_string(path).map_err(|e| input_err(format!("cannot read scenario `{}`: {e}", path.display())))?
+        std::fs::read_to_string(path)
+            .map_err(|e| input_err(format!("cannot read scenario `{}`: {e}", path.display())))?
     };
     Scenario::from_json(&text).map_err(|e| input_err(format!("scenario `{}`: {e}", path.display())))
 }
 
 fn scenario_world(cfg: &mut SimConfig, scenario: &Scenario) -> Result<World> {
     cfg.world.lidar.noise_std = scenario.noise;
-    let mut world = World::new(Arc::new(cfg.world.clone()), model(cfg)?, scenario.env, 1).map_err(input_err)?;
-    world.reset_to(&scenario.layout, scenario.seed).map_err(|e| input_err(format!("scenario: {e}")))?;
+    let mut world =
+        World::new(Arc::new(cfg.world.clone()), model(cfg)?, scenario.env, 1).map_err(input_err)?;
+    world
+        .reset_to(&scenario.layout, scenario.seed)
+        .map_err(|e| input_err(format!("scenario: {e}")))?;
     Ok(world)
 }
 
@@ -278,12 +294,21 @@ fn bench(args: BenchArgs) -> Result<()> {
     let mut cfg = load_config(&args.config)?;
     if let Some(n) = args.noise {
         if !(n.is_finite() && n >= 0.0) {
-            return Err(input_err(format!("--noise must be a finite σ ≥ 0 m, got {n}")));
+            return Err(input_err(format!(
+                "--noise must be a finite σ ≥ 0 m, got {n}"
+            )));
         }
         cfg.world.lidar.noise_std = n;
     }
     let n = args.envs as usize;
-    let mut envs = VecEnv::new(Arc::new(cfg.world.clone()), model(&cfg)?, env_kind(args.env), n, args.seed).map_err(input_err)?;
+    let mut envs = VecEnv::new(
+        Arc::new(cfg.world.clone()),
+        model(&cfg)?,
+        env_kind(args.env),
+        n,
+        args.seed,
+    )
+    .map_err(input_err)?;
     let iterations = args.steps.div_ceil(args.envs);
     let mut rng = Pcg64Mcg::seed_from_u64(derive_seed(args.seed, u64::MAX));
     let mut actions = vec![[0.0f32; 2]; n];
@@ -292,7 +317,10 @@ fn bench(args: BenchArgs) -> Result<()> {
     let start = Instant::now();
     for _ in 0..iterations {
         for a in actions.iter_mut() {
-            *a = [rng.random::<f32>() * 2.0 - 1.0, rng.random::<f32>() * 2.0 - 1.0];
+            *a = [
+                rng.random::<f32>() * 2.0 - 1.0,
+                rng.random::<f32>() * 2.0 - 1.0,
+            ];
         }
         envs.step(&actions, &mut batch)?;
         episodes += batch.episodes.len() as u64;
@@ -314,7 +342,13 @@ fn bench(args: BenchArgs) -> Result<()> {
     } else {
         println!(
             "Env {}: {} steps over {} envs in {:.3} s = {:.0} steps/s on one thread (noise σ = {} m, {} episodes)",
-            report.env, report.steps, report.envs, report.seconds, report.steps_per_second, report.noise_std, report.episodes
+            report.env,
+            report.steps,
+            report.envs,
+            report.seconds,
+            report.steps_per_second,
+            report.noise_std,
+            report.episodes
         );
     }
     Ok(())
@@ -328,15 +362,30 @@ fn render(args: RenderArgs) -> Result<()> {
             let mut world = scenario_world(&mut cfg, &scenario)?;
             let mut actions = scenario.actions.iter();
             let trace = Trace::record(&mut world, |_| actions.next().copied());
-            (trace, format!("Env {} — scenario {}", scenario.env.number(), path.display()))
+            (
+                trace,
+                format!(
+                    "Env {} — scenario {}",
+                    scenario.env.number(),
+                    path.display()
+                ),
+            )
         }
         None => {
             let env = env_kind(args.env);
-            let mut world = World::new(Arc::new(cfg.world.clone()), model(&cfg)?, env, 1).map_err(input_err)?;
+            let mut world =
+                World::new(Arc::new(cfg.world.clone()), model(&cfg)?, env, 1).map_err(input_err)?;
             world.reset(&mut Pcg64Mcg::seed_from_u64(derive_seed(args.seed, 0)))?;
             let baseline = Baseline::default();
             let trace = Trace::record(&mut world, |s| Some(baseline.act(s)));
-            (trace, format!("Env {} — baseline controller, seed {}", env.number(), args.seed))
+            (
+                trace,
+                format!(
+                    "Env {} — baseline controller, seed {}",
+                    env.number(),
+                    args.seed
+                ),
+            )
         }
     };
     let geometry = FigureGeometry {
@@ -345,7 +394,11 @@ fn render(args: RenderArgs) -> Result<()> {
         body_radius: cfg.world.robot.body_radius,
         saturation: cfg.world.lidar.saturation,
     };
-    let title = format!("{title}: {} after {} steps", trace.outcome().as_str(), trace.steps.len());
+    let title = format!(
+        "{title}: {} after {} steps",
+        trace.outcome().as_str(),
+        trace.steps.len()
+    );
     let (png, svg) = render_episode(&trace, &geometry, &title, &args.out)?;
     println!("{}\n{}", png.display(), svg.display());
     Ok(())
@@ -364,19 +417,32 @@ struct EvalReport {
 
 fn print_table4(r: &EvalReport) {
     let t = &r.table4;
-    println!("Table 4 — {} controller, Env {}, {} episode(s) × {} robot(s), seed {}", r.controller, r.env, r.episodes, r.robots, r.seed);
+    println!(
+        "Table 4 — {} controller, Env {}, {} episode(s) × {} robot(s), seed {}",
+        r.controller, r.env, r.episodes, r.robots, r.seed
+    );
     println!("  crashed  {:>4}", t.crashed);
     println!("  arrived  {:>4}", t.arrived);
     println!("  timeout  {:>4}", t.timeouts);
     println!("  score    {:>4}", t.score);
-    for (name, m) in [("arrival time (s)", t.arrival_time), ("distance (m)", t.distance)] {
+    for (name, m) in [
+        ("arrival time (s)", t.arrival_time),
+        ("distance (m)", t.distance),
+    ] {
         match m {
-            Some(m) => println!("  {name:<17} min {:.2}  max {:.2}  median {:.2}", m.min, m.max, m.median),
+            Some(m) => println!(
+                "  {name:<17} min {:.2}  max {:.2}  median {:.2}",
+                m.min, m.max, m.median
+            ),
             None => println!("  {name:<17} — (no arrivals)"),
         }
     }
     if !r.crash_causes.is_empty() {
-        let causes: Vec<String> = r.crash_causes.iter().map(|(k, v)| format!("{k} {v}")).collect();
+        let causes: Vec<String> = r
+            .crash_causes
+            .iter()
+            .map(|(k, v)| format!("{k} {v}"))
+            .collect();
         println!("  crash causes: {}", causes.join(", "));
     }
 }
@@ -384,11 +450,20 @@ fn print_table4(r: &EvalReport) {
 fn eval(args: EvalArgs) -> Result<()> {
     let cfg = load_config(&args.config)?;
     let env = env_kind(args.env);
-    let mut world = World::new(Arc::new(cfg.world.clone()), model(&cfg)?, env, args.robots as usize).map_err(input_err)?;
+    let mut world = World::new(
+        Arc::new(cfg.world.clone()),
+        model(&cfg)?,
+        env,
+        args.robots as usize,
+    )
+    .map_err(input_err)?;
     let episodes: Vec<EpisodeSummary> = match args.controller {
         Controller::Baseline => {
             let baseline = Baseline::default();
-            evaluate(&mut world, args.episodes as usize, args.seed, |s| baseline.act(s)).map_err(input_err)?
+            evaluate(&mut world, args.episodes as usize, args.seed, |s| {
+                baseline.act(s)
+            })
+            .map_err(input_err)?
         }
     };
     let mut crash_causes = BTreeMap::new();
