@@ -933,6 +933,90 @@ mod tests {
     }
 
     #[test]
+    fn sectors_measure_from_the_lidar_origin_behind_the_pose() {
+        // Heading +y; static obstacle straight ahead at the start–goal midpoint (0, 1.5):
+        // its surface is 1.3 m from the pose — too far — so put the goal close instead and
+        // check each sector with the obstacle at 0.4 m from the *LiDAR* (0.032 m behind).
+        let mut w = world(EnvKind::Env1, 0.0);
+        let heading = PI / 2.0;
+        for (sector, body_angle) in [
+            (0usize, 0.75 * PI),
+            (1, 0.25 * PI),
+            (2, -0.25 * PI),
+            (3, -0.75 * PI),
+        ] {
+            // Place the obstacle centre 0.6 m from the LiDAR origin in the sector's middle
+            // direction; the start–goal midpoint must land there, so goal = 2·centre − start.
+            let lidar = Vec2::new(0.0, -0.032);
+            let dir = Vec2::new((heading + body_angle).cos(), (heading + body_angle).sin());
+            let centre = lidar + dir * 0.6;
+            let goal = centre * 2.0;
+            w.reset_to(&layout(Pose::new(0.0, 0.0, heading), goal, vec![]), 0)
+                .unwrap();
+            let s = w.robots()[0].sectors;
+            for (i, v) in s.iter().enumerate() {
+                if i == sector {
+                    assert!((v - 0.4).abs() < 2e-4, "sector {i}: {v}");
+                } else {
+                    assert_eq!(*v, 0.5, "sector {i} while testing {sector}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn walls_show_in_every_sector() {
+        // The LiDAR 0.4 m from the wall x = 4, turned so the wall's normal points at each
+        // sector's middle in turn (body angles 135°, 45°, −45°, −135°). Within saturation the
+        // wall spans ±acos(0.4/0.5) = ±36.9° around the normal: one sector only. The nearest
+        // beam is 0.5° off the normal, so the sector reads 0.4 / cos(0.5°).
+        let mut w = world(EnvKind::Env1, 0.0);
+        for (sector, middle) in [
+            (0usize, 0.75 * PI),
+            (1, 0.25 * PI),
+            (2, -0.25 * PI),
+            (3, -0.75 * PI),
+        ] {
+            let heading = wrap_angle(-middle);
+            let start = Pose::new(3.6 + 0.032 * heading.cos(), 0.032 * heading.sin(), heading);
+            w.reset_to(&layout(start, Vec2::new(-3.0, 0.0), vec![]), 0)
+                .unwrap();
+            let s = w.robots()[0].sectors;
+            let want = 0.4 / (PI / 360.0).cos();
+            for (i, v) in s.iter().enumerate() {
+                if i == sector {
+                    assert!((v - want).abs() < 1e-4, "sector {i}: {v} vs {want}");
+                } else {
+                    assert_eq!(*v, 0.5, "sector {i} while testing {sector}: {s:?}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_crash_on_the_last_step_is_a_crash_not_a_timeout() {
+        let cfg = WorldConfig {
+            max_steps: 3,
+            ..WorldConfig::default()
+        };
+        let rewards = Arc::new(RewardModel::new(RewardConfig::default()).unwrap());
+        let mut w = World::new(Arc::new(cfg), rewards, EnvKind::Env1, 1).unwrap();
+        // Centre distance 0.3075 m to the static obstacle (contact below 0.305): standing
+        // still is safe; the first move on the last step touches it.
+        w.reset_to(
+            &layout(Pose::new(-0.3075, 0.0, 0.0), Vec2::new(0.3075, 0.0), vec![]),
+            0,
+        )
+        .unwrap();
+        let mut out = [StepInfo::default()];
+        w.step(&[[0.0, 0.0]], &mut out);
+        w.step(&[[0.0, 0.0]], &mut out);
+        assert_eq!(out[0].outcome, Outcome::Running);
+        w.step(&[[1.0, 0.0]], &mut out);
+        assert_eq!(out[0].outcome, Outcome::Crashed, "{:?}", out[0]);
+    }
+
+    #[test]
     fn dynamic_obstacles_follow_eq_1_2() {
         let mut w = world(EnvKind::Env4, 0.0);
         let dynamic = vec![
