@@ -1,0 +1,111 @@
+//! The in-process transport: a bounded queue of chunks to the learner and a "newest policy"
+//! slot back. Used by single-process training and by tests; the actor loop cannot tell it
+//! from the network transports.
+
+use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError, sync_channel};
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::Duration;
+
+use crate::{PolicyUpdate, Transport, TransportError};
+
+#[derive(Default)]
+struct Slot {
+    latest: Option<PolicyUpdate>,
+    closed: bool,
+}
+
+type Shared = Arc<(Mutex<Slot>, Condvar)>;
+
+/// The actor's end.
+pub struct InProcess {
+    chunks: SyncSender<proto::RolloutChunk>,
+    policy: Shared,
+    seen: Option<u64>,
+}
+
+/// The learner's end: receives chunks from any number of actors, publishes policies to all.
+pub struct LearnerEnd {
+    chunks: Receiver<proto::RolloutChunk>,
+    sender: SyncSender<proto::RolloutChunk>,
+    policy: Shared,
+}
+
+/// A learner end with a chunk queue of `capacity` (bounded: a full queue makes actors wait).
+pub fn in_process(capacity: usize) -> LearnerEnd {
+    let (sender, chunks) = sync_channel(capacity.max(1));
+    LearnerEnd { chunks, sender, policy: Arc::new((Mutex::new(Slot::default()), Condvar::new())) }
+}
+
+impl LearnerEnd {
+    /// A new actor end connected to this learner.
+    pub fn connect(&self) -> InProcess {
+        InProcess { chunks: self.sender.clone(), policy: self.policy.clone(), seen: None }
+    }
+
+    /// Publishes a policy to every actor (replacing any they have not picked up yet).
+    pub fn publish(&self, update: PolicyUpdate) {
+        let (lock, cvar) = &*self.policy;
+        lock.lock().expect("policy slot").latest = Some(update);
+        cvar.notify_all();
+    }
+
+    /// The next chunk, waiting up to `timeout`; None on timeout or when every actor is gone.
+    pub fn recv_timeout(&self, timeout: Duration) -> Option<proto::RolloutChunk> {
+        match self.chunks.recv_timeout(timeout) {
+            Ok(c) => Some(c),
+            Err(RecvTimeoutError::Timeout | RecvTimeoutError::Disconnected) => None,
+        }
+    }
+
+    /// Tells every actor to stop: their next wait or send fails with `Disconnected`.
+    pub fn close(&self) {
+        let (lock, cvar) = &*self.policy;
+        lock.lock().expect("policy slot").closed = true;
+        cvar.notify_all();
+        // Unblock actors waiting on a full queue.
+        while self.chunks.try_recv().is_ok() {}
+    }
+}
+
+impl Transport for InProcess {
+    fn send(&mut self, chunk: proto::RolloutChunk) -> Result<(), TransportError> {
+        let mut chunk = chunk;
+        loop {
+            if self.policy.0.lock().expect("policy slot").closed {
+                return Err(TransportError::Disconnected);
+            }
+            match self.chunks.try_send(chunk) {
+                Ok(()) => return Ok(()),
+                Err(TrySendError::Disconnected(_)) => return Err(TransportError::Disconnected),
+                Err(TrySendError::Full(c)) => {
+                    chunk = c;
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+            }
+        }
+    }
+
+    fn try_policy(&mut self) -> Option<PolicyUpdate> {
+        let update = {
+            let slot = self.policy.0.lock().expect("policy slot");
+            slot.latest.clone().filter(|p| self.seen.is_none_or(|s| p.version > s))?
+        };
+        self.seen = Some(update.version);
+        Some(update)
+    }
+
+    fn wait_policy(&mut self, version: Option<u64>) -> Result<PolicyUpdate, TransportError> {
+        let (lock, cvar) = &*self.policy;
+        let mut slot = lock.lock().expect("policy slot");
+        loop {
+            if slot.closed {
+                return Err(TransportError::Disconnected);
+            }
+            if let Some(p) = slot.latest.as_ref().filter(|p| version.is_none_or(|v| p.version > v)) {
+                self.seen = Some(p.version);
+                return Ok(p.clone());
+            }
+            slot = cvar.wait_timeout(slot, Duration::from_millis(50)).expect("policy slot").0;
+        }
+    }
+}

@@ -1,0 +1,50 @@
+//! # actor — simulators, batched inference and rollout chunks
+//!
+//! An actor holds N environments ([`sim_core::VecEnv`]) and the newest policy it has seen.
+//! It steps all N with one batched forward pass on a non-autodiff device, samples actions
+//! from the Gaussian policy, and every H steps sends a [`proto::RolloutChunk`] through a
+//! [`Transport`]. The loop is the same whatever the transport: the in-process channel here,
+//! shared memory and gRPC in the transports issue.
+//!
+//! It knows nothing of PPO or of serving.
+
+#![warn(missing_docs)]
+
+pub mod channel;
+pub mod rollout;
+
+pub use channel::{InProcess, LearnerEnd, in_process};
+pub use rollout::{ActorConfig, ActorLoop, LoadedPolicy};
+
+use std::sync::Arc;
+use thiserror::Error;
+
+/// Why a transport could not carry a message.
+#[derive(Debug, Error, PartialEq, Eq)]
+pub enum TransportError {
+    /// The learner is gone (its end was dropped); the actor stops or reconnects.
+    #[error("the learner has disconnected")]
+    Disconnected,
+}
+
+/// A new policy as a transport delivers it: the version and the encoded blob.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct PolicyUpdate {
+    /// Policy version.
+    pub version: u64,
+    /// Encoded [`policy::PolicyBlob`].
+    pub blob: Arc<Vec<u8>>,
+}
+
+/// The actor's side of a connection to the learner.
+pub trait Transport: Send {
+    /// Sends one chunk. May wait while the learner's queue is full (backpressure); fails
+    /// only when the learner is gone.
+    fn send(&mut self, chunk: proto::RolloutChunk) -> Result<(), TransportError>;
+
+    /// The newest policy published since the last call, if any; never waits.
+    fn try_policy(&mut self) -> Option<PolicyUpdate>;
+
+    /// Waits for a policy newer than `version`; fails when the learner is gone.
+    fn wait_policy(&mut self, version: Option<u64>) -> Result<PolicyUpdate, TransportError>;
+}

@@ -1,0 +1,213 @@
+//! The actor loop: collect H steps of N environments with the current policy, send the
+//! chunk, pick up newer policies between chunks.
+
+use burn::tensor::{Tensor, TensorData};
+use rand::SeedableRng;
+use rand_distr::{Distribution, StandardNormal};
+use rand_pcg::Pcg64Mcg;
+use std::sync::Arc;
+
+use policy::{Actor, Device, ObsNormalizer, PolicyBlob, PolicyError, gaussian};
+use proto::{EpisodeOutcome, EpisodeReport, FORMAT_VERSION, RolloutChunk};
+use sim_core::{ACTION_DIM, ConfigError, EnvKind, Outcome, RewardModel, STATE_DIM, StepBatch, VecEnv, WorldConfig};
+
+use crate::{PolicyUpdate, Transport, TransportError};
+
+/// What an actor runs.
+#[derive(Clone, Debug)]
+pub struct ActorConfig {
+    /// This actor's id (unique per learner).
+    pub actor_id: u32,
+    /// Environment 1–4.
+    pub env: EnvKind,
+    /// Environments stepped together (N).
+    pub envs: usize,
+    /// Steps per environment per chunk (H).
+    pub horizon: usize,
+    /// Seed of the environments and of action sampling.
+    pub seed: u64,
+    /// Wait for a newer policy after every chunk (on-policy and deterministic); otherwise
+    /// keep collecting with the newest policy seen.
+    pub synchronous: bool,
+}
+
+/// A policy ready for inference: actor network on a non-autodiff device and its normaliser.
+pub struct LoadedPolicy {
+    /// The network.
+    pub actor: Actor,
+    /// Its observation normaliser.
+    pub normalizer: ObsNormalizer,
+    /// Its version.
+    pub version: u64,
+    log_std: Vec<f32>,
+}
+
+impl LoadedPolicy {
+    /// Decodes and loads an encoded blob onto `device`.
+    pub fn from_blob(bytes: &[u8], device: &Device) -> Result<Self, PolicyError> {
+        let blob = PolicyBlob::decode(bytes)?;
+        let actor = blob.actor(device)?;
+        let log_std = actor.log_std().into_data().try_to_vec::<f32>().map_err(|e| PolicyError::Record(format!("{e:?}")))?;
+        Ok(Self { actor, normalizer: blob.header.normalizer, version: blob.header.version, log_std })
+    }
+
+    /// Action means for raw observations [n, 11] (normalised here), [n, 2].
+    pub fn means(&self, raw: &[f32], device: &Device) -> Vec<f32> {
+        let n = raw.len() / STATE_DIM;
+        let mut norm = vec![0.0; raw.len()];
+        self.normalizer.normalize(raw, &mut norm);
+        let obs = Tensor::<2>::from_data(TensorData::new(norm, [n, STATE_DIM]), device);
+        self.actor.forward(obs).into_data().try_to_vec::<f32>().expect("f32 means")
+    }
+
+    /// The state-independent log-std [2].
+    pub fn log_std(&self) -> &[f32] {
+        &self.log_std
+    }
+}
+
+/// The running actor: its environments, its policy and its RNG.
+pub struct ActorLoop {
+    cfg: ActorConfig,
+    envs: VecEnv,
+    policy: LoadedPolicy,
+    device: Device,
+    rng: Pcg64Mcg,
+    batch: StepBatch,
+    obs: Vec<f32>,
+    sequence: u64,
+}
+
+/// Why the actor loop stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum ActorError {
+    /// The transport failed.
+    #[error(transparent)]
+    Transport(#[from] TransportError),
+    /// A policy blob could not be loaded.
+    #[error(transparent)]
+    Policy(#[from] PolicyError),
+    /// The world config was refused.
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+}
+
+fn report(e: &sim_core::EpisodeSummary) -> EpisodeReport {
+    EpisodeReport {
+        env: e.env.number(),
+        outcome: match e.outcome {
+            Outcome::Arrived => EpisodeOutcome::Arrived,
+            Outcome::Crashed => EpisodeOutcome::Crashed,
+            Outcome::Timeout | Outcome::Running => EpisodeOutcome::Timeout,
+        },
+        crash_cause: e.crash_cause.map(|c| c.as_str().to_string()),
+        episode_return: e.episode_return,
+        length: e.length,
+        arrival_time: e.arrival_time,
+        distance_travelled: e.distance_travelled,
+    }
+}
+
+impl ActorLoop {
+    /// Builds the environments and loads the first policy (waiting for it).
+    pub fn new(
+        cfg: ActorConfig,
+        world: Arc<WorldConfig>,
+        rewards: Arc<RewardModel>,
+        transport: &mut dyn Transport,
+        device: Device,
+    ) -> Result<Self, ActorError> {
+        let envs = VecEnv::new(world, rewards, cfg.env, cfg.envs, cfg.seed)?;
+        let first = transport.wait_policy(None)?;
+        let policy = LoadedPolicy::from_blob(&first.blob, &device)?;
+        let mut obs = Vec::new();
+        envs.observations(&mut obs);
+        let rng = Pcg64Mcg::seed_from_u64(sim_core::derive_seed(cfg.seed, 0xAC7));
+        Ok(Self { cfg, envs, policy, device, rng, batch: StepBatch::default(), obs, sequence: 0 })
+    }
+
+    /// The version of the policy in use.
+    pub fn policy_version(&self) -> u64 {
+        self.policy.version
+    }
+
+    fn adopt(&mut self, update: PolicyUpdate) -> Result<(), ActorError> {
+        if update.version != self.policy.version {
+            self.policy = LoadedPolicy::from_blob(&update.blob, &self.device)?;
+        }
+        Ok(())
+    }
+
+    /// Collects one chunk of H steps with the current policy.
+    pub fn collect(&mut self) -> Result<RolloutChunk, ActorError> {
+        let (n, h) = (self.cfg.envs, self.cfg.horizon);
+        let mut chunk = RolloutChunk {
+            format_version: FORMAT_VERSION,
+            actor_id: self.cfg.actor_id,
+            sequence: self.sequence,
+            policy_version: self.policy.version,
+            num_envs: n as u32,
+            horizon: h as u32,
+            obs_dim: STATE_DIM as u32,
+            action_dim: ACTION_DIM as u32,
+            observations: Vec::with_capacity(n * h * STATE_DIM),
+            actions: Vec::with_capacity(n * h * ACTION_DIM),
+            log_probs: Vec::with_capacity(n * h),
+            rewards: Vec::with_capacity(n * h),
+            terminated: Vec::with_capacity(n * h),
+            truncated: Vec::with_capacity(n * h),
+            truncation_index: Vec::new(),
+            truncation_observations: Vec::new(),
+            last_observations: Vec::new(),
+            episodes: Vec::new(),
+        };
+        let log_std = self.policy.log_std().to_vec();
+        let mut actions = vec![[0.0f32; ACTION_DIM]; n];
+        for t in 0..h {
+            let means = self.policy.means(&self.obs, &self.device);
+            for (i, a) in actions.iter_mut().enumerate() {
+                let m = &means[i * ACTION_DIM..(i + 1) * ACTION_DIM];
+                for (d, slot) in a.iter_mut().enumerate() {
+                    let eps: f32 = StandardNormal.sample(&mut self.rng);
+                    *slot = m[d] + log_std[d].exp() * eps;
+                }
+                chunk.log_probs.push(gaussian::log_prob_f32(m, &log_std, a));
+                chunk.actions.extend_from_slice(a);
+            }
+            chunk.observations.extend_from_slice(&self.obs);
+            self.envs.step(&actions, &mut self.batch)?;
+            chunk.rewards.extend_from_slice(&self.batch.rewards);
+            for i in 0..n {
+                chunk.terminated.push(self.batch.terminated[i] as u8);
+                chunk.truncated.push(self.batch.truncated[i] as u8);
+                if self.batch.truncated[i] {
+                    chunk.truncation_index.push((t * n + i) as u32);
+                    chunk.truncation_observations.extend_from_slice(&self.batch.final_observations[i * STATE_DIM..(i + 1) * STATE_DIM]);
+                }
+            }
+            chunk.episodes.extend(self.batch.episodes.iter().map(report));
+            self.obs.copy_from_slice(&self.batch.observations);
+        }
+        chunk.last_observations = self.obs.clone();
+        self.sequence += 1;
+        Ok(chunk)
+    }
+
+    /// Runs until the transport disconnects: collect, send, pick up the next policy.
+    pub fn run(&mut self, transport: &mut dyn Transport) -> Result<(), ActorError> {
+        loop {
+            let chunk = self.collect()?;
+            let used = chunk.policy_version;
+            match transport.send(chunk) {
+                Ok(()) => {}
+                Err(TransportError::Disconnected) => return Ok(()),
+            }
+            let next = if self.cfg.synchronous { Some(transport.wait_policy(Some(used))) } else { transport.try_policy().map(Ok) };
+            match next {
+                Some(Ok(update)) => self.adopt(update)?,
+                Some(Err(TransportError::Disconnected)) => return Ok(()),
+                None => {}
+            }
+        }
+    }
+}

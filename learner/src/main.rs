@@ -1,0 +1,252 @@
+//! `learner` — train a navigation policy with PPO and evaluate it.
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use actor::LoadedPolicy;
+use learner::{TrainConfig, Trainer};
+use policy::Device;
+use sim_core::{EnvKind, RewardKind, RewardModel, SimConfig, World, evaluate, table4};
+
+/// fuzzynav's learner: PPO on the paper's navigation task.
+#[derive(Parser)]
+#[command(name = "learner", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Train a policy (one command, local actors, no external services).
+    Train(TrainArgs),
+    /// Evaluate a trained policy with the paper's Table 4 (deterministic mean actions).
+    Eval(EvalArgs),
+}
+
+#[derive(Args)]
+struct TrainArgs {
+    /// Run config (TOML: the keys of `TrainConfig`, with [ppo] and [sim.world]/[sim.reward]).
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// Environment 1–4.
+    #[arg(long, value_parser = clap::value_parser!(u8).range(1..=4))]
+    env: Option<u8>,
+    /// Training reward.
+    #[arg(long, value_parser = ["fuzzy", "classic"])]
+    reward: Option<String>,
+    /// Classic reward coefficients α1,α2,α3.
+    #[arg(long, value_name = "A1,A2,A3")]
+    alpha: Option<String>,
+    /// Fuzzy spec: `paper`, `strict` or a TOML file.
+    #[arg(long)]
+    fuzzy: Option<String>,
+    /// Stop after this many episodes.
+    #[arg(long)]
+    episodes: Option<u64>,
+    /// Stop after this many environment steps.
+    #[arg(long)]
+    steps: Option<u64>,
+    /// Network preset: `cpu`, `paper` or widths like `128,128`.
+    #[arg(long)]
+    preset: Option<String>,
+    /// Actor threads.
+    #[arg(long)]
+    actors: Option<usize>,
+    /// Environments per actor.
+    #[arg(long)]
+    envs_per_actor: Option<usize>,
+    /// Steps per environment per update.
+    #[arg(long)]
+    horizon: Option<usize>,
+    /// Seed.
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Run directory (default: runs/env<E>-<reward>-seed<S>).
+    #[arg(long)]
+    run_dir: Option<PathBuf>,
+    /// No progress bar (log lines instead).
+    #[arg(long)]
+    quiet: bool,
+}
+
+#[derive(Args)]
+struct EvalArgs {
+    /// A policy blob, or a run directory holding `policy.blob`.
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Environment 1–4.
+    #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u8).range(1..=4))]
+    env: u8,
+    /// Test episodes.
+    #[arg(long, default_value_t = 100)]
+    episodes: usize,
+    /// Robots per world (multi-robot test when > 1).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=16))]
+    robots: u64,
+    /// Seed of the test layouts (distinct from training seeds).
+    #[arg(long, default_value_t = 1_000_000)]
+    seed: u64,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+fn resolve(args: &TrainArgs) -> Result<TrainConfig> {
+    let mut cfg = match &args.config {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            toml::from_str(&text).with_context(|| format!("config {}", p.display()))?
+        }
+        None => TrainConfig::default(),
+    };
+    if let Some(e) = args.env {
+        cfg.env = e;
+    }
+    if let Some(r) = &args.reward {
+        cfg.sim.reward.kind = if r == "classic" { RewardKind::Classic } else { RewardKind::Fuzzy };
+    }
+    if let Some(a) = &args.alpha {
+        let v: Vec<f32> = a.split(',').map(|x| x.trim().parse::<f32>()).collect::<Result<_, _>>().context("--alpha: three numbers a1,a2,a3")?;
+        let [a1, a2, a3] = v[..] else { bail!("--alpha: expected three numbers, got {}", v.len()) };
+        cfg.sim.reward.alpha = [a1, a2, a3];
+    }
+    if let Some(f) = &args.fuzzy {
+        cfg.sim.reward.fuzzy = f.clone();
+    }
+    if args.episodes.is_some() || args.steps.is_some() {
+        cfg.episodes = args.episodes;
+        cfg.steps = args.steps;
+    }
+    macro_rules! set {
+        ($($f:ident),*) => { $(if let Some(v) = &args.$f { cfg.$f = v.clone(); })* };
+    }
+    set!(preset, actors, envs_per_actor, horizon, seed);
+    Ok(cfg)
+}
+
+fn reward_name(cfg: &TrainConfig) -> &'static str {
+    match cfg.sim.reward.kind {
+        RewardKind::Fuzzy => "fuzzy",
+        RewardKind::Classic => "classic",
+    }
+}
+
+fn train(args: TrainArgs) -> Result<()> {
+    let cfg = resolve(&args)?;
+    let dir = args.run_dir.clone().unwrap_or_else(|| PathBuf::from(format!("runs/env{}-{}-seed{}", cfg.env, reward_name(&cfg), cfg.seed)));
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    std::fs::write(dir.join("config.toml"), toml::to_string(&cfg)?)?;
+    let mut trainer = Trainer::new(cfg.clone())?;
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        ctrlc::set_handler(move || stop.store(true, Ordering::Relaxed)).context("installing the Ctrl-C handler")?;
+    }
+    let target = cfg.episodes.unwrap_or(0);
+    let bar = if args.quiet { ProgressBar::hidden() } else { ProgressBar::new(target) };
+    bar.set_style(ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} episodes  {msg}")?.progress_chars("=> "));
+    let mut updates = std::io::BufWriter::new(std::fs::File::create(dir.join("updates.jsonl"))?);
+    let quiet = args.quiet;
+    let summary = trainer.run(&stop, |p| {
+        let msg = format!(
+            "{:.0} steps/s  arrive {:.0}%  crash {:.0}%  S_L100 {}  v{}",
+            p.steps_per_second,
+            100.0 * p.arrival_rate,
+            100.0 * p.crash_rate,
+            p.score_last100,
+            p.version
+        );
+        bar.set_position(p.episodes.min(target.max(p.episodes)));
+        bar.set_message(msg.clone());
+        if quiet && p.version % 10 == 0 {
+            eprintln!("episodes {}  {msg}", p.episodes);
+        }
+        let _ = serde_json::to_writer(&mut updates, p).map(|_| updates.write_all(b"\n"));
+    })?;
+    bar.finish();
+    updates.flush()?;
+    let mut csv = std::io::BufWriter::new(std::fs::File::create(dir.join("episodes.csv"))?);
+    writeln!(csv, "episode,env,outcome,crash_cause,return,length,arrival_time,distance")?;
+    for (i, e) in trainer.episodes().iter().enumerate() {
+        let outcome = serde_json::to_value(e.outcome)?;
+        writeln!(
+            csv,
+            "{},{},{},{},{},{},{},{}",
+            i + 1,
+            e.env,
+            outcome.as_str().unwrap_or(""),
+            e.crash_cause.as_deref().unwrap_or(""),
+            e.episode_return,
+            e.length,
+            e.arrival_time.map_or(String::new(), |t| t.to_string()),
+            e.distance_travelled
+        )?;
+    }
+    csv.flush()?;
+    std::fs::write(dir.join("policy.blob"), trainer.policy_blob())?;
+    std::fs::write(dir.join("summary.json"), serde_json::to_string_pretty(&summary)?)?;
+    let t = &summary.table3;
+    println!("run {} — Env {}, {} reward, {} episodes, {} env steps in {:.0} s", dir.display(), cfg.env, reward_name(&cfg), t.episodes, summary.last.env_steps, summary.seconds);
+    println!("Table 3     C     A     S");
+    for (name, c) in [("ALL", t.all), ("L100", t.last), ("Best", t.best)] {
+        println!("  {name:<6} {:>5} {:>5} {:>5}", c.crashes, c.arrivals, c.score);
+    }
+    if t.windows > 0 {
+        println!(
+            "  windows of 100 after the first ({}): C {:.1} ± {:.1}, A {:.1} ± {:.1}, S {:.1} ± {:.1}",
+            t.windows, t.window_crashes.mean, t.window_crashes.sd, t.window_arrivals.mean, t.window_arrivals.sd, t.window_score.mean, t.window_score.sd
+        );
+    }
+    println!("policy: {}", dir.join("policy.blob").display());
+    Ok(())
+}
+
+fn load_policy(path: &Path) -> Result<(LoadedPolicy, Option<TrainConfig>)> {
+    let (blob, cfg) = if path.is_dir() {
+        let cfg = std::fs::read_to_string(path.join("config.toml")).ok().and_then(|t| toml::from_str(&t).ok());
+        (path.join("policy.blob"), cfg)
+    } else {
+        (path.to_path_buf(), None)
+    };
+    let bytes = std::fs::read(&blob).with_context(|| format!("reading {}", blob.display()))?;
+    Ok((LoadedPolicy::from_blob(&bytes, &Device::default()).with_context(|| format!("loading {}", blob.display()))?, cfg))
+}
+
+fn eval(args: EvalArgs) -> Result<()> {
+    let (policy, cfg) = load_policy(&args.checkpoint)?;
+    let sim: SimConfig = cfg.map(|c| c.sim).unwrap_or_default();
+    let device = Device::default();
+    let env = EnvKind::from_number(args.env)?;
+    let mut world = World::new(Arc::new(sim.world.clone()), Arc::new(RewardModel::new(sim.reward.clone())?), env, args.robots as usize)?;
+    let episodes = evaluate(&mut world, args.episodes, args.seed, |s| {
+        let m = policy.means(s, &device);
+        [m[0], m[1]]
+    })?;
+    let t = table4(&episodes);
+    if args.json {
+        println!("{}", serde_json::json!({"env": args.env, "robots": args.robots, "episodes": args.episodes, "policy_version": policy.version, "table4": t}));
+    } else {
+        println!("Table 4 — policy v{}, Env {}, {} episode(s) × {} robot(s)", policy.version, args.env, args.episodes, args.robots);
+        println!("  crashed {}  arrived {}  timeout {}  score {}", t.crashed, t.arrived, t.timeouts, t.score);
+        for (name, m) in [("arrival time (s)", t.arrival_time), ("distance (m)", t.distance)] {
+            match m {
+                Some(m) => println!("  {name:<17} min {:.2}  max {:.2}  median {:.2}", m.min, m.max, m.median),
+                None => println!("  {name:<17} — (no arrivals)"),
+            }
+        }
+    }
+    Ok(())
+}
+
+fn main() -> Result<()> {
+    match Cli::parse().command {
+        Command::Train(a) => train(a),
+        Command::Eval(a) => eval(a),
+    }
+}

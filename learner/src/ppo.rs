@@ -1,0 +1,342 @@
+//! PPO's losses and update (Schulman et al. 2017, Algorithm 1), following CleanRL's
+//! `ppo_continuous_action.py`: clipped surrogate (Eq. 7), clipped value loss, entropy bonus,
+//! per-minibatch advantage normalisation, a global gradient-norm clip over all parameters,
+//! Adam; approx-KL and clip fraction as diagnostics.
+
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::optim::{AdamConfig, GradientsParams, Optimizer};
+use burn::tensor::{Tensor, TensorData};
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_pcg::Pcg64Mcg;
+use serde::{Deserialize, Serialize};
+
+use policy::{ActorCritic, Device, gaussian};
+
+/// PPO hyperparameters (SPEC §10). Paper: ε, γ, learning rate; the rest follows CleanRL.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PpoConfig {
+    /// Clip ε of the surrogate and of the value loss: 0.2 (paper).
+    pub clip_eps: f32,
+    /// Discount γ: 0.99 (paper).
+    pub gamma: f32,
+    /// GAE λ: 0.95.
+    pub gae_lambda: f32,
+    /// Adam learning rate: 1e-4 (paper).
+    pub learning_rate: f64,
+    /// Adam ε: 1e-5.
+    pub adam_eps: f32,
+    /// Epochs over each batch: 10.
+    pub epochs: usize,
+    /// Minibatches per epoch: 32.
+    pub minibatches: usize,
+    /// Value-loss coefficient: 0.5.
+    pub vf_coef: f32,
+    /// Entropy coefficient: 0.
+    pub ent_coef: f32,
+    /// Global gradient-norm clip: 0.5.
+    pub max_grad_norm: f64,
+    /// Clip the value loss around the old values: true.
+    pub clip_value_loss: bool,
+    /// Normalise advantages per minibatch: true.
+    pub norm_adv: bool,
+    /// Stop an update's epochs early when approx-KL exceeds this; none by default.
+    pub target_kl: Option<f64>,
+    /// Clip of the scaled rewards: 10.
+    pub reward_clip: f32,
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        Self {
+            clip_eps: 0.2,
+            gamma: 0.99,
+            gae_lambda: 0.95,
+            learning_rate: 1e-4,
+            adam_eps: 1e-5,
+            epochs: 10,
+            minibatches: 32,
+            vf_coef: 0.5,
+            ent_coef: 0.0,
+            max_grad_norm: 0.5,
+            clip_value_loss: true,
+            norm_adv: true,
+            target_kl: None,
+            reward_clip: 10.0,
+        }
+    }
+}
+
+/// L^CLIP as a loss to minimise (PPO Eq. 7, negated): mean(max(−Â·ρ, −Â·clip(ρ, 1 − ε, 1 + ε))).
+pub fn clipped_surrogate(ratio: Tensor<1>, advantages: Tensor<1>, eps: f32) -> Tensor<1> {
+    let unclipped = -advantages.clone() * ratio.clone();
+    let clipped = -advantages * ratio.clamp(1.0 - eps, 1.0 + eps);
+    unclipped.max_pair(clipped).mean()
+}
+
+/// Value loss ½·mean((V − R)²), or with clipping (CleanRL) ½·mean(max((V − R)²,
+/// (V_old + clip(V − V_old, ±ε) − R)²)).
+pub fn value_loss(values: Tensor<1>, old_values: Tensor<1>, returns: Tensor<1>, eps: f32, clip: bool) -> Tensor<1> {
+    let unclipped = (values.clone() - returns.clone()).powf_scalar(2.0);
+    if !clip {
+        return unclipped.mean().mul_scalar(0.5);
+    }
+    let clipped = old_values.clone() + (values - old_values).clamp(-eps, eps);
+    let clipped = (clipped - returns).powf_scalar(2.0);
+    unclipped.max_pair(clipped).mean().mul_scalar(0.5)
+}
+
+struct SquaredNorm<'a> {
+    grads: &'a GradientsParams,
+    sum: f64,
+}
+
+impl ModuleVisitor for SquaredNorm<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        if let Some(g) = self.grads.get::<D>(param.id) {
+            self.sum += g.powf_scalar(2.0).sum().into_scalar::<f32>() as f64;
+        }
+    }
+}
+
+struct Scale<'a> {
+    grads: &'a mut GradientsParams,
+    factor: f32,
+}
+
+impl ModuleVisitor for Scale<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        if let Some(g) = self.grads.remove::<D>(param.id) {
+            self.grads.register(param.id, g.mul_scalar(self.factor));
+        }
+    }
+}
+
+/// ‖g‖₂ over every parameter of `module` together.
+pub fn global_grad_norm<M: Module>(module: &M, grads: &GradientsParams) -> f64 {
+    let mut v = SquaredNorm { grads, sum: 0.0 };
+    module.visit(&mut v);
+    v.sum.sqrt()
+}
+
+/// Scales all gradients by min(1, max_norm / ‖g‖) — the global clip of
+/// `torch.nn.utils.clip_grad_norm_` — and returns the norm before clipping.
+pub fn clip_global_grad_norm<M: Module>(module: &M, grads: &mut GradientsParams, max_norm: f64) -> f64 {
+    let norm = global_grad_norm(module, grads);
+    if norm > max_norm && norm.is_finite() {
+        let mut v = Scale { grads, factor: (max_norm / (norm + 1e-6)) as f32 };
+        module.visit(&mut v);
+    }
+    norm
+}
+
+/// One flattened PPO batch: B transitions.
+#[derive(Clone, Debug, Default)]
+pub struct Batch {
+    /// Normalised observations, [B, obs_dim].
+    pub observations: Vec<f32>,
+    /// Raw sampled actions, [B, action_dim].
+    pub actions: Vec<f32>,
+    /// Behaviour log-probabilities, [B].
+    pub log_probs: Vec<f32>,
+    /// GAE advantages, [B].
+    pub advantages: Vec<f32>,
+    /// Returns = advantages + values, [B].
+    pub returns: Vec<f32>,
+    /// Values at collection, [B].
+    pub values: Vec<f32>,
+}
+
+impl Batch {
+    /// Number of transitions.
+    pub fn len(&self) -> usize {
+        self.log_probs.len()
+    }
+
+    /// True when empty.
+    pub fn is_empty(&self) -> bool {
+        self.log_probs.is_empty()
+    }
+}
+
+/// What one update measured (means over the minibatches it ran).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct UpdateStats {
+    /// Clipped-surrogate loss.
+    pub policy_loss: f64,
+    /// Value loss.
+    pub value_loss: f64,
+    /// Policy entropy.
+    pub entropy: f64,
+    /// Approximate KL(π_old ‖ π) = mean((ρ − 1) − log ρ).
+    pub approx_kl: f64,
+    /// Fraction of samples with |ρ − 1| > ε.
+    pub clip_fraction: f64,
+    /// Gradient norm before clipping.
+    pub grad_norm: f64,
+    /// Epochs run (fewer than configured when the KL target stopped it).
+    pub epochs: usize,
+}
+
+fn gather(src: &[f32], width: usize, idx: &[usize]) -> Vec<f32> {
+    let mut out = Vec::with_capacity(idx.len() * width);
+    for &i in idx {
+        out.extend_from_slice(&src[i * width..(i + 1) * width]);
+    }
+    out
+}
+
+/// Runs the epochs × shuffled minibatches of one PPO update on `model` (on an autodiff
+/// device); returns the updated model and the diagnostics.
+pub fn update<O: Optimizer<ActorCritic>>(
+    mut model: ActorCritic,
+    optim: &mut O,
+    batch: &Batch,
+    obs_dim: usize,
+    action_dim: usize,
+    cfg: &PpoConfig,
+    rng: &mut Pcg64Mcg,
+    device: &Device,
+) -> (ActorCritic, UpdateStats) {
+    let b = batch.len();
+    let mb = (b / cfg.minibatches.max(1)).max(1);
+    let mut order: Vec<usize> = (0..b).collect();
+    let mut stats = UpdateStats::default();
+    let mut count = 0usize;
+    let t1 = |v: Vec<f32>| {
+        let n = v.len();
+        Tensor::<1>::from_data(TensorData::new(v, [n]), device)
+    };
+    'epochs: for _ in 0..cfg.epochs {
+        order.shuffle(rng);
+        let mut epoch_kl = 0.0;
+        let mut epoch_n = 0;
+        for idx in order.chunks(mb) {
+            let n = idx.len();
+            let obs = Tensor::<2>::from_data(TensorData::new(gather(&batch.observations, obs_dim, idx), [n, obs_dim]), device);
+            let act = Tensor::<2>::from_data(TensorData::new(gather(&batch.actions, action_dim, idx), [n, action_dim]), device);
+            let old_logp = t1(gather(&batch.log_probs, 1, idx));
+            let mut adv_v = gather(&batch.advantages, 1, idx);
+            if cfg.norm_adv && n > 1 {
+                let mean = adv_v.iter().sum::<f32>() / n as f32;
+                let sd = (adv_v.iter().map(|a| (a - mean).powi(2)).sum::<f32>() / (n - 1) as f32).sqrt();
+                adv_v.iter_mut().for_each(|a| *a = (*a - mean) / (sd + 1e-8));
+            }
+            let adv = t1(adv_v);
+            let ret = t1(gather(&batch.returns, 1, idx));
+            let old_v = t1(gather(&batch.values, 1, idx));
+
+            let mean = model.actor.forward(obs.clone());
+            let log_std = model.actor.log_std();
+            let logp = gaussian::log_prob(mean, log_std.clone(), act);
+            let log_ratio = logp - old_logp;
+            let ratio = log_ratio.clone().exp();
+            let pg = clipped_surrogate(ratio.clone(), adv, cfg.clip_eps);
+            let v = value_loss(model.value(obs), old_v, ret, cfg.clip_eps, cfg.clip_value_loss);
+            let ent = gaussian::entropy(log_std);
+            let loss = pg.clone() + v.clone().mul_scalar(cfg.vf_coef) - ent.clone().mul_scalar(cfg.ent_coef);
+
+            let kl = ((ratio.clone() - 1.0) - log_ratio).mean().into_scalar::<f32>() as f64;
+            let clipped = (ratio - 1.0).abs().greater_elem(cfg.clip_eps).float().mean().into_scalar::<f32>() as f64;
+            let mut grads = GradientsParams::from_grads(loss.backward(), &model);
+            let norm = clip_global_grad_norm(&model, &mut grads, cfg.max_grad_norm);
+            model = optim.step(cfg.learning_rate, model, grads);
+
+            stats.policy_loss += pg.into_scalar::<f32>() as f64;
+            stats.value_loss += v.into_scalar::<f32>() as f64;
+            stats.entropy += ent.into_scalar::<f32>() as f64;
+            stats.approx_kl += kl;
+            stats.clip_fraction += clipped;
+            stats.grad_norm += norm;
+            count += 1;
+            epoch_kl += kl;
+            epoch_n += 1;
+        }
+        stats.epochs += 1;
+        if let Some(target) = cfg.target_kl
+            && epoch_kl / epoch_n as f64 > target
+        {
+            break 'epochs;
+        }
+    }
+    let c = count.max(1) as f64;
+    for x in [&mut stats.policy_loss, &mut stats.value_loss, &mut stats.entropy, &mut stats.approx_kl, &mut stats.clip_fraction, &mut stats.grad_norm] {
+        *x /= c;
+    }
+    (model, stats)
+}
+
+/// The Adam optimiser of SPEC §10 (ε = 1e-5).
+pub fn adam(cfg: &PpoConfig) -> impl Optimizer<ActorCritic> {
+    AdamConfig::new().with_epsilon(cfg.adam_eps).init()
+}
+
+/// A seeded RNG for minibatch shuffling.
+pub fn shuffle_rng(seed: u64) -> Pcg64Mcg {
+    Pcg64Mcg::seed_from_u64(seed)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::module::Module;
+    use policy::Preset;
+
+    fn dev() -> Device {
+        Device::default()
+    }
+
+    fn t(v: &[f32]) -> Tensor<1> {
+        Tensor::from_data(TensorData::new(v.to_vec(), [v.len()]), &dev())
+    }
+
+    fn scalar(x: Tensor<1>) -> f32 {
+        x.into_scalar::<f32>()
+    }
+
+    #[test]
+    fn clipped_surrogate_clips_on_both_sides() {
+        // A > 0: the gain is capped at ρ = 1 + ε; A < 0: at ρ = 1 − ε; inside: plain −Aρ.
+        let eps = 0.2;
+        let l = |r: f32, a: f32| scalar(clipped_surrogate(t(&[r]), t(&[a]), eps));
+        assert!((l(1.5, 2.0) - (-2.0 * 1.2)).abs() < 1e-6); // clipped above
+        assert!((l(0.5, 2.0) - (-2.0 * 0.5)).abs() < 1e-6); // pessimistic: unclipped is worse
+        assert!((l(0.5, -2.0) - (2.0 * 0.8)).abs() < 1e-6); // clipped below
+        assert!((l(1.5, -2.0) - (2.0 * 1.5)).abs() < 1e-6); // pessimistic: unclipped is worse
+        assert!((l(1.1, 3.0) - (-3.3)).abs() < 1e-6); // inside the trust region
+        let both = scalar(clipped_surrogate(t(&[1.5, 0.5]), t(&[2.0, -2.0]), eps));
+        assert!((both - (-2.4 + 1.6) / 2.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn value_loss_clipped_and_unclipped() {
+        let v = t(&[1.0, 3.0]);
+        let old = t(&[0.0, 2.9]);
+        let ret = t(&[2.0, 3.0]);
+        // Unclipped: ½·mean(1², 0²) = 0.25.
+        assert!((scalar(value_loss(v.clone(), old.clone(), ret.clone(), 0.2, false)) - 0.25).abs() < 1e-6);
+        // Clipped: sample 0's clipped value 0.2 → (0.2 − 2)² = 3.24 > 1; sample 1: 3.0 stays
+        // (|3 − 2.9| < 0.2) → 0. ½·mean(3.24, 0) = 0.81.
+        assert!((scalar(value_loss(v, old, ret, 0.2, true)) - 0.81).abs() < 1e-5);
+    }
+
+    #[test]
+    fn global_grad_norm_covers_all_parameters_and_clips_them_together() {
+        let device = dev().autodiff();
+        let model = ActorCritic::new(&Preset { name: "t".into(), hidden: vec![4] }, 3, 2, 1, &device);
+        let obs = Tensor::<2>::from_data(TensorData::new(vec![0.5f32, -1.0, 2.0, 1.0, 0.0, -0.5], [2, 3]), &device);
+        let loss = model.value(obs.clone()).sum() + model.actor.forward(obs).sum().mul_scalar(3.0) + model.actor.log_std().sum();
+        let mut grads = GradientsParams::from_grads(loss.backward(), &model);
+        let norm = global_grad_norm(&model, &grads);
+        // log-std's gradient alone is [1, 1]: the global norm includes it and the rest.
+        assert!(norm > 2f64.sqrt());
+        let before = clip_global_grad_norm(&model, &mut grads, 0.5);
+        assert!((before - norm).abs() < 1e-9);
+        assert!((global_grad_norm(&model, &grads) - 0.5).abs() < 1e-4, "{}", global_grad_norm(&model, &grads));
+        // Below the threshold nothing changes.
+        let again = clip_global_grad_norm(&model, &mut grads, 10.0);
+        assert!((again - 0.5).abs() < 1e-4 && (global_grad_norm(&model, &grads) - 0.5).abs() < 1e-4);
+        let _ = model.valid();
+    }
+}

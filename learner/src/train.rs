@@ -1,0 +1,371 @@
+//! A training run: the learner loop over in-process actors.
+//!
+//! Each update: gather one chunk per actor (sorted by actor id, so a seeded run is
+//! deterministic), drop chunks older than `max_policy_lag` versions (counted), normalise
+//! observations with the very normaliser snapshot the actor used, scale rewards, bootstrap
+//! values with the learner's critic (V(final observation) on truncation, 0 on termination),
+//! GAE, PPO epochs, then publish the next policy blob (weights + normaliser).
+
+use burn::module::{AutodiffModule, Module};
+use burn::tensor::{Tensor, TensorData};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use actor::{ActorConfig, ActorLoop, LearnerEnd, PolicyUpdate, in_process};
+use policy::{ActorCritic, Device, ObsNormalizer, PolicyBlob, PolicyHeader, Preset};
+use proto::{EpisodeOutcome, EpisodeReport, RolloutChunk};
+use sim_core::{ACTION_DIM, EnvKind, Outcome, RewardModel, STATE_DIM, SimConfig, Table3, table3};
+
+use crate::gae::{explained_variance, gae};
+use crate::ppo::{self, Batch, PpoConfig, UpdateStats};
+use crate::reward_scale::RewardScaler;
+
+/// Everything a run needs; saved resolved in the run directory.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Environment 1–4.
+    pub env: u8,
+    /// Stop after this many finished episodes (the paper counts training in episodes).
+    pub episodes: Option<u64>,
+    /// …or after this many environment steps, whichever comes first.
+    pub steps: Option<u64>,
+    /// Network preset: `paper`, `cpu` or comma-separated widths.
+    pub preset: String,
+    /// Actor threads.
+    pub actors: usize,
+    /// Environments per actor (N).
+    pub envs_per_actor: usize,
+    /// Steps per environment per chunk (H); the batch is actors × N × H.
+    pub horizon: usize,
+    /// Seed of everything.
+    pub seed: u64,
+    /// Chunks more than this many versions behind are dropped.
+    pub max_policy_lag: u64,
+    /// PPO hyperparameters.
+    pub ppo: PpoConfig,
+    /// World and reward.
+    pub sim: SimConfig,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            env: 1,
+            episodes: Some(1000),
+            steps: None,
+            preset: "cpu".into(),
+            actors: 1,
+            envs_per_actor: 16,
+            horizon: 128,
+            seed: 1,
+            max_policy_lag: 0,
+            ppo: PpoConfig::default(),
+            sim: SimConfig::default(),
+        }
+    }
+}
+
+/// One update's record: counters, losses and the last-100 rates.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Progress {
+    /// Policy version after the update.
+    pub version: u64,
+    /// Environment steps so far.
+    pub env_steps: u64,
+    /// Episodes finished so far.
+    pub episodes: u64,
+    /// Arrivals among the last 100 episodes (fraction).
+    pub arrival_rate: f64,
+    /// Crashes among the last 100 episodes (fraction).
+    pub crash_rate: f64,
+    /// S = A − C over the last 100 episodes.
+    pub score_last100: i64,
+    /// Environment steps per second of the whole loop.
+    pub steps_per_second: f64,
+    /// Chunks dropped as stale so far.
+    pub stale_dropped: u64,
+    /// Chunks rejected as malformed so far.
+    pub rejected: u64,
+    /// Explained variance of the critic on this batch.
+    pub explained_variance: f64,
+    /// The update's losses and diagnostics.
+    pub update: UpdateStats,
+    /// Seconds spent in the PPO update.
+    pub update_seconds: f64,
+}
+
+/// What a finished run reports.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RunSummary {
+    /// Table 3 over the run's episodes.
+    pub table3: Table3,
+    /// Final progress record.
+    pub last: Progress,
+    /// Wall-clock seconds.
+    pub seconds: f64,
+}
+
+/// The learner: model, optimiser, normaliser snapshots, reward scaler, counters.
+pub struct Trainer {
+    cfg: TrainConfig,
+    preset: Preset,
+    device: Device,
+    model: Option<ActorCritic>,
+    optim: Box<dyn burn::optim::Optimizer<ActorCritic>>,
+    normalizer: ObsNormalizer,
+    snapshots: BTreeMap<u64, ObsNormalizer>,
+    scaler: RewardScaler,
+    rng: rand_pcg::Pcg64Mcg,
+    version: u64,
+    env_steps: u64,
+    outcomes: Vec<Outcome>,
+    episodes: Vec<EpisodeReport>,
+    stale_dropped: u64,
+    rejected: u64,
+}
+
+fn outcome(o: EpisodeOutcome) -> Outcome {
+    match o {
+        EpisodeOutcome::Arrived => Outcome::Arrived,
+        EpisodeOutcome::Crashed => Outcome::Crashed,
+        EpisodeOutcome::Timeout => Outcome::Timeout,
+    }
+}
+
+impl Trainer {
+    /// A fresh learner for `cfg`.
+    pub fn new(cfg: TrainConfig) -> anyhow::Result<Self> {
+        EnvKind::from_number(cfg.env)?;
+        let preset: Preset = cfg.preset.parse()?;
+        anyhow::ensure!(cfg.actors >= 1 && cfg.envs_per_actor >= 1 && cfg.horizon >= 1, "actors, envs_per_actor and horizon must be at least 1");
+        anyhow::ensure!(cfg.ppo.epochs >= 1 && cfg.ppo.minibatches >= 1, "ppo.epochs and ppo.minibatches must be at least 1");
+        cfg.sim.world.validate()?;
+        let device = Device::default().autodiff();
+        let model = ActorCritic::new(&preset, STATE_DIM, ACTION_DIM, cfg.seed, &device);
+        let normalizer = ObsNormalizer::new(STATE_DIM);
+        let mut snapshots = BTreeMap::new();
+        snapshots.insert(0, normalizer.clone());
+        Ok(Self {
+            optim: Box::new(ppo::adam(&cfg.ppo)),
+            scaler: RewardScaler::new(cfg.ppo.gamma as f64, cfg.ppo.reward_clip),
+            rng: ppo::shuffle_rng(sim_core::derive_seed(cfg.seed, 0x5EED)),
+            preset,
+            device,
+            model: Some(model),
+            normalizer,
+            snapshots,
+            version: 0,
+            env_steps: 0,
+            outcomes: Vec::new(),
+            episodes: Vec::new(),
+            stale_dropped: 0,
+            rejected: 0,
+            cfg,
+        })
+    }
+
+    /// The current policy as an encoded blob.
+    pub fn policy_blob(&self) -> Vec<u8> {
+        let actor = self.model.as_ref().expect("model").actor.valid();
+        let header = PolicyHeader {
+            preset: self.preset.clone(),
+            obs_dim: STATE_DIM,
+            action_dim: ACTION_DIM,
+            version: self.version,
+            normalizer: self.normalizer.clone(),
+        };
+        PolicyBlob::new(&actor, header).expect("a fresh record always serialises").encode()
+    }
+
+    fn publish(&self, end: &LearnerEnd) {
+        end.publish(PolicyUpdate { version: self.version, blob: Arc::new(self.policy_blob()) });
+    }
+
+    /// Episodes finished so far, in order.
+    pub fn episodes(&self) -> &[EpisodeReport] {
+        &self.episodes
+    }
+
+    fn done(&self) -> bool {
+        self.cfg.episodes.is_some_and(|e| self.outcomes.len() as u64 >= e) || self.cfg.steps.is_some_and(|s| self.env_steps >= s)
+    }
+
+    /// Checks a chunk against what this learner expects; counts and drops the rest.
+    fn accept(&mut self, chunk: &RolloutChunk) -> bool {
+        let fits = chunk.validate().is_ok()
+            && chunk.obs_dim as usize == STATE_DIM
+            && chunk.action_dim as usize == ACTION_DIM
+            && (chunk.actor_id as usize) < self.cfg.actors
+            && chunk.policy_version <= self.version;
+        if !fits {
+            self.rejected += 1;
+            return false;
+        }
+        if self.version - chunk.policy_version > self.cfg.max_policy_lag {
+            self.stale_dropped += 1;
+            return false;
+        }
+        true
+    }
+
+    /// Turns accepted chunks into one PPO batch (see the module doc).
+    fn assemble(&mut self, chunks: &mut [RolloutChunk]) -> (Batch, f64) {
+        let critic = self.model.as_ref().expect("model").critic.valid();
+        let inference = self.device.clone().inner();
+        let mut batch = Batch::default();
+        let mut all_values = Vec::new();
+        let mut all_returns = Vec::new();
+        for chunk in chunks.iter_mut() {
+            let n = chunk.num_envs as usize;
+            let len = chunk.len();
+            let norm = self.snapshots.get(&chunk.policy_version).expect("accepted chunks have a snapshot").clone();
+            let mut inputs: Vec<f32> = Vec::with_capacity((len + n + chunk.truncation_index.len()) * STATE_DIM);
+            inputs.extend_from_slice(&chunk.observations);
+            inputs.extend_from_slice(&chunk.last_observations);
+            inputs.extend_from_slice(&chunk.truncation_observations);
+            let mut normalized = vec![0.0; inputs.len()];
+            norm.normalize(&inputs, &mut normalized);
+            let rows = normalized.len() / STATE_DIM;
+            let x = Tensor::<2>::from_data(TensorData::new(normalized.clone(), [rows, STATE_DIM]), &inference);
+            let v: Vec<f32> = critic.forward(x).into_data().try_to_vec().expect("f32 values");
+            let (values, rest) = v.split_at(len);
+            let (last, trunc) = rest.split_at(n);
+            let mut next = vec![0.0f32; len];
+            for (k, slot) in next.iter_mut().enumerate() {
+                *slot = if chunk.terminated[k] == 1 {
+                    0.0
+                } else if k + n < len {
+                    values[k + n]
+                } else {
+                    last[k % n]
+                };
+            }
+            for (j, &k) in chunk.truncation_index.iter().enumerate() {
+                next[k as usize] = trunc[j];
+            }
+            let boundary: Vec<bool> = chunk.terminated.iter().zip(&chunk.truncated).map(|(a, b)| *a == 1 || *b == 1).collect();
+            let mut rewards = chunk.rewards.clone();
+            self.scaler.scale(chunk.actor_id, n, &mut rewards, &boundary);
+            let adv = gae(n, &rewards, values, &next, &boundary, self.cfg.ppo.gamma, self.cfg.ppo.gae_lambda);
+            let returns: Vec<f32> = adv.iter().zip(values).map(|(a, v)| a + v).collect();
+            batch.observations.extend_from_slice(&normalized[..len * STATE_DIM]);
+            batch.actions.extend_from_slice(&chunk.actions);
+            batch.log_probs.extend_from_slice(&chunk.log_probs);
+            batch.advantages.extend_from_slice(&adv);
+            batch.returns.extend_from_slice(&returns);
+            batch.values.extend_from_slice(values);
+            all_values.extend_from_slice(values);
+            all_returns.extend_from_slice(&returns);
+            self.normalizer.stats.update(&chunk.observations);
+            self.env_steps += len as u64;
+            for e in chunk.episodes.drain(..) {
+                self.outcomes.push(outcome(e.outcome));
+                self.episodes.push(e);
+            }
+        }
+        (batch, explained_variance(&all_values, &all_returns))
+    }
+
+    fn progress(&self, start: Instant, ev: f64, update: UpdateStats, update_seconds: f64) -> Progress {
+        let last = &self.outcomes[self.outcomes.len().saturating_sub(100)..];
+        let c = sim_core::Counts::of(last);
+        let n = last.len().max(1) as f64;
+        Progress {
+            version: self.version,
+            env_steps: self.env_steps,
+            episodes: self.outcomes.len() as u64,
+            arrival_rate: c.arrivals as f64 / n,
+            crash_rate: c.crashes as f64 / n,
+            score_last100: c.score,
+            steps_per_second: self.env_steps as f64 / start.elapsed().as_secs_f64().max(1e-9),
+            stale_dropped: self.stale_dropped,
+            rejected: self.rejected,
+            explained_variance: ev,
+            update,
+            update_seconds,
+        }
+    }
+
+    /// Trains until the episode or step budget is spent or `stop` is set, calling
+    /// `on_update` after every update. Actors run as threads over the in-process transport.
+    pub fn run(&mut self, stop: &AtomicBool, mut on_update: impl FnMut(&Progress)) -> anyhow::Result<RunSummary> {
+        let start = Instant::now();
+        let world = Arc::new(self.cfg.sim.world.clone());
+        let rewards = Arc::new(RewardModel::new(self.cfg.sim.reward.clone())?);
+        let env = EnvKind::from_number(self.cfg.env)?;
+        let end = in_process(self.cfg.actors * 2);
+        self.publish(&end);
+        let mut handles = Vec::new();
+        for id in 0..self.cfg.actors {
+            let cfg = ActorConfig {
+                actor_id: id as u32,
+                env,
+                envs: self.cfg.envs_per_actor,
+                horizon: self.cfg.horizon,
+                seed: sim_core::derive_seed(self.cfg.seed, 1 + id as u64),
+                synchronous: self.cfg.max_policy_lag == 0,
+            };
+            let mut transport = end.connect();
+            let (world, rewards) = (world.clone(), rewards.clone());
+            handles.push(std::thread::spawn(move || -> anyhow::Result<()> {
+                let mut actor = ActorLoop::new(cfg, world, rewards, &mut transport, Device::default())?;
+                actor.run(&mut transport)?;
+                Ok(())
+            }));
+        }
+        let mut last = Progress::default();
+        let result = (|| -> anyhow::Result<()> {
+            while !self.done() && !stop.load(Ordering::Relaxed) {
+                let mut chunks: Vec<RolloutChunk> = Vec::new();
+                while chunks.len() < self.cfg.actors {
+                    if stop.load(Ordering::Relaxed) {
+                        return Ok(());
+                    }
+                    if let Some(chunk) = end.recv_timeout(Duration::from_millis(200)) {
+                        if self.accept(&chunk) {
+                            chunks.retain(|c| c.actor_id != chunk.actor_id);
+                            chunks.push(chunk);
+                        }
+                    } else if handles.iter().all(|h| h.is_finished()) {
+                        anyhow::bail!("every actor has stopped");
+                    }
+                }
+                chunks.sort_by_key(|c| c.actor_id);
+                let (batch, ev) = self.assemble(&mut chunks);
+                let t0 = Instant::now();
+                let model = self.model.take().expect("model");
+                let (model, stats) =
+                    ppo::update(model, &mut self.optim, &batch, STATE_DIM, ACTION_DIM, &self.cfg.ppo, &mut self.rng, &self.device);
+                self.model = Some(model);
+                let update_seconds = t0.elapsed().as_secs_f64();
+                self.version += 1;
+                self.snapshots.insert(self.version, self.normalizer.clone());
+                let keep_from = self.version.saturating_sub(self.cfg.max_policy_lag);
+                self.snapshots.retain(|v, _| *v >= keep_from);
+                self.publish(&end);
+                last = self.progress(start, ev, stats, update_seconds);
+                on_update(&last);
+            }
+            Ok(())
+        })();
+        end.close();
+        for h in handles {
+            match h.join() {
+                Ok(r) => r?,
+                Err(_) => anyhow::bail!("an actor thread panicked"),
+            }
+        }
+        result?;
+        let e = self.cfg.episodes.map_or(self.outcomes.len(), |e| (e as usize).min(self.outcomes.len()));
+        Ok(RunSummary { table3: table3(&self.outcomes[..e], 100), last, seconds: start.elapsed().as_secs_f64() })
+    }
+
+    /// The trained actor-critic (inference copy).
+    pub fn model(&self) -> ActorCritic {
+        self.model.as_ref().expect("model").valid()
+    }
+}

@@ -1,0 +1,61 @@
+//! PPO learns: on a short task the trained policy must beat a random one by a wide margin.
+//! Seeded and small (about a minute of CI); it fails when PPO is broken (a wrong sign in the
+//! surrogate, no bootstrap, a broken GAE or optimiser step all leave it near random).
+
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+
+use actor::LoadedPolicy;
+use learner::{PpoConfig, TrainConfig, Trainer};
+use policy::Device;
+use rand::{RngExt, SeedableRng};
+use sim_core::{EnvKind, Outcome, RewardKind, RewardModel, SimConfig, World, WorldConfig, evaluate};
+
+fn short_task() -> SimConfig {
+    let mut world = WorldConfig::default();
+    world.reset.spawn_half_size = 1.2;
+    world.reset.min_start_goal_distance = 0.6;
+    world.obstacles.radius = 0.05;
+    world.max_steps = 150;
+    let mut sim = SimConfig { world, ..SimConfig::default() };
+    sim.reward.kind = RewardKind::Classic;
+    sim
+}
+
+fn arrivals(world: &mut World, episodes: usize, mut policy: impl FnMut(&[f32; 11]) -> [f32; 2]) -> usize {
+    evaluate(world, episodes, 77_777, &mut policy).unwrap().iter().filter(|e| e.outcome == Outcome::Arrived).count()
+}
+
+#[test]
+fn ppo_beats_random_on_a_short_task() {
+    let sim = short_task();
+    let cfg = TrainConfig {
+        env: 1,
+        episodes: None,
+        steps: Some(120_000),
+        preset: "64,64".into(),
+        actors: 1,
+        envs_per_actor: 16,
+        horizon: 64,
+        seed: 3,
+        max_policy_lag: 0,
+        ppo: PpoConfig { learning_rate: 3e-4, epochs: 4, minibatches: 4, ..PpoConfig::default() },
+        sim: sim.clone(),
+    };
+    let mut trainer = Trainer::new(cfg).unwrap();
+    let summary = trainer.run(&AtomicBool::new(false), |_| {}).unwrap();
+    assert!(summary.last.env_steps >= 120_000);
+
+    let policy = LoadedPolicy::from_blob(&trainer.policy_blob(), &Device::default()).unwrap();
+    let device = Device::default();
+    let rewards = Arc::new(RewardModel::new(sim.reward.clone()).unwrap());
+    let mut world = World::new(Arc::new(sim.world.clone()), rewards, EnvKind::Env1, 1).unwrap();
+    let trained = arrivals(&mut world, 100, |s| {
+        let m = policy.means(s, &device);
+        [m[0], m[1]]
+    });
+    let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(5);
+    let random = arrivals(&mut world, 100, |_| [rng.random::<f32>() * 2.0 - 1.0, rng.random::<f32>() * 2.0 - 1.0]);
+    eprintln!("arrivals out of 100: trained {trained}, random {random}; {:?}", summary.last);
+    assert!(trained >= random + 40, "trained {trained} vs random {random}");
+}

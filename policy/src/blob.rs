@@ -1,0 +1,211 @@
+//! The policy blob: what actors and servers load, one byte string.
+//!
+//! Layout (little-endian):
+//!
+//! | bytes | content |
+//! | --- | --- |
+//! | 8 | magic `FZNPOLCY` |
+//! | 4 | format version ([`BLOB_FORMAT_VERSION`]) |
+//! | 4 | header length H |
+//! | H | header, JSON ([`PolicyHeader`]: preset, dimensions, policy version, normaliser) |
+//! | 8 | weights length W |
+//! | W | actor weights, a burnpack record |
+//! | 4 | CRC-32 of everything above |
+//!
+//! Decoding checks every length, the magic, the version, the checksum and the header's
+//! consistency before any weight is touched, so a truncated, corrupt or foreign blob is a
+//! [`PolicyError`], never a panic.
+
+use burn::module::Module;
+use burn::store::ModuleRecord;
+use burn::tensor::Bytes;
+use serde::{Deserialize, Serialize};
+
+use crate::Device;
+use crate::error::PolicyError;
+use crate::net::Actor;
+use crate::normalizer::ObsNormalizer;
+use crate::preset::Preset;
+
+/// The magic that starts every blob.
+pub const MAGIC: &[u8; 8] = b"FZNPOLCY";
+/// The blob format this build writes and reads.
+pub const BLOB_FORMAT_VERSION: u32 = 1;
+const MAX_HEADER: usize = 1 << 20;
+
+/// Everything about a policy except its weights.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PolicyHeader {
+    /// Network preset.
+    pub preset: Preset,
+    /// Observation length (11 for fuzzynav's state).
+    pub obs_dim: usize,
+    /// Action length (2).
+    pub action_dim: usize,
+    /// Policy version: the learner's update counter.
+    pub version: u64,
+    /// The observation normaliser the weights were trained with.
+    pub normalizer: ObsNormalizer,
+}
+
+/// A decoded blob: header plus the burnpack bytes of the actor.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PolicyBlob {
+    /// Header.
+    pub header: PolicyHeader,
+    /// The actor's weights (burnpack).
+    pub weights: Vec<u8>,
+}
+
+fn corrupt(msg: impl Into<String>) -> PolicyError {
+    PolicyError::Corrupt(msg.into())
+}
+
+fn take<'a>(bytes: &mut &'a [u8], n: usize, what: &str) -> Result<&'a [u8], PolicyError> {
+    if bytes.len() < n {
+        return Err(corrupt(format!("truncated in the {what} (need {n} bytes, {} left)", bytes.len())));
+    }
+    let (head, tail) = bytes.split_at(n);
+    *bytes = tail;
+    Ok(head)
+}
+
+impl PolicyBlob {
+    /// Captures `actor`'s weights with `header`.
+    pub fn new(actor: &Actor, header: PolicyHeader) -> Result<Self, PolicyError> {
+        let weights = actor.clone().into_record().into_bytes().map_err(|e| PolicyError::Record(e.to_string()))?;
+        Ok(Self { header, weights: weights.to_vec() })
+    }
+
+    /// The encoded blob.
+    pub fn encode(&self) -> Vec<u8> {
+        let header = serde_json::to_vec(&self.header).expect("the header always serialises");
+        let mut out = Vec::with_capacity(28 + header.len() + self.weights.len());
+        out.extend_from_slice(MAGIC);
+        out.extend_from_slice(&BLOB_FORMAT_VERSION.to_le_bytes());
+        out.extend_from_slice(&(header.len() as u32).to_le_bytes());
+        out.extend_from_slice(&header);
+        out.extend_from_slice(&(self.weights.len() as u64).to_le_bytes());
+        out.extend_from_slice(&self.weights);
+        let crc = crc32fast::hash(&out);
+        out.extend_from_slice(&crc.to_le_bytes());
+        out
+    }
+
+    /// Decodes and checks a blob (see the module doc); the weights are checked when loaded.
+    pub fn decode(bytes: &[u8]) -> Result<Self, PolicyError> {
+        if bytes.len() < 28 {
+            return Err(corrupt(format!("{} bytes is too short for a policy blob", bytes.len())));
+        }
+        let (body, crc) = bytes.split_at(bytes.len() - 4);
+        let mut rest = body;
+        if take(&mut rest, 8, "magic")? != MAGIC {
+            return Err(corrupt("not a fuzzynav policy blob (bad magic)"));
+        }
+        let version = u32::from_le_bytes(take(&mut rest, 4, "format version")?.try_into().expect("4 bytes"));
+        if version != BLOB_FORMAT_VERSION {
+            return Err(corrupt(format!("format version {version}; this build reads version {BLOB_FORMAT_VERSION}")));
+        }
+        if crc32fast::hash(body) != u32::from_le_bytes(crc.try_into().expect("4 bytes")) {
+            return Err(corrupt("checksum mismatch (the blob is damaged)"));
+        }
+        let h_len = u32::from_le_bytes(take(&mut rest, 4, "header length")?.try_into().expect("4 bytes")) as usize;
+        if h_len > MAX_HEADER {
+            return Err(corrupt(format!("header of {h_len} bytes exceeds {MAX_HEADER}")));
+        }
+        let header: PolicyHeader =
+            serde_json::from_slice(take(&mut rest, h_len, "header")?).map_err(|e| corrupt(format!("header: {e}")))?;
+        let w_len = u64::from_le_bytes(take(&mut rest, 8, "weights length")?.try_into().expect("8 bytes"));
+        let weights = take(&mut rest, usize::try_from(w_len).map_err(|_| corrupt("weights length overflows"))?, "weights")?;
+        if !rest.is_empty() {
+            return Err(corrupt(format!("{} trailing bytes", rest.len())));
+        }
+        let h = &header;
+        if h.obs_dim == 0 || h.action_dim == 0 || h.preset.hidden.is_empty() {
+            return Err(PolicyError::Shape("empty dimensions in the header".into()));
+        }
+        if h.normalizer.stats.dim() != h.obs_dim || h.normalizer.stats.var.len() != h.obs_dim || !h.normalizer.is_valid() {
+            return Err(PolicyError::Shape(format!("normaliser does not fit {} observations or is not finite", h.obs_dim)));
+        }
+        Ok(Self { header, weights: weights.to_vec() })
+    }
+
+    /// Builds the actor the blob describes and loads its weights.
+    pub fn actor(&self, device: &Device) -> Result<Actor, PolicyError> {
+        let h = &self.header;
+        let actor = Actor::new(&h.preset, h.obs_dim, h.action_dim, 0, device);
+        self.load_into(actor)
+    }
+
+    /// Loads the weights into an existing actor, which must have the blob's shape.
+    pub fn load_into(&self, actor: Actor) -> Result<Actor, PolicyError> {
+        let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(self.weights.clone()))
+            .map_err(|e| PolicyError::Record(e.to_string()))?;
+        actor.try_load_record(record).map_err(|e| PolicyError::Shape(e.to_string()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::{Tensor, TensorData};
+
+    fn header(preset: Preset, version: u64) -> PolicyHeader {
+        let mut normalizer = ObsNormalizer::new(11);
+        normalizer.stats.update(&(0..110).map(|i| i as f32 * 0.01).collect::<Vec<_>>());
+        PolicyHeader { preset, obs_dim: 11, action_dim: 2, version, normalizer }
+    }
+
+    fn means(actor: &Actor, dev: &Device) -> Vec<f32> {
+        let obs: Vec<f32> = (0..33).map(|i| (i as f32 * 0.37).sin()).collect();
+        actor.forward(Tensor::from_data(TensorData::new(obs, [3, 11]), dev)).into_data().try_to_vec().unwrap()
+    }
+
+    #[test]
+    fn round_trip_keeps_weights_normaliser_and_version() {
+        let dev = Device::default();
+        let actor = Actor::new(&Preset::cpu(), 11, 2, 42, &dev);
+        let blob = PolicyBlob::new(&actor, header(Preset::cpu(), 7)).unwrap();
+        let bytes = blob.encode();
+        let back = PolicyBlob::decode(&bytes).unwrap();
+        assert_eq!(back.header, blob.header);
+        assert!(back.weights == blob.weights, "weights differ after the round trip");
+        let loaded = back.actor(&dev).unwrap();
+        assert_eq!(means(&loaded, &dev), means(&actor, &dev));
+        let ls: Vec<f32> = loaded.log_std().into_data().try_to_vec().unwrap();
+        assert_eq!(ls, vec![0.0, 0.0]);
+        assert_eq!(back.header.version, 7);
+    }
+
+    #[test]
+    fn corrupt_truncated_and_foreign_blobs_are_errors() {
+        let dev = Device::default();
+        let actor = Actor::new(&Preset::cpu(), 11, 2, 1, &dev);
+        let bytes = PolicyBlob::new(&actor, header(Preset::cpu(), 1)).unwrap().encode();
+        for cut in [0, 5, 27, 40, bytes.len() / 2, bytes.len() - 1] {
+            assert!(PolicyBlob::decode(&bytes[..cut]).is_err(), "truncated at {cut}");
+        }
+        let mut flipped = bytes.clone();
+        flipped[bytes.len() / 2] ^= 0x40;
+        assert!(PolicyBlob::decode(&flipped).unwrap_err().to_string().contains("checksum"));
+        let mut magic = bytes.clone();
+        magic[0] = b'X';
+        assert!(PolicyBlob::decode(&magic).unwrap_err().to_string().contains("magic"));
+        let mut version = bytes.clone();
+        version[8] = 9;
+        assert!(PolicyBlob::decode(&version).unwrap_err().to_string().contains("format version 9"));
+    }
+
+    #[test]
+    fn a_blob_of_another_shape_does_not_load() {
+        let dev = Device::default();
+        let small = Actor::new(&Preset::cpu(), 11, 2, 1, &dev);
+        let blob = PolicyBlob::new(&small, header(Preset::cpu(), 1)).unwrap();
+        let other = Actor::new(&"32,32".parse().unwrap(), 11, 2, 1, &dev);
+        assert!(matches!(blob.load_into(other), Err(PolicyError::Shape(_))));
+        // A header that lies about the preset fails the same way when the actor is built.
+        let mut lying = blob.clone();
+        lying.header.preset = "128".parse().unwrap();
+        assert!(lying.actor(&dev).is_err());
+    }
+}

@@ -1,0 +1,34 @@
+//! # policy — fuzzynav's agent
+//!
+//! The actor and critic networks (separate ReLU MLPs, burn modules), the Gaussian policy
+//! with a state-independent log-std, orthogonal initialisation, the running observation
+//! normaliser, and the **policy blob**: actor weights + normaliser + version + preset in one
+//! versioned, checksummed byte string that an actor, a server or a checkpoint can load.
+//!
+//! Following CleanRL's agent, the networks answer two questions: the value of states
+//! ([`ActorCritic::value`]) and the action distribution of states
+//! ([`Actor::forward`] → mean, with [`Actor::log_std`]); [`gaussian`] turns those into
+//! log-probabilities and entropies.
+//!
+//! It knows nothing of transports or of PPO.
+//!
+//! Tests: `cargo test -p policy`.
+
+#![warn(missing_docs)]
+
+pub mod blob;
+pub mod error;
+pub mod gaussian;
+pub mod init;
+pub mod net;
+pub mod normalizer;
+pub mod preset;
+
+pub use blob::{BLOB_FORMAT_VERSION, PolicyBlob, PolicyHeader};
+pub use error::PolicyError;
+pub use net::{Actor, ActorCritic, Critic, Mlp};
+pub use normalizer::{ObsNormalizer, RunningMeanStd};
+pub use preset::Preset;
+
+/// The burn device type used throughout (burn 0.22 dispatches backends at run time).
+pub type Device = burn::tensor::Device;

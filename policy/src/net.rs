@@ -1,0 +1,129 @@
+//! The actor and critic: separate ReLU MLPs (SPEC §10), orthogonally initialised with
+//! CleanRL's gains (√2 hidden, 0.01 actor head, 1.0 critic head), and a state-independent
+//! log-std starting at 0.
+
+use burn::module::{Module, Param};
+use burn::nn::Linear;
+use burn::tensor::activation::relu;
+use burn::tensor::{Tensor, TensorData};
+
+use crate::Device;
+use crate::init::orthogonal;
+use crate::preset::Preset;
+
+/// A linear layer `inputs → outputs` with orthogonal weights × `gain` and zero bias.
+fn linear(inputs: usize, outputs: usize, gain: f32, seed: u64, device: &Device) -> Linear {
+    // burn stores the weight as [inputs, outputs]; `orthogonal` gives [outputs, inputs].
+    let w = orthogonal(outputs, inputs, gain, seed);
+    let mut transposed = vec![0.0; w.len()];
+    for o in 0..outputs {
+        for i in 0..inputs {
+            transposed[i * outputs + o] = w[o * inputs + i];
+        }
+    }
+    Linear {
+        weight: Param::from_tensor(Tensor::from_data(TensorData::new(transposed, [inputs, outputs]), device)),
+        bias: Some(Param::from_tensor(Tensor::zeros([outputs], device))),
+    }
+}
+
+/// Hidden layers with ReLU after each.
+#[derive(Module, Debug)]
+pub struct Mlp {
+    layers: Vec<Linear>,
+}
+
+impl Mlp {
+    fn new(inputs: usize, hidden: &[usize], seed: u64, device: &Device) -> Self {
+        let mut layers = Vec::with_capacity(hidden.len());
+        let mut width = inputs;
+        for (i, &h) in hidden.iter().enumerate() {
+            layers.push(linear(width, h, std::f32::consts::SQRT_2, seed.wrapping_add(i as u64), device));
+            width = h;
+        }
+        Self { layers }
+    }
+
+    /// [N, inputs] → [N, last hidden width].
+    pub fn forward(&self, mut x: Tensor<2>) -> Tensor<2> {
+        for layer in &self.layers {
+            x = relu(layer.forward(x));
+        }
+        x
+    }
+}
+
+/// The policy network: observation → action mean; log-std is a free parameter.
+#[derive(Module, Debug)]
+pub struct Actor {
+    body: Mlp,
+    mean: Linear,
+    log_std: Param<Tensor<1>>,
+}
+
+impl Actor {
+    /// A freshly initialised actor for `preset`, seeded.
+    pub fn new(preset: &Preset, obs_dim: usize, action_dim: usize, seed: u64, device: &Device) -> Self {
+        let last = *preset.hidden.last().unwrap_or(&obs_dim);
+        Self {
+            body: Mlp::new(obs_dim, &preset.hidden, seed, device),
+            mean: linear(last, action_dim, 0.01, seed.wrapping_add(1_000), device),
+            log_std: Param::from_tensor(Tensor::zeros([action_dim], device)),
+        }
+    }
+
+    /// Action means [N, action_dim] for normalised observations [N, obs_dim].
+    pub fn forward(&self, obs: Tensor<2>) -> Tensor<2> {
+        self.mean.forward(self.body.forward(obs))
+    }
+
+    /// The state-independent log standard deviation [action_dim].
+    pub fn log_std(&self) -> Tensor<1> {
+        self.log_std.val()
+    }
+}
+
+/// The value network: observation → V(s).
+#[derive(Module, Debug)]
+pub struct Critic {
+    body: Mlp,
+    value: Linear,
+}
+
+impl Critic {
+    /// A freshly initialised critic for `preset`, seeded.
+    pub fn new(preset: &Preset, obs_dim: usize, seed: u64, device: &Device) -> Self {
+        let last = *preset.hidden.last().unwrap_or(&obs_dim);
+        Self {
+            body: Mlp::new(obs_dim, &preset.hidden, seed.wrapping_add(2_000), device),
+            value: linear(last, 1, 1.0, seed.wrapping_add(3_000), device),
+        }
+    }
+
+    /// V(s) [N] for normalised observations [N, obs_dim].
+    pub fn forward(&self, obs: Tensor<2>) -> Tensor<1> {
+        let v: Tensor<2> = self.value.forward(self.body.forward(obs));
+        v.flatten(0, 1)
+    }
+}
+
+/// Actor and critic together: what the learner trains and checkpoints.
+#[derive(Module, Debug)]
+pub struct ActorCritic {
+    /// The policy.
+    pub actor: Actor,
+    /// The value function.
+    pub critic: Critic,
+}
+
+impl ActorCritic {
+    /// Both networks for `preset`, seeded.
+    pub fn new(preset: &Preset, obs_dim: usize, action_dim: usize, seed: u64, device: &Device) -> Self {
+        Self { actor: Actor::new(preset, obs_dim, action_dim, seed, device), critic: Critic::new(preset, obs_dim, seed, device) }
+    }
+
+    /// V(s) [N].
+    pub fn value(&self, obs: Tensor<2>) -> Tensor<1> {
+        self.critic.forward(obs)
+    }
+}
