@@ -33,13 +33,21 @@ pub struct LearnerEnd {
 /// A learner end with a chunk queue of `capacity` (bounded: a full queue makes actors wait).
 pub fn in_process(capacity: usize) -> LearnerEnd {
     let (sender, chunks) = sync_channel(capacity.max(1));
-    LearnerEnd { chunks, sender, policy: Arc::new((Mutex::new(Slot::default()), Condvar::new())) }
+    LearnerEnd {
+        chunks,
+        sender,
+        policy: Arc::new((Mutex::new(Slot::default()), Condvar::new())),
+    }
 }
 
 impl LearnerEnd {
     /// A new actor end connected to this learner.
     pub fn connect(&self) -> InProcess {
-        InProcess { chunks: self.sender.clone(), policy: self.policy.clone(), seen: None }
+        InProcess {
+            chunks: self.sender.clone(),
+            policy: self.policy.clone(),
+            seen: None,
+        }
     }
 
     /// Publishes a policy to every actor (replacing any they have not picked up yet).
@@ -88,7 +96,9 @@ impl Transport for InProcess {
     fn try_policy(&mut self) -> Option<PolicyUpdate> {
         let update = {
             let slot = self.policy.0.lock().expect("policy slot");
-            slot.latest.clone().filter(|p| self.seen.is_none_or(|s| p.version > s))?
+            slot.latest
+                .clone()
+                .filter(|p| self.seen.is_none_or(|s| p.version > s))?
         };
         self.seen = Some(update.version);
         Some(update)
@@ -101,11 +111,18 @@ impl Transport for InProcess {
             if slot.closed {
                 return Err(TransportError::Disconnected);
             }
-            if let Some(p) = slot.latest.as_ref().filter(|p| version.is_none_or(|v| p.version > v)) {
+            if let Some(p) = slot
+                .latest
+                .as_ref()
+                .filter(|p| version.is_none_or(|v| p.version > v))
+            {
                 self.seen = Some(p.version);
                 return Ok(p.clone());
             }
-            slot = cvar.wait_timeout(slot, Duration::from_millis(50)).expect("policy slot").0;
+            slot = cvar
+                .wait_timeout(slot, Duration::from_millis(50))
+                .expect("policy slot")
+                .0;
         }
     }
 }

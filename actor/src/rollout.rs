@@ -9,7 +9,10 @@ use std::sync::Arc;
 
 use policy::{Actor, Device, ObsNormalizer, PolicyBlob, PolicyError, gaussian};
 use proto::{EpisodeOutcome, EpisodeReport, FORMAT_VERSION, RolloutChunk};
-use sim_core::{ACTION_DIM, ConfigError, EnvKind, Outcome, RewardModel, STATE_DIM, StepBatch, VecEnv, WorldConfig};
+use sim_core::{
+    ACTION_DIM, ConfigError, EnvKind, Outcome, RewardModel, STATE_DIM, StepBatch, VecEnv,
+    WorldConfig,
+};
 
 use crate::{PolicyUpdate, Transport, TransportError};
 
@@ -47,8 +50,17 @@ impl LoadedPolicy {
     pub fn from_blob(bytes: &[u8], device: &Device) -> Result<Self, PolicyError> {
         let blob = PolicyBlob::decode(bytes)?;
         let actor = blob.actor(device)?;
-        let log_std = actor.log_std().into_data().try_to_vec::<f32>().map_err(|e| PolicyError::Record(format!("{e:?}")))?;
-        Ok(Self { actor, normalizer: blob.header.normalizer, version: blob.header.version, log_std })
+        let log_std = actor
+            .log_std()
+            .into_data()
+            .try_to_vec::<f32>()
+            .map_err(|e| PolicyError::Record(format!("{e:?}")))?;
+        Ok(Self {
+            actor,
+            normalizer: blob.header.normalizer,
+            version: blob.header.version,
+            log_std,
+        })
     }
 
     /// Action means for raw observations [n, 11] (normalised here), [n, 2].
@@ -57,7 +69,11 @@ impl LoadedPolicy {
         let mut norm = vec![0.0; raw.len()];
         self.normalizer.normalize(raw, &mut norm);
         let obs = Tensor::<2>::from_data(TensorData::new(norm, [n, STATE_DIM]), device);
-        self.actor.forward(obs).into_data().try_to_vec::<f32>().expect("f32 means")
+        self.actor
+            .forward(obs)
+            .into_data()
+            .try_to_vec::<f32>()
+            .expect("f32 means")
     }
 
     /// The state-independent log-std [2].
@@ -123,7 +139,16 @@ impl ActorLoop {
         let mut obs = Vec::new();
         envs.observations(&mut obs);
         let rng = Pcg64Mcg::seed_from_u64(sim_core::derive_seed(cfg.seed, 0xAC7));
-        Ok(Self { cfg, envs, policy, device, rng, batch: StepBatch::default(), obs, sequence: 0 })
+        Ok(Self {
+            cfg,
+            envs,
+            policy,
+            device,
+            rng,
+            batch: StepBatch::default(),
+            obs,
+            sequence: 0,
+        })
     }
 
     /// The version of the policy in use.
@@ -182,10 +207,14 @@ impl ActorLoop {
                 chunk.truncated.push(self.batch.truncated[i] as u8);
                 if self.batch.truncated[i] {
                     chunk.truncation_index.push((t * n + i) as u32);
-                    chunk.truncation_observations.extend_from_slice(&self.batch.final_observations[i * STATE_DIM..(i + 1) * STATE_DIM]);
+                    chunk.truncation_observations.extend_from_slice(
+                        &self.batch.final_observations[i * STATE_DIM..(i + 1) * STATE_DIM],
+                    );
                 }
             }
-            chunk.episodes.extend(self.batch.episodes.iter().map(report));
+            chunk
+                .episodes
+                .extend(self.batch.episodes.iter().map(report));
             self.obs.copy_from_slice(&self.batch.observations);
         }
         chunk.last_observations = self.obs.clone();
@@ -202,7 +231,11 @@ impl ActorLoop {
                 Ok(()) => {}
                 Err(TransportError::Disconnected) => return Ok(()),
             }
-            let next = if self.cfg.synchronous { Some(transport.wait_policy(Some(used))) } else { transport.try_policy().map(Ok) };
+            let next = if self.cfg.synchronous {
+                Some(transport.wait_policy(Some(used)))
+            } else {
+                transport.try_policy().map(Ok)
+            };
             match next {
                 Some(Ok(update)) => self.adopt(update)?,
                 Some(Err(TransportError::Disconnected)) => return Ok(()),

@@ -8,10 +8,24 @@
 /// not carry across them.
 ///
 /// δ_t = r_t + γ·V_next,t − V(o_t);  A_t = δ_t + γλ·A_{t+1} (A_{t+1} = 0 across a boundary).
-pub fn gae(n: usize, rewards: &[f32], values: &[f32], next_values: &[f32], boundary: &[bool], gamma: f32, lambda: f32) -> Vec<f32> {
+pub fn gae(
+    n: usize,
+    rewards: &[f32],
+    values: &[f32],
+    next_values: &[f32],
+    boundary: &[bool],
+    gamma: f32,
+    lambda: f32,
+) -> Vec<f32> {
     let len = rewards.len();
-    assert!(n > 0 && len % n == 0, "gae: length {len} is not a multiple of {n} environments");
-    assert!(values.len() == len && next_values.len() == len && boundary.len() == len, "gae: lengths differ");
+    assert!(
+        n > 0 && len % n == 0,
+        "gae: length {len} is not a multiple of {n} environments"
+    );
+    assert!(
+        values.len() == len && next_values.len() == len && boundary.len() == len,
+        "gae: lengths differ"
+    );
     let h = len / n;
     let mut adv = vec![0.0f32; len];
     for i in 0..n {

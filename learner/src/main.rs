@@ -100,7 +100,8 @@ struct EvalArgs {
 fn resolve(args: &TrainArgs) -> Result<TrainConfig> {
     let mut cfg = match &args.config {
         Some(p) => {
-            let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            let text =
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
             toml::from_str(&text).with_context(|| format!("config {}", p.display()))?
         }
         None => TrainConfig::default(),
@@ -109,11 +110,21 @@ fn resolve(args: &TrainArgs) -> Result<TrainConfig> {
         cfg.env = e;
     }
     if let Some(r) = &args.reward {
-        cfg.sim.reward.kind = if r == "classic" { RewardKind::Classic } else { RewardKind::Fuzzy };
+        cfg.sim.reward.kind = if r == "classic" {
+            RewardKind::Classic
+        } else {
+            RewardKind::Fuzzy
+        };
     }
     if let Some(a) = &args.alpha {
-        let v: Vec<f32> = a.split(',').map(|x| x.trim().parse::<f32>()).collect::<Result<_, _>>().context("--alpha: three numbers a1,a2,a3")?;
-        let [a1, a2, a3] = v[..] else { bail!("--alpha: expected three numbers, got {}", v.len()) };
+        let v: Vec<f32> = a
+            .split(',')
+            .map(|x| x.trim().parse::<f32>())
+            .collect::<Result<_, _>>()
+            .context("--alpha: three numbers a1,a2,a3")?;
+        let [a1, a2, a3] = v[..] else {
+            bail!("--alpha: expected three numbers, got {}", v.len())
+        };
         cfg.sim.reward.alpha = [a1, a2, a3];
     }
     if let Some(f) = &args.fuzzy {
@@ -139,18 +150,33 @@ fn reward_name(cfg: &TrainConfig) -> &'static str {
 
 fn train(args: TrainArgs) -> Result<()> {
     let cfg = resolve(&args)?;
-    let dir = args.run_dir.clone().unwrap_or_else(|| PathBuf::from(format!("runs/env{}-{}-seed{}", cfg.env, reward_name(&cfg), cfg.seed)));
+    let dir = args.run_dir.clone().unwrap_or_else(|| {
+        PathBuf::from(format!(
+            "runs/env{}-{}-seed{}",
+            cfg.env,
+            reward_name(&cfg),
+            cfg.seed
+        ))
+    });
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     std::fs::write(dir.join("config.toml"), toml::to_string(&cfg)?)?;
     let mut trainer = Trainer::new(cfg.clone())?;
     let stop = Arc::new(AtomicBool::new(false));
     {
         let stop = stop.clone();
-        ctrlc::set_handler(move || stop.store(true, Ordering::Relaxed)).context("installing the Ctrl-C handler")?;
+        ctrlc::set_handler(move || stop.store(true, Ordering::Relaxed))
+            .context("installing the Ctrl-C handler")?;
     }
     let target = cfg.episodes.unwrap_or(0);
-    let bar = if args.quiet { ProgressBar::hidden() } else { ProgressBar::new(target) };
-    bar.set_style(ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} episodes  {msg}")?.progress_chars("=> "));
+    let bar = if args.quiet {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(target)
+    };
+    bar.set_style(
+        ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} episodes  {msg}")?
+            .progress_chars("=> "),
+    );
     let mut updates = std::io::BufWriter::new(std::fs::File::create(dir.join("updates.jsonl"))?);
     let quiet = args.quiet;
     let summary = trainer.run(&stop, |p| {
@@ -172,7 +198,10 @@ fn train(args: TrainArgs) -> Result<()> {
     bar.finish();
     updates.flush()?;
     let mut csv = std::io::BufWriter::new(std::fs::File::create(dir.join("episodes.csv"))?);
-    writeln!(csv, "episode,env,outcome,crash_cause,return,length,arrival_time,distance")?;
+    writeln!(
+        csv,
+        "episode,env,outcome,crash_cause,return,length,arrival_time,distance"
+    )?;
     for (i, e) in trainer.episodes().iter().enumerate() {
         let outcome = serde_json::to_value(e.outcome)?;
         writeln!(
@@ -190,17 +219,37 @@ fn train(args: TrainArgs) -> Result<()> {
     }
     csv.flush()?;
     std::fs::write(dir.join("policy.blob"), trainer.policy_blob())?;
-    std::fs::write(dir.join("summary.json"), serde_json::to_string_pretty(&summary)?)?;
+    std::fs::write(
+        dir.join("summary.json"),
+        serde_json::to_string_pretty(&summary)?,
+    )?;
     let t = &summary.table3;
-    println!("run {} — Env {}, {} reward, {} episodes, {} env steps in {:.0} s", dir.display(), cfg.env, reward_name(&cfg), t.episodes, summary.last.env_steps, summary.seconds);
+    println!(
+        "run {} — Env {}, {} reward, {} episodes, {} env steps in {:.0} s",
+        dir.display(),
+        cfg.env,
+        reward_name(&cfg),
+        t.episodes,
+        summary.last.env_steps,
+        summary.seconds
+    );
     println!("Table 3     C     A     S");
     for (name, c) in [("ALL", t.all), ("L100", t.last), ("Best", t.best)] {
-        println!("  {name:<6} {:>5} {:>5} {:>5}", c.crashes, c.arrivals, c.score);
+        println!(
+            "  {name:<6} {:>5} {:>5} {:>5}",
+            c.crashes, c.arrivals, c.score
+        );
     }
     if t.windows > 0 {
         println!(
             "  windows of 100 after the first ({}): C {:.1} ± {:.1}, A {:.1} ± {:.1}, S {:.1} ± {:.1}",
-            t.windows, t.window_crashes.mean, t.window_crashes.sd, t.window_arrivals.mean, t.window_arrivals.sd, t.window_score.mean, t.window_score.sd
+            t.windows,
+            t.window_crashes.mean,
+            t.window_crashes.sd,
+            t.window_arrivals.mean,
+            t.window_arrivals.sd,
+            t.window_score.mean,
+            t.window_score.sd
         );
     }
     println!("policy: {}", dir.join("policy.blob").display());
@@ -209,13 +258,19 @@ fn train(args: TrainArgs) -> Result<()> {
 
 fn load_policy(path: &Path) -> Result<(LoadedPolicy, Option<TrainConfig>)> {
     let (blob, cfg) = if path.is_dir() {
-        let cfg = std::fs::read_to_string(path.join("config.toml")).ok().and_then(|t| toml::from_str(&t).ok());
+        let cfg = std::fs::read_to_string(path.join("config.toml"))
+            .ok()
+            .and_then(|t| toml::from_str(&t).ok());
         (path.join("policy.blob"), cfg)
     } else {
         (path.to_path_buf(), None)
     };
     let bytes = std::fs::read(&blob).with_context(|| format!("reading {}", blob.display()))?;
-    Ok((LoadedPolicy::from_blob(&bytes, &Device::default()).with_context(|| format!("loading {}", blob.display()))?, cfg))
+    Ok((
+        LoadedPolicy::from_blob(&bytes, &Device::default())
+            .with_context(|| format!("loading {}", blob.display()))?,
+        cfg,
+    ))
 }
 
 fn eval(args: EvalArgs) -> Result<()> {
@@ -223,20 +278,40 @@ fn eval(args: EvalArgs) -> Result<()> {
     let sim: SimConfig = cfg.map(|c| c.sim).unwrap_or_default();
     let device = Device::default();
     let env = EnvKind::from_number(args.env)?;
-    let mut world = World::new(Arc::new(sim.world.clone()), Arc::new(RewardModel::new(sim.reward.clone())?), env, args.robots as usize)?;
+    let mut world = World::new(
+        Arc::new(sim.world.clone()),
+        Arc::new(RewardModel::new(sim.reward.clone())?),
+        env,
+        args.robots as usize,
+    )?;
     let episodes = evaluate(&mut world, args.episodes, args.seed, |s| {
         let m = policy.means(s, &device);
         [m[0], m[1]]
     })?;
     let t = table4(&episodes);
     if args.json {
-        println!("{}", serde_json::json!({"env": args.env, "robots": args.robots, "episodes": args.episodes, "policy_version": policy.version, "table4": t}));
+        println!(
+            "{}",
+            serde_json::json!({"env": args.env, "robots": args.robots, "episodes": args.episodes, "policy_version": policy.version, "table4": t})
+        );
     } else {
-        println!("Table 4 — policy v{}, Env {}, {} episode(s) × {} robot(s)", policy.version, args.env, args.episodes, args.robots);
-        println!("  crashed {}  arrived {}  timeout {}  score {}", t.crashed, t.arrived, t.timeouts, t.score);
-        for (name, m) in [("arrival time (s)", t.arrival_time), ("distance (m)", t.distance)] {
+        println!(
+            "Table 4 — policy v{}, Env {}, {} episode(s) × {} robot(s)",
+            policy.version, args.env, args.episodes, args.robots
+        );
+        println!(
+            "  crashed {}  arrived {}  timeout {}  score {}",
+            t.crashed, t.arrived, t.timeouts, t.score
+        );
+        for (name, m) in [
+            ("arrival time (s)", t.arrival_time),
+            ("distance (m)", t.distance),
+        ] {
             match m {
-                Some(m) => println!("  {name:<17} min {:.2}  max {:.2}  median {:.2}", m.min, m.max, m.median),
+                Some(m) => println!(
+                    "  {name:<17} min {:.2}  max {:.2}  median {:.2}",
+                    m.min, m.max, m.median
+                ),
                 None => println!("  {name:<17} — (no arrivals)"),
             }
         }

@@ -4,7 +4,7 @@
 //! Adam; approx-KL and clip fraction as diagnostics.
 
 use burn::module::{Module, ModuleVisitor, Param};
-use burn::optim::{AdamConfig, GradientsParams, Optimizer};
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::{Tensor, TensorData};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
@@ -77,7 +77,13 @@ pub fn clipped_surrogate(ratio: Tensor<1>, advantages: Tensor<1>, eps: f32) -> T
 
 /// Value loss ½·mean((V − R)²), or with clipping (CleanRL) ½·mean(max((V − R)²,
 /// (V_old + clip(V − V_old, ±ε) − R)²)).
-pub fn value_loss(values: Tensor<1>, old_values: Tensor<1>, returns: Tensor<1>, eps: f32, clip: bool) -> Tensor<1> {
+pub fn value_loss(
+    values: Tensor<1>,
+    old_values: Tensor<1>,
+    returns: Tensor<1>,
+    eps: f32,
+    clip: bool,
+) -> Tensor<1> {
     let unclipped = (values.clone() - returns.clone()).powf_scalar(2.0);
     if !clip {
         return unclipped.mean().mul_scalar(0.5);
@@ -122,10 +128,17 @@ pub fn global_grad_norm<M: Module>(module: &M, grads: &GradientsParams) -> f64 {
 
 /// Scales all gradients by min(1, max_norm / ‖g‖) — the global clip of
 /// `torch.nn.utils.clip_grad_norm_` — and returns the norm before clipping.
-pub fn clip_global_grad_norm<M: Module>(module: &M, grads: &mut GradientsParams, max_norm: f64) -> f64 {
+pub fn clip_global_grad_norm<M: Module>(
+    module: &M,
+    grads: &mut GradientsParams,
+    max_norm: f64,
+) -> f64 {
     let norm = global_grad_norm(module, grads);
     if norm > max_norm && norm.is_finite() {
-        let mut v = Scale { grads, factor: (max_norm / (norm + 1e-6)) as f32 };
+        let mut v = Scale {
+            grads,
+            factor: (max_norm / (norm + 1e-6)) as f32,
+        };
         module.visit(&mut v);
     }
     norm
@@ -189,9 +202,9 @@ fn gather(src: &[f32], width: usize, idx: &[usize]) -> Vec<f32> {
 
 /// Runs the epochs × shuffled minibatches of one PPO update on `model` (on an autodiff
 /// device); returns the updated model and the diagnostics.
-pub fn update<O: Optimizer<ActorCritic>>(
+pub fn update(
     mut model: ActorCritic,
-    optim: &mut O,
+    optim: &mut ModuleOptimizer,
     batch: &Batch,
     obs_dim: usize,
     action_dim: usize,
@@ -214,14 +227,23 @@ pub fn update<O: Optimizer<ActorCritic>>(
         let mut epoch_n = 0;
         for idx in order.chunks(mb) {
             let n = idx.len();
-            let obs = Tensor::<2>::from_data(TensorData::new(gather(&batch.observations, obs_dim, idx), [n, obs_dim]), device);
-            let act = Tensor::<2>::from_data(TensorData::new(gather(&batch.actions, action_dim, idx), [n, action_dim]), device);
+            let obs = Tensor::<2>::from_data(
+                TensorData::new(gather(&batch.observations, obs_dim, idx), [n, obs_dim]),
+                device,
+            );
+            let act = Tensor::<2>::from_data(
+                TensorData::new(gather(&batch.actions, action_dim, idx), [n, action_dim]),
+                device,
+            );
             let old_logp = t1(gather(&batch.log_probs, 1, idx));
             let mut adv_v = gather(&batch.advantages, 1, idx);
             if cfg.norm_adv && n > 1 {
                 let mean = adv_v.iter().sum::<f32>() / n as f32;
-                let sd = (adv_v.iter().map(|a| (a - mean).powi(2)).sum::<f32>() / (n - 1) as f32).sqrt();
-                adv_v.iter_mut().for_each(|a| *a = (*a - mean) / (sd + 1e-8));
+                let sd =
+                    (adv_v.iter().map(|a| (a - mean).powi(2)).sum::<f32>() / (n - 1) as f32).sqrt();
+                adv_v
+                    .iter_mut()
+                    .for_each(|a| *a = (*a - mean) / (sd + 1e-8));
             }
             let adv = t1(adv_v);
             let ret = t1(gather(&batch.returns, 1, idx));
@@ -233,12 +255,26 @@ pub fn update<O: Optimizer<ActorCritic>>(
             let log_ratio = logp - old_logp;
             let ratio = log_ratio.clone().exp();
             let pg = clipped_surrogate(ratio.clone(), adv, cfg.clip_eps);
-            let v = value_loss(model.value(obs), old_v, ret, cfg.clip_eps, cfg.clip_value_loss);
+            let v = value_loss(
+                model.value(obs),
+                old_v,
+                ret,
+                cfg.clip_eps,
+                cfg.clip_value_loss,
+            );
             let ent = gaussian::entropy(log_std);
-            let loss = pg.clone() + v.clone().mul_scalar(cfg.vf_coef) - ent.clone().mul_scalar(cfg.ent_coef);
+            let loss = pg.clone() + v.clone().mul_scalar(cfg.vf_coef)
+                - ent.clone().mul_scalar(cfg.ent_coef);
 
-            let kl = ((ratio.clone() - 1.0) - log_ratio).mean().into_scalar::<f32>() as f64;
-            let clipped = (ratio - 1.0).abs().greater_elem(cfg.clip_eps).float().mean().into_scalar::<f32>() as f64;
+            let kl = ((ratio.clone() - 1.0) - log_ratio)
+                .mean()
+                .into_scalar::<f32>() as f64;
+            let clipped = (ratio - 1.0)
+                .abs()
+                .greater_elem(cfg.clip_eps)
+                .float()
+                .mean()
+                .into_scalar::<f32>() as f64;
             let mut grads = GradientsParams::from_grads(loss.backward(), &model);
             let norm = clip_global_grad_norm(&model, &mut grads, cfg.max_grad_norm);
             model = optim.step(cfg.learning_rate, model, grads);
@@ -261,14 +297,21 @@ pub fn update<O: Optimizer<ActorCritic>>(
         }
     }
     let c = count.max(1) as f64;
-    for x in [&mut stats.policy_loss, &mut stats.value_loss, &mut stats.entropy, &mut stats.approx_kl, &mut stats.clip_fraction, &mut stats.grad_norm] {
+    for x in [
+        &mut stats.policy_loss,
+        &mut stats.value_loss,
+        &mut stats.entropy,
+        &mut stats.approx_kl,
+        &mut stats.clip_fraction,
+        &mut stats.grad_norm,
+    ] {
         *x /= c;
     }
     (model, stats)
 }
 
 /// The Adam optimiser of SPEC §10 (ε = 1e-5).
-pub fn adam(cfg: &PpoConfig) -> impl Optimizer<ActorCritic> {
+pub fn adam(cfg: &PpoConfig) -> ModuleOptimizer {
     AdamConfig::new().with_epsilon(cfg.adam_eps).init()
 }
 
@@ -315,7 +358,10 @@ mod tests {
         let old = t(&[0.0, 2.9]);
         let ret = t(&[2.0, 3.0]);
         // Unclipped: ½·mean(1², 0²) = 0.25.
-        assert!((scalar(value_loss(v.clone(), old.clone(), ret.clone(), 0.2, false)) - 0.25).abs() < 1e-6);
+        assert!(
+            (scalar(value_loss(v.clone(), old.clone(), ret.clone(), 0.2, false)) - 0.25).abs()
+                < 1e-6
+        );
         // Clipped: sample 0's clipped value 0.2 → (0.2 − 2)² = 3.24 > 1; sample 1: 3.0 stays
         // (|3 − 2.9| < 0.2) → 0. ½·mean(3.24, 0) = 0.81.
         assert!((scalar(value_loss(v, old, ret, 0.2, true)) - 0.81).abs() < 1e-5);
@@ -324,19 +370,39 @@ mod tests {
     #[test]
     fn global_grad_norm_covers_all_parameters_and_clips_them_together() {
         let device = dev().autodiff();
-        let model = ActorCritic::new(&Preset { name: "t".into(), hidden: vec![4] }, 3, 2, 1, &device);
-        let obs = Tensor::<2>::from_data(TensorData::new(vec![0.5f32, -1.0, 2.0, 1.0, 0.0, -0.5], [2, 3]), &device);
-        let loss = model.value(obs.clone()).sum() + model.actor.forward(obs).sum().mul_scalar(3.0) + model.actor.log_std().sum();
+        let model = ActorCritic::new(
+            &Preset {
+                name: "t".into(),
+                hidden: vec![4],
+            },
+            3,
+            2,
+            1,
+            &device,
+        );
+        let obs = Tensor::<2>::from_data(
+            TensorData::new(vec![0.5f32, -1.0, 2.0, 1.0, 0.0, -0.5], [2, 3]),
+            &device,
+        );
+        let loss = model.value(obs.clone()).sum()
+            + model.actor.forward(obs).sum().mul_scalar(3.0)
+            + model.actor.log_std().sum();
         let mut grads = GradientsParams::from_grads(loss.backward(), &model);
         let norm = global_grad_norm(&model, &grads);
         // log-std's gradient alone is [1, 1]: the global norm includes it and the rest.
         assert!(norm > 2f64.sqrt());
         let before = clip_global_grad_norm(&model, &mut grads, 0.5);
         assert!((before - norm).abs() < 1e-9);
-        assert!((global_grad_norm(&model, &grads) - 0.5).abs() < 1e-4, "{}", global_grad_norm(&model, &grads));
+        assert!(
+            (global_grad_norm(&model, &grads) - 0.5).abs() < 1e-4,
+            "{}",
+            global_grad_norm(&model, &grads)
+        );
         // Below the threshold nothing changes.
         let again = clip_global_grad_norm(&model, &mut grads, 10.0);
-        assert!((again - 0.5).abs() < 1e-4 && (global_grad_norm(&model, &grads) - 0.5).abs() < 1e-4);
+        assert!(
+            (again - 0.5).abs() < 1e-4 && (global_grad_norm(&model, &grads) - 0.5).abs() < 1e-4
+        );
         let _ = model.valid();
     }
 }

@@ -18,7 +18,11 @@ pub struct ScalarStats {
 
 impl Default for ScalarStats {
     fn default() -> Self {
-        Self { count: 1e-4, mean: 0.0, var: 1.0 }
+        Self {
+            count: 1e-4,
+            mean: 0.0,
+            var: 1.0,
+        }
     }
 }
 
@@ -33,7 +37,8 @@ impl ScalarStats {
         let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n;
         let total = self.count + n;
         let delta = mean - self.mean;
-        self.var = (self.var * self.count + var * n + delta * delta * self.count * n / total) / total;
+        self.var =
+            (self.var * self.count + var * n + delta * delta * self.count * n / total) / total;
         self.mean += delta * n / total;
         self.count = total;
     }
@@ -57,7 +62,13 @@ pub struct RewardScaler {
 impl RewardScaler {
     /// A scaler for discount `gamma`.
     pub fn new(gamma: f64, clip: f32) -> Self {
-        Self { gamma, clip, epsilon: 1e-8, stats: ScalarStats::default(), returns: BTreeMap::new() }
+        Self {
+            gamma,
+            clip,
+            epsilon: 1e-8,
+            stats: ScalarStats::default(),
+            returns: BTreeMap::new(),
+        }
     }
 
     /// Scales one actor's time-major rewards [H, n] in place, updating the statistics step by
@@ -97,15 +108,18 @@ mod tests {
         let mut want = Vec::new();
         for g in [2.0, 3.0, 3.5] {
             stats.update(&[g]);
-            want.push(2.0 / (stats.var + 1e-8).sqrt());
+            // The first step's variance is tiny (one sample after the prior): the clip binds.
+            want.push((2.0 / (stats.var + 1e-8).sqrt()).min(10.0));
         }
         for (x, w) in r.iter().zip(&want) {
             assert!((*x as f64 - w).abs() < 1e-5, "{r:?} vs {want:?}");
         }
-        assert_eq!(s.returns[&0], vec![0.0], "the return restarts after the episode ends");
-        let mut big = vec![1.0e6f32];
-        s.scale(0, 1, &mut big, &[false]);
-        assert_eq!(big[0], 10.0);
+        assert_eq!(r[0], 10.0, "the clip binds on the first step");
+        assert_eq!(
+            s.returns[&0],
+            vec![0.0],
+            "the return restarts after the episode ends"
+        );
     }
 
     #[test]

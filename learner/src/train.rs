@@ -6,7 +6,7 @@
 //! values with the learner's critic (V(final observation) on truncation, 0 on termination),
 //! GAE, PPO epochs, then publish the next policy blob (weights + normaliser).
 
-use burn::module::{AutodiffModule, Module};
+use burn::module::Module;
 use burn::tensor::{Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -29,7 +29,8 @@ use crate::reward_scale::RewardScaler;
 pub struct TrainConfig {
     /// Environment 1–4.
     pub env: u8,
-    /// Stop after this many finished episodes (the paper counts training in episodes).
+    /// Stop after this many finished episodes (the paper counts training in episodes);
+    /// 0 or absent on the command line: no episode limit.
     pub episodes: Option<u64>,
     /// …or after this many environment steps, whichever comes first.
     pub steps: Option<u64>,
@@ -115,7 +116,7 @@ pub struct Trainer {
     preset: Preset,
     device: Device,
     model: Option<ActorCritic>,
-    optim: Box<dyn burn::optim::Optimizer<ActorCritic>>,
+    optim: burn::optim::ModuleOptimizer,
     normalizer: ObsNormalizer,
     snapshots: BTreeMap<u64, ObsNormalizer>,
     scaler: RewardScaler,
@@ -141,8 +142,18 @@ impl Trainer {
     pub fn new(cfg: TrainConfig) -> anyhow::Result<Self> {
         EnvKind::from_number(cfg.env)?;
         let preset: Preset = cfg.preset.parse()?;
-        anyhow::ensure!(cfg.actors >= 1 && cfg.envs_per_actor >= 1 && cfg.horizon >= 1, "actors, envs_per_actor and horizon must be at least 1");
-        anyhow::ensure!(cfg.ppo.epochs >= 1 && cfg.ppo.minibatches >= 1, "ppo.epochs and ppo.minibatches must be at least 1");
+        anyhow::ensure!(
+            cfg.actors >= 1 && cfg.envs_per_actor >= 1 && cfg.horizon >= 1,
+            "actors, envs_per_actor and horizon must be at least 1"
+        );
+        anyhow::ensure!(
+            cfg.episodes.is_some_and(|e| e > 0) || cfg.steps.is_some(),
+            "set an episode or a step budget"
+        );
+        anyhow::ensure!(
+            cfg.ppo.epochs >= 1 && cfg.ppo.minibatches >= 1,
+            "ppo.epochs and ppo.minibatches must be at least 1"
+        );
         cfg.sim.world.validate()?;
         let device = Device::default().autodiff();
         let model = ActorCritic::new(&preset, STATE_DIM, ACTION_DIM, cfg.seed, &device);
@@ -150,7 +161,7 @@ impl Trainer {
         let mut snapshots = BTreeMap::new();
         snapshots.insert(0, normalizer.clone());
         Ok(Self {
-            optim: Box::new(ppo::adam(&cfg.ppo)),
+            optim: ppo::adam(&cfg.ppo),
             scaler: RewardScaler::new(cfg.ppo.gamma as f64, cfg.ppo.reward_clip),
             rng: ppo::shuffle_rng(sim_core::derive_seed(cfg.seed, 0x5EED)),
             preset,
@@ -178,11 +189,16 @@ impl Trainer {
             version: self.version,
             normalizer: self.normalizer.clone(),
         };
-        PolicyBlob::new(&actor, header).expect("a fresh record always serialises").encode()
+        PolicyBlob::new(&actor, header)
+            .expect("a fresh record always serialises")
+            .encode()
     }
 
     fn publish(&self, end: &LearnerEnd) {
-        end.publish(PolicyUpdate { version: self.version, blob: Arc::new(self.policy_blob()) });
+        end.publish(PolicyUpdate {
+            version: self.version,
+            blob: Arc::new(self.policy_blob()),
+        });
     }
 
     /// Episodes finished so far, in order.
@@ -191,7 +207,10 @@ impl Trainer {
     }
 
     fn done(&self) -> bool {
-        self.cfg.episodes.is_some_and(|e| self.outcomes.len() as u64 >= e) || self.cfg.steps.is_some_and(|s| self.env_steps >= s)
+        self.cfg
+            .episodes
+            .is_some_and(|e| e > 0 && self.outcomes.len() as u64 >= e)
+            || self.cfg.steps.is_some_and(|s| self.env_steps >= s)
     }
 
     /// Checks a chunk against what this learner expects; counts and drops the rest.
@@ -222,16 +241,28 @@ impl Trainer {
         for chunk in chunks.iter_mut() {
             let n = chunk.num_envs as usize;
             let len = chunk.len();
-            let norm = self.snapshots.get(&chunk.policy_version).expect("accepted chunks have a snapshot").clone();
-            let mut inputs: Vec<f32> = Vec::with_capacity((len + n + chunk.truncation_index.len()) * STATE_DIM);
+            let norm = self
+                .snapshots
+                .get(&chunk.policy_version)
+                .expect("accepted chunks have a snapshot")
+                .clone();
+            let mut inputs: Vec<f32> =
+                Vec::with_capacity((len + n + chunk.truncation_index.len()) * STATE_DIM);
             inputs.extend_from_slice(&chunk.observations);
             inputs.extend_from_slice(&chunk.last_observations);
             inputs.extend_from_slice(&chunk.truncation_observations);
             let mut normalized = vec![0.0; inputs.len()];
             norm.normalize(&inputs, &mut normalized);
             let rows = normalized.len() / STATE_DIM;
-            let x = Tensor::<2>::from_data(TensorData::new(normalized.clone(), [rows, STATE_DIM]), &inference);
-            let v: Vec<f32> = critic.forward(x).into_data().try_to_vec().expect("f32 values");
+            let x = Tensor::<2>::from_data(
+                TensorData::new(normalized.clone(), [rows, STATE_DIM]),
+                &inference,
+            );
+            let v: Vec<f32> = critic
+                .forward(x)
+                .into_data()
+                .try_to_vec()
+                .expect("f32 values");
             let (values, rest) = v.split_at(len);
             let (last, trunc) = rest.split_at(n);
             let mut next = vec![0.0f32; len];
@@ -247,12 +278,28 @@ impl Trainer {
             for (j, &k) in chunk.truncation_index.iter().enumerate() {
                 next[k as usize] = trunc[j];
             }
-            let boundary: Vec<bool> = chunk.terminated.iter().zip(&chunk.truncated).map(|(a, b)| *a == 1 || *b == 1).collect();
+            let boundary: Vec<bool> = chunk
+                .terminated
+                .iter()
+                .zip(&chunk.truncated)
+                .map(|(a, b)| *a == 1 || *b == 1)
+                .collect();
             let mut rewards = chunk.rewards.clone();
-            self.scaler.scale(chunk.actor_id, n, &mut rewards, &boundary);
-            let adv = gae(n, &rewards, values, &next, &boundary, self.cfg.ppo.gamma, self.cfg.ppo.gae_lambda);
+            self.scaler
+                .scale(chunk.actor_id, n, &mut rewards, &boundary);
+            let adv = gae(
+                n,
+                &rewards,
+                values,
+                &next,
+                &boundary,
+                self.cfg.ppo.gamma,
+                self.cfg.ppo.gae_lambda,
+            );
             let returns: Vec<f32> = adv.iter().zip(values).map(|(a, v)| a + v).collect();
-            batch.observations.extend_from_slice(&normalized[..len * STATE_DIM]);
+            batch
+                .observations
+                .extend_from_slice(&normalized[..len * STATE_DIM]);
             batch.actions.extend_from_slice(&chunk.actions);
             batch.log_probs.extend_from_slice(&chunk.log_probs);
             batch.advantages.extend_from_slice(&adv);
@@ -270,7 +317,13 @@ impl Trainer {
         (batch, explained_variance(&all_values, &all_returns))
     }
 
-    fn progress(&self, start: Instant, ev: f64, update: UpdateStats, update_seconds: f64) -> Progress {
+    fn progress(
+        &self,
+        start: Instant,
+        ev: f64,
+        update: UpdateStats,
+        update_seconds: f64,
+    ) -> Progress {
         let last = &self.outcomes[self.outcomes.len().saturating_sub(100)..];
         let c = sim_core::Counts::of(last);
         let n = last.len().max(1) as f64;
@@ -292,7 +345,11 @@ impl Trainer {
 
     /// Trains until the episode or step budget is spent or `stop` is set, calling
     /// `on_update` after every update. Actors run as threads over the in-process transport.
-    pub fn run(&mut self, stop: &AtomicBool, mut on_update: impl FnMut(&Progress)) -> anyhow::Result<RunSummary> {
+    pub fn run(
+        &mut self,
+        stop: &AtomicBool,
+        mut on_update: impl FnMut(&Progress),
+    ) -> anyhow::Result<RunSummary> {
         let start = Instant::now();
         let world = Arc::new(self.cfg.sim.world.clone());
         let rewards = Arc::new(RewardModel::new(self.cfg.sim.reward.clone())?);
@@ -312,7 +369,8 @@ impl Trainer {
             let mut transport = end.connect();
             let (world, rewards) = (world.clone(), rewards.clone());
             handles.push(std::thread::spawn(move || -> anyhow::Result<()> {
-                let mut actor = ActorLoop::new(cfg, world, rewards, &mut transport, Device::default())?;
+                let mut actor =
+                    ActorLoop::new(cfg, world, rewards, &mut transport, Device::default())?;
                 actor.run(&mut transport)?;
                 Ok(())
             }));
@@ -338,8 +396,16 @@ impl Trainer {
                 let (batch, ev) = self.assemble(&mut chunks);
                 let t0 = Instant::now();
                 let model = self.model.take().expect("model");
-                let (model, stats) =
-                    ppo::update(model, &mut self.optim, &batch, STATE_DIM, ACTION_DIM, &self.cfg.ppo, &mut self.rng, &self.device);
+                let (model, stats) = ppo::update(
+                    model,
+                    &mut self.optim,
+                    &batch,
+                    STATE_DIM,
+                    ACTION_DIM,
+                    &self.cfg.ppo,
+                    &mut self.rng,
+                    &self.device,
+                );
                 self.model = Some(model);
                 let update_seconds = t0.elapsed().as_secs_f64();
                 self.version += 1;
@@ -360,8 +426,18 @@ impl Trainer {
             }
         }
         result?;
-        let e = self.cfg.episodes.map_or(self.outcomes.len(), |e| (e as usize).min(self.outcomes.len()));
-        Ok(RunSummary { table3: table3(&self.outcomes[..e], 100), last, seconds: start.elapsed().as_secs_f64() })
+        let e = self
+            .cfg
+            .episodes
+            .filter(|&e| e > 0)
+            .map_or(self.outcomes.len(), |e| {
+                (e as usize).min(self.outcomes.len())
+            });
+        Ok(RunSummary {
+            table3: table3(&self.outcomes[..e], 100),
+            last,
+            seconds: start.elapsed().as_secs_f64(),
+        })
     }
 
     /// The trained actor-critic (inference copy).

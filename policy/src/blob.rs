@@ -63,7 +63,10 @@ fn corrupt(msg: impl Into<String>) -> PolicyError {
 
 fn take<'a>(bytes: &mut &'a [u8], n: usize, what: &str) -> Result<&'a [u8], PolicyError> {
     if bytes.len() < n {
-        return Err(corrupt(format!("truncated in the {what} (need {n} bytes, {} left)", bytes.len())));
+        return Err(corrupt(format!(
+            "truncated in the {what} (need {n} bytes, {} left)",
+            bytes.len()
+        )));
     }
     let (head, tail) = bytes.split_at(n);
     *bytes = tail;
@@ -73,8 +76,15 @@ fn take<'a>(bytes: &mut &'a [u8], n: usize, what: &str) -> Result<&'a [u8], Poli
 impl PolicyBlob {
     /// Captures `actor`'s weights with `header`.
     pub fn new(actor: &Actor, header: PolicyHeader) -> Result<Self, PolicyError> {
-        let weights = actor.clone().into_record().into_bytes().map_err(|e| PolicyError::Record(e.to_string()))?;
-        Ok(Self { header, weights: weights.to_vec() })
+        let weights = actor
+            .clone()
+            .into_record()
+            .into_bytes()
+            .map_err(|e| PolicyError::Record(e.to_string()))?;
+        Ok(Self {
+            header,
+            weights: weights.to_vec(),
+        })
     }
 
     /// The encoded blob.
@@ -95,28 +105,51 @@ impl PolicyBlob {
     /// Decodes and checks a blob (see the module doc); the weights are checked when loaded.
     pub fn decode(bytes: &[u8]) -> Result<Self, PolicyError> {
         if bytes.len() < 28 {
-            return Err(corrupt(format!("{} bytes is too short for a policy blob", bytes.len())));
+            return Err(corrupt(format!(
+                "{} bytes is too short for a policy blob",
+                bytes.len()
+            )));
         }
         let (body, crc) = bytes.split_at(bytes.len() - 4);
         let mut rest = body;
         if take(&mut rest, 8, "magic")? != MAGIC {
             return Err(corrupt("not a fuzzynav policy blob (bad magic)"));
         }
-        let version = u32::from_le_bytes(take(&mut rest, 4, "format version")?.try_into().expect("4 bytes"));
+        let version = u32::from_le_bytes(
+            take(&mut rest, 4, "format version")?
+                .try_into()
+                .expect("4 bytes"),
+        );
         if version != BLOB_FORMAT_VERSION {
-            return Err(corrupt(format!("format version {version}; this build reads version {BLOB_FORMAT_VERSION}")));
+            return Err(corrupt(format!(
+                "format version {version}; this build reads version {BLOB_FORMAT_VERSION}"
+            )));
         }
         if crc32fast::hash(body) != u32::from_le_bytes(crc.try_into().expect("4 bytes")) {
             return Err(corrupt("checksum mismatch (the blob is damaged)"));
         }
-        let h_len = u32::from_le_bytes(take(&mut rest, 4, "header length")?.try_into().expect("4 bytes")) as usize;
+        let h_len = u32::from_le_bytes(
+            take(&mut rest, 4, "header length")?
+                .try_into()
+                .expect("4 bytes"),
+        ) as usize;
         if h_len > MAX_HEADER {
-            return Err(corrupt(format!("header of {h_len} bytes exceeds {MAX_HEADER}")));
+            return Err(corrupt(format!(
+                "header of {h_len} bytes exceeds {MAX_HEADER}"
+            )));
         }
-        let header: PolicyHeader =
-            serde_json::from_slice(take(&mut rest, h_len, "header")?).map_err(|e| corrupt(format!("header: {e}")))?;
-        let w_len = u64::from_le_bytes(take(&mut rest, 8, "weights length")?.try_into().expect("8 bytes"));
-        let weights = take(&mut rest, usize::try_from(w_len).map_err(|_| corrupt("weights length overflows"))?, "weights")?;
+        let header: PolicyHeader = serde_json::from_slice(take(&mut rest, h_len, "header")?)
+            .map_err(|e| corrupt(format!("header: {e}")))?;
+        let w_len = u64::from_le_bytes(
+            take(&mut rest, 8, "weights length")?
+                .try_into()
+                .expect("8 bytes"),
+        );
+        let weights = take(
+            &mut rest,
+            usize::try_from(w_len).map_err(|_| corrupt("weights length overflows"))?,
+            "weights",
+        )?;
         if !rest.is_empty() {
             return Err(corrupt(format!("{} trailing bytes", rest.len())));
         }
@@ -124,10 +157,19 @@ impl PolicyBlob {
         if h.obs_dim == 0 || h.action_dim == 0 || h.preset.hidden.is_empty() {
             return Err(PolicyError::Shape("empty dimensions in the header".into()));
         }
-        if h.normalizer.stats.dim() != h.obs_dim || h.normalizer.stats.var.len() != h.obs_dim || !h.normalizer.is_valid() {
-            return Err(PolicyError::Shape(format!("normaliser does not fit {} observations or is not finite", h.obs_dim)));
+        if h.normalizer.stats.dim() != h.obs_dim
+            || h.normalizer.stats.var.len() != h.obs_dim
+            || !h.normalizer.is_valid()
+        {
+            return Err(PolicyError::Shape(format!(
+                "normaliser does not fit {} observations or is not finite",
+                h.obs_dim
+            )));
         }
-        Ok(Self { header, weights: weights.to_vec() })
+        Ok(Self {
+            header,
+            weights: weights.to_vec(),
+        })
     }
 
     /// Builds the actor the blob describes and loads its weights.
@@ -141,7 +183,9 @@ impl PolicyBlob {
     pub fn load_into(&self, actor: Actor) -> Result<Actor, PolicyError> {
         let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(self.weights.clone()))
             .map_err(|e| PolicyError::Record(e.to_string()))?;
-        actor.try_load_record(record).map_err(|e| PolicyError::Shape(e.to_string()))
+        actor
+            .try_load_record(record)
+            .map_err(|e| PolicyError::Shape(e.to_string()))
     }
 }
 
@@ -152,13 +196,25 @@ mod tests {
 
     fn header(preset: Preset, version: u64) -> PolicyHeader {
         let mut normalizer = ObsNormalizer::new(11);
-        normalizer.stats.update(&(0..110).map(|i| i as f32 * 0.01).collect::<Vec<_>>());
-        PolicyHeader { preset, obs_dim: 11, action_dim: 2, version, normalizer }
+        normalizer
+            .stats
+            .update(&(0..110).map(|i| i as f32 * 0.01).collect::<Vec<_>>());
+        PolicyHeader {
+            preset,
+            obs_dim: 11,
+            action_dim: 2,
+            version,
+            normalizer,
+        }
     }
 
     fn means(actor: &Actor, dev: &Device) -> Vec<f32> {
         let obs: Vec<f32> = (0..33).map(|i| (i as f32 * 0.37).sin()).collect();
-        actor.forward(Tensor::from_data(TensorData::new(obs, [3, 11]), dev)).into_data().try_to_vec().unwrap()
+        actor
+            .forward(Tensor::from_data(TensorData::new(obs, [3, 11]), dev))
+            .into_data()
+            .try_to_vec()
+            .unwrap()
     }
 
     #[test]
@@ -169,7 +225,10 @@ mod tests {
         let bytes = blob.encode();
         let back = PolicyBlob::decode(&bytes).unwrap();
         assert_eq!(back.header, blob.header);
-        assert!(back.weights == blob.weights, "weights differ after the round trip");
+        assert!(
+            back.weights == blob.weights,
+            "weights differ after the round trip"
+        );
         let loaded = back.actor(&dev).unwrap();
         assert_eq!(means(&loaded, &dev), means(&actor, &dev));
         let ls: Vec<f32> = loaded.log_std().into_data().try_to_vec().unwrap();
@@ -181,19 +240,39 @@ mod tests {
     fn corrupt_truncated_and_foreign_blobs_are_errors() {
         let dev = Device::default();
         let actor = Actor::new(&Preset::cpu(), 11, 2, 1, &dev);
-        let bytes = PolicyBlob::new(&actor, header(Preset::cpu(), 1)).unwrap().encode();
+        let bytes = PolicyBlob::new(&actor, header(Preset::cpu(), 1))
+            .unwrap()
+            .encode();
         for cut in [0, 5, 27, 40, bytes.len() / 2, bytes.len() - 1] {
-            assert!(PolicyBlob::decode(&bytes[..cut]).is_err(), "truncated at {cut}");
+            assert!(
+                PolicyBlob::decode(&bytes[..cut]).is_err(),
+                "truncated at {cut}"
+            );
         }
         let mut flipped = bytes.clone();
         flipped[bytes.len() / 2] ^= 0x40;
-        assert!(PolicyBlob::decode(&flipped).unwrap_err().to_string().contains("checksum"));
+        assert!(
+            PolicyBlob::decode(&flipped)
+                .unwrap_err()
+                .to_string()
+                .contains("checksum")
+        );
         let mut magic = bytes.clone();
         magic[0] = b'X';
-        assert!(PolicyBlob::decode(&magic).unwrap_err().to_string().contains("magic"));
+        assert!(
+            PolicyBlob::decode(&magic)
+                .unwrap_err()
+                .to_string()
+                .contains("magic")
+        );
         let mut version = bytes.clone();
         version[8] = 9;
-        assert!(PolicyBlob::decode(&version).unwrap_err().to_string().contains("format version 9"));
+        assert!(
+            PolicyBlob::decode(&version)
+                .unwrap_err()
+                .to_string()
+                .contains("format version 9")
+        );
     }
 
     #[test]

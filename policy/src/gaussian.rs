@@ -44,12 +44,24 @@ mod tests {
     #[test]
     fn log_prob_matches_the_closed_form() {
         // N(0, 1) at 0: −½ln(2π); N(1, e^0.5) at 2: −½(1/e)² … per dimension.
-        let mean = Tensor::<2>::from_data(TensorData::new(vec![0.0f32, 1.0, 0.5, -0.5], [2, 2]), &dev());
+        let mean = Tensor::<2>::from_data(
+            TensorData::new(vec![0.0f32, 1.0, 0.5, -0.5], [2, 2]),
+            &dev(),
+        );
         let log_std = Tensor::<1>::from_data(TensorData::new(vec![0.0f32, 0.5], [2]), &dev());
-        let act = Tensor::<2>::from_data(TensorData::new(vec![0.0f32, 2.0, -1.0, 0.0], [2, 2]), &dev());
-        let got: Vec<f32> = log_prob(mean, log_std, act).into_data().try_to_vec().unwrap();
+        let act = Tensor::<2>::from_data(
+            TensorData::new(vec![0.0f32, 2.0, -1.0, 0.0], [2, 2]),
+            &dev(),
+        );
+        let got: Vec<f32> = log_prob(mean, log_std, act)
+            .into_data()
+            .try_to_vec()
+            .unwrap();
         let d = |m: f32, ls: f32, a: f32| -0.5 * ((a - m) / ls.exp()).powi(2) - ls - HALF_LN_2PI;
-        let want = [d(0.0, 0.0, 0.0) + d(1.0, 0.5, 2.0), d(0.5, 0.0, -1.0) + d(-0.5, 0.5, 0.0)];
+        let want = [
+            d(0.0, 0.0, 0.0) + d(1.0, 0.5, 2.0),
+            d(0.5, 0.0, -1.0) + d(-0.5, 0.5, 0.0),
+        ];
         for (g, w) in got.iter().zip(want) {
             assert!((g - w).abs() < 1e-5, "{g} vs {w}");
         }

@@ -10,7 +10,11 @@ use rand_pcg::Pcg64Mcg;
 /// `gain`, row-major. The sign fix on R's diagonal makes the distribution uniform (Haar).
 pub fn orthogonal(rows: usize, cols: usize, gain: f32, seed: u64) -> Vec<f32> {
     let mut rng = Pcg64Mcg::seed_from_u64(seed);
-    let (r, c) = if rows < cols { (cols, rows) } else { (rows, cols) };
+    let (r, c) = if rows < cols {
+        (cols, rows)
+    } else {
+        (rows, cols)
+    };
     let a = DMatrix::<f64>::from_fn(r, c, |_, _| StandardNormal.sample(&mut rng));
     let qr = a.qr();
     let (mut q, rr) = (qr.q(), qr.r());
@@ -39,9 +43,13 @@ mod tests {
         for a in 0..n {
             for b in 0..n {
                 g[a * n + b] = if by_rows {
-                    (0..cols).map(|k| m[a * cols + k] as f64 * m[b * cols + k] as f64).sum()
+                    (0..cols)
+                        .map(|k| m[a * cols + k] as f64 * m[b * cols + k] as f64)
+                        .sum()
                 } else {
-                    (0..rows).map(|k| m[k * cols + a] as f64 * m[k * cols + b] as f64).sum()
+                    (0..rows)
+                        .map(|k| m[k * cols + a] as f64 * m[k * cols + b] as f64)
+                        .sum()
                 };
             }
         }
@@ -58,7 +66,11 @@ mod tests {
             for a in 0..n {
                 for b in 0..n {
                     let want = if a == b { 2.0 } else { 0.0 };
-                    assert!((g[a * n + b] - want).abs() < 1e-4, "{rows}×{cols} [{a},{b}] = {}", g[a * n + b]);
+                    assert!(
+                        (g[a * n + b] - want).abs() < 1e-4,
+                        "{rows}×{cols} [{a},{b}] = {}",
+                        g[a * n + b]
+                    );
                 }
             }
         }

@@ -22,7 +22,10 @@ fn linear(inputs: usize, outputs: usize, gain: f32, seed: u64, device: &Device) 
         }
     }
     Linear {
-        weight: Param::from_tensor(Tensor::from_data(TensorData::new(transposed, [inputs, outputs]), device)),
+        weight: Param::from_tensor(Tensor::from_data(
+            TensorData::new(transposed, [inputs, outputs]),
+            device,
+        )),
         bias: Some(Param::from_tensor(Tensor::zeros([outputs], device))),
     }
 }
@@ -38,7 +41,13 @@ impl Mlp {
         let mut layers = Vec::with_capacity(hidden.len());
         let mut width = inputs;
         for (i, &h) in hidden.iter().enumerate() {
-            layers.push(linear(width, h, std::f32::consts::SQRT_2, seed.wrapping_add(i as u64), device));
+            layers.push(linear(
+                width,
+                h,
+                std::f32::consts::SQRT_2,
+                seed.wrapping_add(i as u64),
+                device,
+            ));
             width = h;
         }
         Self { layers }
@@ -63,7 +72,13 @@ pub struct Actor {
 
 impl Actor {
     /// A freshly initialised actor for `preset`, seeded.
-    pub fn new(preset: &Preset, obs_dim: usize, action_dim: usize, seed: u64, device: &Device) -> Self {
+    pub fn new(
+        preset: &Preset,
+        obs_dim: usize,
+        action_dim: usize,
+        seed: u64,
+        device: &Device,
+    ) -> Self {
         let last = *preset.hidden.last().unwrap_or(&obs_dim);
         Self {
             body: Mlp::new(obs_dim, &preset.hidden, seed, device),
@@ -118,8 +133,17 @@ pub struct ActorCritic {
 
 impl ActorCritic {
     /// Both networks for `preset`, seeded.
-    pub fn new(preset: &Preset, obs_dim: usize, action_dim: usize, seed: u64, device: &Device) -> Self {
-        Self { actor: Actor::new(preset, obs_dim, action_dim, seed, device), critic: Critic::new(preset, obs_dim, seed, device) }
+    pub fn new(
+        preset: &Preset,
+        obs_dim: usize,
+        action_dim: usize,
+        seed: u64,
+        device: &Device,
+    ) -> Self {
+        Self {
+            actor: Actor::new(preset, obs_dim, action_dim, seed, device),
+            critic: Critic::new(preset, obs_dim, seed, device),
+        }
     }
 
     /// V(s) [N].

@@ -19,7 +19,11 @@ pub struct RunningMeanStd {
 impl RunningMeanStd {
     /// Fresh statistics for `dim` dimensions.
     pub fn new(dim: usize) -> Self {
-        Self { count: 1e-4, mean: vec![0.0; dim], var: vec![1.0; dim] }
+        Self {
+            count: 1e-4,
+            mean: vec![0.0; dim],
+            var: vec![1.0; dim],
+        }
     }
 
     /// Number of dimensions.
@@ -40,7 +44,9 @@ impl RunningMeanStd {
             let batch_var = col.map(|x| (x - batch_mean).powi(2)).sum::<f64>() / n as f64;
             let total = self.count + n as f64;
             let delta = batch_mean - self.mean[j];
-            let m2 = self.var[j] * self.count + batch_var * n as f64 + delta * delta * self.count * n as f64 / total;
+            let m2 = self.var[j] * self.count
+                + batch_var * n as f64
+                + delta * delta * self.count * n as f64 / total;
             self.mean[j] += delta * n as f64 / total;
             self.var[j] = m2 / total;
         }
@@ -62,17 +68,27 @@ pub struct ObsNormalizer {
 impl ObsNormalizer {
     /// A normaliser for `dim` dimensions with SPEC defaults.
     pub fn new(dim: usize) -> Self {
-        Self { stats: RunningMeanStd::new(dim), clip: 10.0, epsilon: 1e-8 }
+        Self {
+            stats: RunningMeanStd::new(dim),
+            clip: 10.0,
+            epsilon: 1e-8,
+        }
     }
 
     /// Normalises rows of observations into `out` (same length).
     pub fn normalize(&self, rows: &[f32], out: &mut [f32]) {
         let d = self.stats.dim();
         assert_eq!(rows.len(), out.len(), "normalize: buffer length");
-        let scale: Vec<f64> = self.stats.var.iter().map(|v| 1.0 / (v + self.epsilon).sqrt()).collect();
+        let scale: Vec<f64> = self
+            .stats
+            .var
+            .iter()
+            .map(|v| 1.0 / (v + self.epsilon).sqrt())
+            .collect();
         for (i, (x, o)) in rows.iter().zip(out.iter_mut()).enumerate() {
             let j = i % d;
-            *o = (((*x as f64) - self.stats.mean[j]) * scale[j]).clamp(-self.clip as f64, self.clip as f64) as f32;
+            *o = (((*x as f64) - self.stats.mean[j]) * scale[j])
+                .clamp(-self.clip as f64, self.clip as f64) as f32;
         }
     }
 
@@ -93,7 +109,9 @@ mod tests {
 
     #[test]
     fn batched_updates_equal_the_two_pass_statistics() {
-        let xs: Vec<f32> = (0..300).map(|i| ((i * 37) % 101) as f32 * 0.1 - 3.0).collect();
+        let xs: Vec<f32> = (0..300)
+            .map(|i| ((i * 37) % 101) as f32 * 0.1 - 3.0)
+            .collect();
         let mut rms = RunningMeanStd::new(3);
         for chunk in xs.chunks(3 * 17) {
             rms.update(chunk);
@@ -104,7 +122,12 @@ mod tests {
             // The 1e-4 prior sample at (0, 1) is negligible at this count.
             let mean = col.iter().sum::<f64>() / n;
             let var = col.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n;
-            assert!((rms.mean[j] - mean).abs() < 1e-5, "{} {}", rms.mean[j], mean);
+            assert!(
+                (rms.mean[j] - mean).abs() < 1e-5,
+                "{} {}",
+                rms.mean[j],
+                mean
+            );
             assert!((rms.var[j] - var).abs() < 1e-4, "{} {}", rms.var[j], var);
         }
     }
@@ -112,7 +135,11 @@ mod tests {
     #[test]
     fn normalize_centres_scales_and_clips() {
         let mut n = ObsNormalizer::new(2);
-        n.stats = RunningMeanStd { count: 10.0, mean: vec![1.0, -2.0], var: vec![4.0, 0.01] };
+        n.stats = RunningMeanStd {
+            count: 10.0,
+            mean: vec![1.0, -2.0],
+            var: vec![4.0, 0.01],
+        };
         let mut out = [0.0; 4];
         n.normalize(&[3.0, -2.0, 1.0, 5.0], &mut out);
         assert!((out[0] - 1.0).abs() < 1e-6 && out[1].abs() < 1e-6 && out[2].abs() < 1e-6);

@@ -18,13 +18,19 @@ pub struct Preset {
 impl Preset {
     /// SPEC §10: 4 hidden layers × 2048 ReLU units, as in the paper.
     pub fn paper() -> Self {
-        Self { name: "paper".into(), hidden: vec![2048; 4] }
+        Self {
+            name: "paper".into(),
+            hidden: vec![2048; 4],
+        }
     }
 
     /// The CPU preset: 2 × 64 (CleanRL's size for continuous control). See docs/learner.md
     /// for the measurement behind the choice.
     pub fn cpu() -> Self {
-        Self { name: "cpu".into(), hidden: vec![64, 64] }
+        Self {
+            name: "cpu".into(),
+            hidden: vec![64, 64],
+        }
     }
 }
 
@@ -54,7 +60,10 @@ impl FromStr for Preset {
                             "`{other}` is not `paper`, `cpu` or 1–16 comma-separated widths in 1…65536"
                         ))
                     })?;
-                Ok(Self { name: "custom".into(), hidden })
+                Ok(Self {
+                    name: "custom".into(),
+                    hidden,
+                })
             }
         }
     }

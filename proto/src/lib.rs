@@ -133,11 +133,20 @@ impl RolloutChunk {
         if self.format_version != FORMAT_VERSION {
             return Err(ChunkError::Version(self.format_version));
         }
-        let (n, h, d, a) = (self.num_envs as usize, self.horizon as usize, self.obs_dim as usize, self.action_dim as usize);
+        let (n, h, d, a) = (
+            self.num_envs as usize,
+            self.horizon as usize,
+            self.obs_dim as usize,
+            self.action_dim as usize,
+        );
         if n == 0 || h == 0 || d == 0 || a == 0 {
-            return Err(ChunkError::Shape("num_envs, horizon, obs_dim and action_dim must be positive".into()));
+            return Err(ChunkError::Shape(
+                "num_envs, horizon, obs_dim and action_dim must be positive".into(),
+            ));
         }
-        let len = n.checked_mul(h).ok_or_else(|| ChunkError::Shape("num_envs × horizon overflows".into()))?;
+        let len = n
+            .checked_mul(h)
+            .ok_or_else(|| ChunkError::Shape("num_envs × horizon overflows".into()))?;
         let want = [
             ("observations", self.observations.len(), len * d),
             ("actions", self.actions.len(), len * a),
@@ -145,12 +154,18 @@ impl RolloutChunk {
             ("rewards", self.rewards.len(), len),
             ("terminated", self.terminated.len(), len),
             ("truncated", self.truncated.len(), len),
-            ("truncation_observations", self.truncation_observations.len(), self.truncation_index.len() * d),
+            (
+                "truncation_observations",
+                self.truncation_observations.len(),
+                self.truncation_index.len() * d,
+            ),
             ("last_observations", self.last_observations.len(), n * d),
         ];
         for (name, got, expected) in want {
             if got != expected {
-                return Err(ChunkError::Shape(format!("`{name}` has {got} values, expected {expected}")));
+                return Err(ChunkError::Shape(format!(
+                    "`{name}` has {got} values, expected {expected}"
+                )));
             }
         }
         for (name, values) in [
@@ -165,14 +180,26 @@ impl RolloutChunk {
                 return Err(ChunkError::NonFinite(name));
             }
         }
-        if self.terminated.iter().chain(&self.truncated).any(|&f| f > 1) {
-            return Err(ChunkError::Flag("terminated/truncated must be 0 or 1".into()));
+        if self
+            .terminated
+            .iter()
+            .chain(&self.truncated)
+            .any(|&f| f > 1)
+        {
+            return Err(ChunkError::Flag(
+                "terminated/truncated must be 0 or 1".into(),
+            ));
         }
         let truncated = self.truncated.iter().filter(|&&f| f == 1).count();
         if truncated != self.truncation_index.len()
-            || self.truncation_index.iter().any(|&i| i as usize >= len || self.truncated[i as usize] != 1)
+            || self
+                .truncation_index
+                .iter()
+                .any(|&i| i as usize >= len || self.truncated[i as usize] != 1)
         {
-            return Err(ChunkError::Flag("truncation_index must list exactly the truncated steps".into()));
+            return Err(ChunkError::Flag(
+                "truncation_index must list exactly the truncated steps".into(),
+            ));
         }
         Ok(())
     }
