@@ -2,7 +2,7 @@
 //! slot back. Used by single-process training and by tests; the actor loop cannot tell it
 //! from the network transports.
 
-use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError, sync_channel};
+use std::sync::mpsc::{Receiver, SyncSender, TrySendError, sync_channel};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::Duration;
 
@@ -59,10 +59,7 @@ impl LearnerEnd {
 
     /// The next chunk, waiting up to `timeout`; None on timeout or when every actor is gone.
     pub fn recv_timeout(&self, timeout: Duration) -> Option<proto::RolloutChunk> {
-        match self.chunks.recv_timeout(timeout) {
-            Ok(c) => Some(c),
-            Err(RecvTimeoutError::Timeout | RecvTimeoutError::Disconnected) => None,
-        }
+        self.chunks.recv_timeout(timeout).ok()
     }
 
     /// Tells every actor to stop: their next wait or send fails with `Disconnected`.

@@ -19,7 +19,7 @@ pub fn gae(
 ) -> Vec<f32> {
     let len = rewards.len();
     assert!(
-        n > 0 && len % n == 0,
+        n > 0 && len.is_multiple_of(n),
         "gae: length {len} is not a multiple of {n} environments"
     );
     assert!(

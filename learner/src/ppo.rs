@@ -147,6 +147,10 @@ pub fn clip_global_grad_norm<M: Module>(
 /// One flattened PPO batch: B transitions.
 #[derive(Clone, Debug, Default)]
 pub struct Batch {
+    /// Observation length.
+    pub obs_dim: usize,
+    /// Action length.
+    pub action_dim: usize,
     /// Normalised observations, [B, obs_dim].
     pub observations: Vec<f32>,
     /// Raw sampled actions, [B, action_dim].
@@ -206,13 +210,11 @@ pub fn update(
     mut model: ActorCritic,
     optim: &mut ModuleOptimizer,
     batch: &Batch,
-    obs_dim: usize,
-    action_dim: usize,
     cfg: &PpoConfig,
     rng: &mut Pcg64Mcg,
     device: &Device,
 ) -> (ActorCritic, UpdateStats) {
-    let b = batch.len();
+    let (b, obs_dim, action_dim) = (batch.len(), batch.obs_dim, batch.action_dim);
     let mb = (b / cfg.minibatches.max(1)).max(1);
     let mut order: Vec<usize> = (0..b).collect();
     let mut stats = UpdateStats::default();

@@ -235,7 +235,11 @@ impl Trainer {
     fn assemble(&mut self, chunks: &mut [RolloutChunk]) -> (Batch, f64) {
         let critic = self.model.as_ref().expect("model").critic.valid();
         let inference = self.device.clone().inner();
-        let mut batch = Batch::default();
+        let mut batch = Batch {
+            obs_dim: STATE_DIM,
+            action_dim: ACTION_DIM,
+            ..Batch::default()
+        };
         let mut all_values = Vec::new();
         let mut all_returns = Vec::new();
         for chunk in chunks.iter_mut() {
@@ -400,8 +404,6 @@ impl Trainer {
                     model,
                     &mut self.optim,
                     &batch,
-                    STATE_DIM,
-                    ACTION_DIM,
                     &self.cfg.ppo,
                     &mut self.rng,
                     &self.device,

@@ -1,0 +1,118 @@
+//! `learner train` and `learner eval` as a user runs them: real processes, a real run
+//! directory, bad input refused.
+
+use std::process::Command;
+
+fn learner(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_learner"))
+        .args(args)
+        .output()
+        .expect("learner runs")
+}
+
+#[test]
+fn train_writes_a_run_directory_and_eval_reads_it() {
+    let dir = std::env::temp_dir().join(format!("learner-cli-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let run = dir.to_str().unwrap();
+    let o = learner(&[
+        "train",
+        "--env",
+        "2",
+        "--steps",
+        "4096",
+        "--envs-per-actor",
+        "8",
+        "--horizon",
+        "64",
+        "--seed",
+        "9",
+        "--run-dir",
+        run,
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        out.contains("Table 3") && out.contains("ALL") && out.contains("L100"),
+        "{out}"
+    );
+    for f in [
+        "config.toml",
+        "updates.jsonl",
+        "episodes.csv",
+        "policy.blob",
+        "summary.json",
+    ] {
+        assert!(dir.join(f).exists(), "{f} missing");
+    }
+    let updates = std::fs::read_to_string(dir.join("updates.jsonl")).unwrap();
+    assert_eq!(
+        updates.lines().count(),
+        8,
+        "4096 steps / (8 envs × 64 steps) = 8 updates"
+    );
+    let last: serde_json::Value = serde_json::from_str(updates.lines().last().unwrap()).unwrap();
+    assert_eq!(last["version"], 8);
+    let saved: toml::Value =
+        toml::from_str(&std::fs::read_to_string(dir.join("config.toml")).unwrap()).unwrap();
+    assert_eq!(saved["env"].as_integer(), Some(2));
+
+    let o = learner(&[
+        "eval",
+        "--checkpoint",
+        run,
+        "--env",
+        "2",
+        "--episodes",
+        "5",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["policy_version"], 8);
+    assert_eq!(v["table4"]["episodes"], 5);
+
+    // A damaged blob is refused with a message, not a panic.
+    let mut blob = std::fs::read(dir.join("policy.blob")).unwrap();
+    let mid = blob.len() / 2;
+    blob[mid] ^= 0xFF;
+    std::fs::write(dir.join("policy.blob"), &blob).unwrap();
+    let o = learner(&["eval", "--checkpoint", run, "--episodes", "1"]);
+    assert!(!o.status.success());
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("checksum"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
+#[test]
+fn bad_flags_and_configs_are_refused() {
+    let o = learner(&["train", "--env", "7"]);
+    assert_eq!(o.status.code(), Some(2));
+    let o = learner(&[
+        "train",
+        "--preset",
+        "huge",
+        "--steps",
+        "10",
+        "--run-dir",
+        std::env::temp_dir().join("learner-bad").to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("preset"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let cfg = std::env::temp_dir().join(format!("learner-bad-{}.toml", std::process::id()));
+    std::fs::write(&cfg, "[ppo]\nlearning_rat = 1.0\n").unwrap();
+    let o = learner(&["train", "--config", cfg.to_str().unwrap()]);
+    assert!(!o.status.success());
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("learning_rat"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
