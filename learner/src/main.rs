@@ -299,22 +299,7 @@ fn eval(args: EvalArgs) -> Result<()> {
             "Table 4 — policy v{}, Env {}, {} episode(s) × {} robot(s)",
             policy.version, args.env, args.episodes, args.robots
         );
-        println!(
-            "  crashed {}  arrived {}  timeout {}  score {}",
-            t.crashed, t.arrived, t.timeouts, t.score
-        );
-        for (name, m) in [
-            ("arrival time (s)", t.arrival_time),
-            ("distance (m)", t.distance),
-        ] {
-            match m {
-                Some(m) => println!(
-                    "  {name:<17} min {:.2}  max {:.2}  median {:.2}",
-                    m.min, m.max, m.median
-                ),
-                None => println!("  {name:<17} — (no arrivals)"),
-            }
-        }
+        print!("{t}");
     }
     Ok(())
 }

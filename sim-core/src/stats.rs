@@ -178,6 +178,30 @@ pub struct Table4 {
     pub distance: Option<MinMaxMedian>,
 }
 
+impl std::fmt::Display for Table4 {
+    /// The figures as indented lines: counts, then arrival time and distance.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        writeln!(f, "  crashed  {:>4}", self.crashed)?;
+        writeln!(f, "  arrived  {:>4}", self.arrived)?;
+        writeln!(f, "  timeout  {:>4}", self.timeouts)?;
+        writeln!(f, "  score    {:>4}", self.score)?;
+        for (name, m) in [
+            ("arrival time (s)", self.arrival_time),
+            ("distance (m)", self.distance),
+        ] {
+            match m {
+                Some(m) => writeln!(
+                    f,
+                    "  {name:<17} min {:.2}  max {:.2}  median {:.2}",
+                    m.min, m.max, m.median
+                )?,
+                None => writeln!(f, "  {name:<17} — (no arrivals)")?,
+            }
+        }
+        Ok(())
+    }
+}
+
 /// Table 4 from test episodes.
 pub fn table4(episodes: &[EpisodeSummary]) -> Table4 {
     let outcomes: Vec<Outcome> = episodes.iter().map(|e| e.outcome).collect();

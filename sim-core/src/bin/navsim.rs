@@ -421,22 +421,7 @@ fn print_table4(r: &EvalReport) {
         "Table 4 — {} controller, Env {}, {} episode(s) × {} robot(s), seed {}",
         r.controller, r.env, r.episodes, r.robots, r.seed
     );
-    println!("  crashed  {:>4}", t.crashed);
-    println!("  arrived  {:>4}", t.arrived);
-    println!("  timeout  {:>4}", t.timeouts);
-    println!("  score    {:>4}", t.score);
-    for (name, m) in [
-        ("arrival time (s)", t.arrival_time),
-        ("distance (m)", t.distance),
-    ] {
-        match m {
-            Some(m) => println!(
-                "  {name:<17} min {:.2}  max {:.2}  median {:.2}",
-                m.min, m.max, m.median
-            ),
-            None => println!("  {name:<17} — (no arrivals)"),
-        }
-    }
+    print!("{t}");
     if !r.crash_causes.is_empty() {
         let causes: Vec<String> = r
             .crash_causes
