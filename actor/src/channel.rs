@@ -2,11 +2,12 @@
 //! slot back. Used by single-process training and by tests; the actor loop cannot tell it
 //! from the network transports.
 
+use std::collections::BTreeMap;
 use std::sync::mpsc::{Receiver, SyncSender, TrySendError, sync_channel};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::Duration;
 
-use crate::{PolicyUpdate, Transport, TransportError};
+use crate::{ActorResume, PolicyUpdate, Transport, TransportError};
 
 #[derive(Default)]
 struct Slot {
@@ -15,19 +16,23 @@ struct Slot {
 }
 
 type Shared = Arc<(Mutex<Slot>, Condvar)>;
+type Resumes = Arc<Mutex<BTreeMap<u32, ActorResume>>>;
 
 /// The actor's end.
 pub struct InProcess {
     chunks: SyncSender<proto::RolloutChunk>,
     policy: Shared,
+    resumes: Resumes,
     seen: Option<u64>,
 }
 
-/// The learner's end: receives chunks from any number of actors, publishes policies to all.
+/// The learner's end: receives chunks from any number of actors, publishes policies to all,
+/// and keeps each actor's latest resume state.
 pub struct LearnerEnd {
     chunks: Receiver<proto::RolloutChunk>,
     sender: SyncSender<proto::RolloutChunk>,
     policy: Shared,
+    resumes: Resumes,
 }
 
 /// A learner end with a chunk queue of `capacity` (bounded: a full queue makes actors wait).
@@ -37,6 +42,7 @@ pub fn in_process(capacity: usize) -> LearnerEnd {
         chunks,
         sender,
         policy: Arc::new((Mutex::new(Slot::default()), Condvar::new())),
+        resumes: Resumes::default(),
     }
 }
 
@@ -46,8 +52,14 @@ impl LearnerEnd {
         InProcess {
             chunks: self.sender.clone(),
             policy: self.policy.clone(),
+            resumes: self.resumes.clone(),
             seen: None,
         }
+    }
+
+    /// Each actor's state as of the last chunk it sent, by actor id.
+    pub fn resume_states(&self) -> BTreeMap<u32, ActorResume> {
+        self.resumes.lock().expect("resume states").clone()
     }
 
     /// Publishes a policy to every actor (replacing any they have not picked up yet).
@@ -73,6 +85,17 @@ impl LearnerEnd {
 }
 
 impl Transport for InProcess {
+    fn keeps_resume(&self) -> bool {
+        true
+    }
+
+    fn save_resume(&mut self, state: ActorResume) {
+        self.resumes
+            .lock()
+            .expect("resume states")
+            .insert(state.actor_id, state);
+    }
+
     fn send(&mut self, chunk: proto::RolloutChunk) -> Result<(), TransportError> {
         let mut chunk = chunk;
         loop {

@@ -14,7 +14,7 @@ pub mod channel;
 pub mod rollout;
 
 pub use channel::{InProcess, LearnerEnd, in_process};
-pub use rollout::{ActorConfig, ActorLoop, LoadedPolicy};
+pub use rollout::{ActorConfig, ActorLoop, ActorResume, LoadedPolicy};
 
 use std::sync::Arc;
 use thiserror::Error;
@@ -47,4 +47,13 @@ pub trait Transport: Send {
 
     /// Waits for a policy newer than `version`; fails when the learner is gone.
     fn wait_policy(&mut self, version: Option<u64>) -> Result<PolicyUpdate, TransportError>;
+
+    /// True when the learner keeps the actor's resume state (for exact checkpoints); the
+    /// actor then calls [`Transport::save_resume`] before every send.
+    fn keeps_resume(&self) -> bool {
+        false
+    }
+
+    /// Hands the learner the actor's state as of the chunk about to be sent.
+    fn save_resume(&mut self, _state: ActorResume) {}
 }

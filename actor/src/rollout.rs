@@ -5,13 +5,14 @@ use burn::tensor::{Tensor, TensorData};
 use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
 use rand_pcg::Pcg64Mcg;
+use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 
 use policy::{Actor, Device, ObsNormalizer, PolicyBlob, PolicyError, gaussian};
 use proto::{EpisodeOutcome, EpisodeReport, FORMAT_VERSION, RolloutChunk};
 use sim_core::{
     ACTION_DIM, ConfigError, EnvKind, Outcome, RewardModel, STATE_DIM, StepBatch, VecEnv,
-    WorldConfig,
+    VecEnvState, WorldConfig,
 };
 
 use crate::{PolicyUpdate, Transport, TransportError};
@@ -82,6 +83,21 @@ impl LoadedPolicy {
     }
 }
 
+/// What an actor needs to continue exactly where it was after its chunk `sequence − 1`:
+/// its environments, its sampling RNG and its chunk counter. The policy comes from the
+/// learner.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ActorResume {
+    /// The actor's id.
+    pub actor_id: u32,
+    /// Sequence number of the next chunk.
+    pub sequence: u64,
+    /// The environments.
+    pub envs: VecEnvState,
+    /// The action-sampling RNG.
+    pub rng: Pcg64Mcg,
+}
+
 /// The running actor: its environments, its policy and its RNG.
 pub struct ActorLoop {
     cfg: ActorConfig,
@@ -134,11 +150,46 @@ impl ActorLoop {
         device: Device,
     ) -> Result<Self, ActorError> {
         let envs = VecEnv::new(world, rewards, cfg.env, cfg.envs, cfg.seed)?;
+        let rng = Pcg64Mcg::seed_from_u64(sim_core::derive_seed(cfg.seed, 0xAC7));
+        Self::start(cfg, envs, rng, 0, transport, device)
+    }
+
+    /// Continues from a [`ActorResume`] (a checkpoint), loading the learner's policy.
+    pub fn resume(
+        cfg: ActorConfig,
+        world: Arc<WorldConfig>,
+        rewards: Arc<RewardModel>,
+        state: ActorResume,
+        transport: &mut dyn Transport,
+        device: Device,
+    ) -> Result<Self, ActorError> {
+        if state.envs.worlds.len() != cfg.envs {
+            return Err(ConfigError::Invalid {
+                field: "actor resume",
+                reason: format!(
+                    "{} environments saved, {} configured",
+                    state.envs.worlds.len(),
+                    cfg.envs
+                ),
+            }
+            .into());
+        }
+        let envs = VecEnv::restore(world, rewards, cfg.env, state.envs)?;
+        Self::start(cfg, envs, state.rng, state.sequence, transport, device)
+    }
+
+    fn start(
+        cfg: ActorConfig,
+        envs: VecEnv,
+        rng: Pcg64Mcg,
+        sequence: u64,
+        transport: &mut dyn Transport,
+        device: Device,
+    ) -> Result<Self, ActorError> {
         let first = transport.wait_policy(None)?;
         let policy = LoadedPolicy::from_blob(&first.blob, &device)?;
         let mut obs = Vec::new();
         envs.observations(&mut obs);
-        let rng = Pcg64Mcg::seed_from_u64(sim_core::derive_seed(cfg.seed, 0xAC7));
         Ok(Self {
             cfg,
             envs,
@@ -147,8 +198,18 @@ impl ActorLoop {
             rng,
             batch: StepBatch::default(),
             obs,
-            sequence: 0,
+            sequence,
         })
+    }
+
+    /// The state to resume from after the last collected chunk.
+    pub fn snapshot(&self) -> ActorResume {
+        ActorResume {
+            actor_id: self.cfg.actor_id,
+            sequence: self.sequence,
+            envs: self.envs.state(),
+            rng: self.rng.clone(),
+        }
     }
 
     /// The version of the policy in use.
@@ -226,6 +287,9 @@ impl ActorLoop {
     pub fn run(&mut self, transport: &mut dyn Transport) -> Result<(), ActorError> {
         loop {
             let chunk = self.collect()?;
+            if transport.keeps_resume() {
+                transport.save_resume(self.snapshot());
+            }
             let used = chunk.policy_version;
             match transport.send(chunk) {
                 Ok(()) => {}

@@ -12,10 +12,12 @@
 
 #![warn(missing_docs)]
 
+pub mod checkpoint;
 pub mod gae;
 pub mod ppo;
 pub mod reward_scale;
 pub mod train;
 
+pub use checkpoint::{CHECKPOINT_VERSION, Checkpoint, CheckpointError, LearnerState};
 pub use ppo::{Batch, PpoConfig, UpdateStats};
 pub use train::{Progress, RunSummary, TrainConfig, Trainer};

@@ -9,7 +9,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use actor::LoadedPolicy;
-use learner::{TrainConfig, Trainer};
+use learner::{Checkpoint, TrainConfig, Trainer};
 use policy::Device;
 use sim_core::{EnvKind, RewardKind, RewardModel, SimConfig, World, evaluate, table4};
 
@@ -70,6 +70,10 @@ struct TrainArgs {
     /// Run directory (default: runs/env<E>-<reward>-seed<S>).
     #[arg(long)]
     run_dir: Option<PathBuf>,
+    /// Continue the run in this directory from its checkpoint (only --episodes / --steps may
+    /// change; the rest of the config is the checkpoint's).
+    #[arg(long, value_name = "RUN_DIR", conflicts_with = "run_dir")]
+    resume: Option<PathBuf>,
     /// No progress bar (log lines instead).
     #[arg(long)]
     quiet: bool,
@@ -148,8 +152,32 @@ fn reward_name(cfg: &TrainConfig) -> &'static str {
     }
 }
 
-fn train(args: TrainArgs) -> Result<()> {
-    let cfg = resolve(&args)?;
+/// The trainer of a fresh run, or of the resumed one, and its run directory.
+fn start(args: &TrainArgs) -> Result<(Trainer, PathBuf)> {
+    if let Some(dir) = &args.resume {
+        let fixed = [
+            ("--config", args.config.is_some()),
+            ("--env", args.env.is_some()),
+            ("--reward", args.reward.is_some()),
+            ("--alpha", args.alpha.is_some()),
+            ("--fuzzy", args.fuzzy.is_some()),
+            ("--preset", args.preset.is_some()),
+            ("--actors", args.actors.is_some()),
+            ("--envs-per-actor", args.envs_per_actor.is_some()),
+            ("--horizon", args.horizon.is_some()),
+            ("--seed", args.seed.is_some()),
+        ];
+        if let Some((flag, _)) = fixed.iter().find(|(_, set)| *set) {
+            bail!(
+                "{flag} cannot change when resuming: the run's config is in {}",
+                dir.join("checkpoint/learner.json").display()
+            );
+        }
+        let ckpt = Checkpoint::load(&dir.join("checkpoint"))?;
+        let trainer = Trainer::resume(ckpt, args.episodes, args.steps)?;
+        return Ok((trainer, dir.clone()));
+    }
+    let cfg = resolve(args)?;
     let dir = args.run_dir.clone().unwrap_or_else(|| {
         PathBuf::from(format!(
             "runs/env{}-{}-seed{}",
@@ -158,9 +186,21 @@ fn train(args: TrainArgs) -> Result<()> {
             cfg.seed
         ))
     });
+    if dir.join("checkpoint").exists() {
+        bail!(
+            "{} already holds a run; continue it with --resume {0} or choose another --run-dir",
+            dir.display()
+        );
+    }
+    Ok((Trainer::new(cfg)?, dir))
+}
+
+fn train(args: TrainArgs) -> Result<()> {
+    let (mut trainer, dir) = start(&args)?;
+    let cfg = trainer.config().clone();
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     std::fs::write(dir.join("config.toml"), toml::to_string(&cfg)?)?;
-    let mut trainer = Trainer::new(cfg.clone())?;
+    trainer.checkpoint_to(dir.join("checkpoint"));
     let stop = Arc::new(AtomicBool::new(false));
     {
         let stop = stop.clone();
@@ -177,7 +217,11 @@ fn train(args: TrainArgs) -> Result<()> {
         ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} episodes  {msg}")?
             .progress_chars("=> "),
     );
-    let mut updates = std::io::BufWriter::new(std::fs::File::create(dir.join("updates.jsonl"))?);
+    let updates = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(dir.join("updates.jsonl"))?;
+    let mut updates = std::io::BufWriter::new(updates);
     let quiet = args.quiet;
     let summary = trainer.run(&stop, |p| {
         let msg = format!(
@@ -253,6 +297,11 @@ fn train(args: TrainArgs) -> Result<()> {
         );
     }
     println!("policy: {}", dir.join("policy.blob").display());
+    println!(
+        "checkpoint: {} (continue with --resume {})",
+        dir.join("checkpoint").display(),
+        dir.display()
+    );
     Ok(())
 }
 

@@ -7,18 +7,21 @@
 //! GAE, PPO epochs, then publish the next policy blob (weights + normaliser).
 
 use burn::module::Module;
-use burn::tensor::{Tensor, TensorData};
+use burn::store::ModuleRecord;
+use burn::tensor::{Bytes, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use actor::{ActorConfig, ActorLoop, LearnerEnd, PolicyUpdate, in_process};
+use actor::{ActorConfig, ActorLoop, ActorResume, LearnerEnd, PolicyUpdate, in_process};
 use policy::{ActorCritic, Device, ObsNormalizer, PolicyBlob, PolicyHeader, Preset};
 use proto::{EpisodeOutcome, EpisodeReport, RolloutChunk};
 use sim_core::{ACTION_DIM, EnvKind, Outcome, RewardModel, STATE_DIM, SimConfig, Table3, table3};
 
+use crate::checkpoint::{CHECKPOINT_VERSION, Checkpoint, LearnerState};
 use crate::gae::{explained_variance, gae};
 use crate::ppo::{self, Batch, PpoConfig, UpdateStats};
 use crate::reward_scale::RewardScaler;
@@ -44,8 +47,11 @@ pub struct TrainConfig {
     pub horizon: usize,
     /// Seed of everything.
     pub seed: u64,
-    /// Chunks more than this many versions behind are dropped.
+    /// Chunks more than this many versions behind are dropped. 0 makes the run synchronous
+    /// (actors wait for each new policy): on-policy, deterministic and exactly resumable.
     pub max_policy_lag: u64,
+    /// Save a checkpoint every this many updates (0: only when the run ends).
+    pub checkpoint_every: u64,
     /// PPO hyperparameters.
     pub ppo: PpoConfig,
     /// World and reward.
@@ -64,6 +70,7 @@ impl Default for TrainConfig {
             horizon: 128,
             seed: 1,
             max_policy_lag: 0,
+            checkpoint_every: 25,
             ppo: PpoConfig::default(),
             sim: SimConfig::default(),
         }
@@ -127,6 +134,9 @@ pub struct Trainer {
     episodes: Vec<EpisodeReport>,
     stale_dropped: u64,
     rejected: u64,
+    actor_states: BTreeMap<u32, ActorResume>,
+    exact: bool,
+    checkpoint_dir: Option<PathBuf>,
 }
 
 fn outcome(o: EpisodeOutcome) -> Outcome {
@@ -140,22 +150,7 @@ fn outcome(o: EpisodeOutcome) -> Outcome {
 impl Trainer {
     /// A fresh learner for `cfg`.
     pub fn new(cfg: TrainConfig) -> anyhow::Result<Self> {
-        EnvKind::from_number(cfg.env)?;
-        let preset: Preset = cfg.preset.parse()?;
-        anyhow::ensure!(
-            cfg.actors >= 1 && cfg.envs_per_actor >= 1 && cfg.horizon >= 1,
-            "actors, envs_per_actor and horizon must be at least 1"
-        );
-        anyhow::ensure!(
-            cfg.episodes.is_some_and(|e| e > 0) || cfg.steps.is_some(),
-            "set an episode or a step budget"
-        );
-        anyhow::ensure!(
-            cfg.ppo.epochs >= 1 && cfg.ppo.minibatches >= 1,
-            "ppo.epochs and ppo.minibatches must be at least 1"
-        );
-        cfg.sim.world.validate()?;
-        let device = Device::default().autodiff();
+        let (preset, device) = Self::check(&cfg)?;
         let model = ActorCritic::new(&preset, STATE_DIM, ACTION_DIM, cfg.seed, &device);
         let normalizer = ObsNormalizer::new(STATE_DIM);
         let mut snapshots = BTreeMap::new();
@@ -175,8 +170,135 @@ impl Trainer {
             episodes: Vec::new(),
             stale_dropped: 0,
             rejected: 0,
+            actor_states: BTreeMap::new(),
+            exact: true,
+            checkpoint_dir: None,
             cfg,
         })
+    }
+
+    /// A learner continuing from `ckpt`, with its episode and step budgets replaced by
+    /// `episodes` / `steps` when either is given.
+    pub fn resume(
+        ckpt: Checkpoint,
+        episodes: Option<u64>,
+        steps: Option<u64>,
+    ) -> anyhow::Result<Self> {
+        let mut s = ckpt.state;
+        if episodes.is_some() || steps.is_some() {
+            s.config.episodes = episodes;
+            s.config.steps = steps;
+        }
+        let (preset, device) = Self::check(&s.config)?;
+        let fresh = ActorCritic::new(&preset, STATE_DIM, ACTION_DIM, s.config.seed, &device);
+        let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(ckpt.model))
+            .map_err(|e| anyhow::anyhow!("checkpoint model.bpk: {e}"))?;
+        let model = fresh
+            .try_load_record(record)
+            .map_err(|e| anyhow::anyhow!("checkpoint model.bpk does not fit the preset: {e}"))?;
+        let optim = ppo::adam(&s.config.ppo)
+            .from_bytes(Bytes::from_bytes_vec(ckpt.optimizer))
+            .map_err(|e| anyhow::anyhow!("checkpoint optimizer.bpk: {e}"))?;
+        if let Some(a) = s
+            .actors
+            .iter()
+            .find(|a| a.actor_id as usize >= s.config.actors)
+        {
+            anyhow::bail!(
+                "checkpoint holds actor {} but the run has {} actors",
+                a.actor_id,
+                s.config.actors
+            );
+        }
+        Ok(Self {
+            optim,
+            scaler: s.scaler,
+            rng: s.rng,
+            preset,
+            device,
+            model: Some(model),
+            normalizer: s.normalizer,
+            snapshots: s.snapshots,
+            version: s.version,
+            env_steps: s.env_steps,
+            outcomes: s.episodes.iter().map(|e| outcome(e.outcome)).collect(),
+            episodes: s.episodes,
+            stale_dropped: s.stale_dropped,
+            rejected: s.rejected,
+            actor_states: s.actors.into_iter().map(|a| (a.actor_id, a)).collect(),
+            exact: s.exact,
+            checkpoint_dir: None,
+            cfg: s.config,
+        })
+    }
+
+    /// Saves checkpoints to `dir` (every `checkpoint_every` updates and when the run ends).
+    pub fn checkpoint_to(&mut self, dir: impl Into<PathBuf>) {
+        self.checkpoint_dir = Some(dir.into());
+    }
+
+    /// The resolved config.
+    pub fn config(&self) -> &TrainConfig {
+        &self.cfg
+    }
+
+    /// The state as of the last update, as a checkpoint.
+    pub fn checkpoint(&self) -> anyhow::Result<Checkpoint> {
+        let model = self.model.as_ref().expect("model").clone();
+        let model = model
+            .into_record()
+            .into_bytes()
+            .map_err(|e| anyhow::anyhow!("serialising the model: {e}"))?;
+        let optimizer = self
+            .optim
+            .into_bytes()
+            .map_err(|e| anyhow::anyhow!("serialising the optimiser: {e}"))?;
+        Ok(Checkpoint {
+            state: LearnerState {
+                format_version: CHECKPOINT_VERSION,
+                config: self.cfg.clone(),
+                version: self.version,
+                env_steps: self.env_steps,
+                stale_dropped: self.stale_dropped,
+                rejected: self.rejected,
+                normalizer: self.normalizer.clone(),
+                snapshots: self.snapshots.clone(),
+                scaler: self.scaler.clone(),
+                rng: self.rng.clone(),
+                episodes: self.episodes.clone(),
+                actors: self.actor_states.values().cloned().collect(),
+                exact: self.exact,
+            },
+            model: model.to_vec(),
+            optimizer: optimizer.to_vec(),
+            policy: self.policy_blob(),
+        })
+    }
+
+    fn save_checkpoint(&self) -> anyhow::Result<()> {
+        if let Some(dir) = &self.checkpoint_dir {
+            self.checkpoint()?.save(dir)?;
+        }
+        Ok(())
+    }
+
+    fn check(cfg: &TrainConfig) -> anyhow::Result<(Preset, Device)> {
+        EnvKind::from_number(cfg.env)?;
+        let preset: Preset = cfg.preset.parse()?;
+        anyhow::ensure!(
+            cfg.actors >= 1 && cfg.envs_per_actor >= 1 && cfg.horizon >= 1,
+            "actors, envs_per_actor and horizon must be at least 1"
+        );
+        anyhow::ensure!(
+            cfg.episodes.is_some_and(|e| e > 0) || cfg.steps.is_some(),
+            "set an episode or a step budget"
+        );
+        anyhow::ensure!(
+            cfg.ppo.epochs >= 1 && cfg.ppo.minibatches >= 1,
+            "ppo.epochs and ppo.minibatches must be at least 1"
+        );
+        cfg.sim.world.validate()?;
+        Ok((preset, Device::default().autodiff()))
     }
 
     /// The current policy as an encoded blob.
@@ -229,6 +351,24 @@ impl Trainer {
             return false;
         }
         true
+    }
+
+    /// Keeps each consumed chunk's actor state for checkpoints. In a synchronous run the
+    /// actor saved it just before sending the chunk, so it is exactly the state after that
+    /// chunk; otherwise the actor may have run ahead and the checkpoint is marked inexact.
+    fn take_resume_states(&mut self, end: &LearnerEnd, chunks: &[RolloutChunk]) {
+        let mut states = end.resume_states();
+        let mut exact = self.cfg.max_policy_lag == 0;
+        for c in chunks {
+            match states.remove(&c.actor_id) {
+                Some(s) => {
+                    exact &= s.sequence == c.sequence + 1;
+                    self.actor_states.insert(c.actor_id, s);
+                }
+                None => exact = false,
+            }
+        }
+        self.exact = exact;
     }
 
     /// Turns accepted chunks into one PPO batch (see the module doc).
@@ -372,9 +512,19 @@ impl Trainer {
             };
             let mut transport = end.connect();
             let (world, rewards) = (world.clone(), rewards.clone());
+            let resume = self.actor_states.get(&(id as u32)).cloned();
             handles.push(std::thread::spawn(move || -> anyhow::Result<()> {
-                let mut actor =
-                    ActorLoop::new(cfg, world, rewards, &mut transport, Device::default())?;
+                let mut actor = match resume {
+                    Some(state) => ActorLoop::resume(
+                        cfg,
+                        world,
+                        rewards,
+                        state,
+                        &mut transport,
+                        Device::default(),
+                    )?,
+                    None => ActorLoop::new(cfg, world, rewards, &mut transport, Device::default())?,
+                };
                 actor.run(&mut transport)?;
                 Ok(())
             }));
@@ -397,6 +547,7 @@ impl Trainer {
                     }
                 }
                 chunks.sort_by_key(|c| c.actor_id);
+                self.take_resume_states(&end, &chunks);
                 let (batch, ev) = self.assemble(&mut chunks);
                 let t0 = Instant::now();
                 let model = self.model.take().expect("model");
@@ -414,6 +565,10 @@ impl Trainer {
                 self.snapshots.insert(self.version, self.normalizer.clone());
                 let keep_from = self.version.saturating_sub(self.cfg.max_policy_lag);
                 self.snapshots.retain(|v, _| *v >= keep_from);
+                let every = self.cfg.checkpoint_every;
+                if every > 0 && self.version.is_multiple_of(every) && !self.done() {
+                    self.save_checkpoint()?;
+                }
                 self.publish(&end);
                 last = self.progress(start, ev, stats, update_seconds);
                 on_update(&last);
@@ -421,6 +576,9 @@ impl Trainer {
             Ok(())
         })();
         end.close();
+        if result.is_ok() {
+            self.save_checkpoint()?;
+        }
         for h in handles {
             match h.join() {
                 Ok(r) => r?,

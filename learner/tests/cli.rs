@@ -73,6 +73,24 @@ fn train_writes_a_run_directory_and_eval_reads_it() {
     assert_eq!(v["policy_version"], 8);
     assert_eq!(v["table4"]["episodes"], 5);
 
+    // Resuming continues the same run: 4 more updates appended, the config kept.
+    assert!(dir.join("checkpoint/learner.json").exists());
+    let o = learner(&["train", "--resume", run, "--steps", "6144", "--quiet"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let updates = std::fs::read_to_string(dir.join("updates.jsonl")).unwrap();
+    assert_eq!(updates.lines().count(), 12);
+    let last: serde_json::Value = serde_json::from_str(updates.lines().last().unwrap()).unwrap();
+    assert_eq!(last["version"], 12);
+    assert_eq!(last["env_steps"], 6144);
+    let o = learner(&["train", "--resume", run, "--env", "3", "--steps", "9000"]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("--env cannot change"), "{err}");
+    let o = learner(&["train", "--run-dir", run, "--steps", "512"]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("--resume"), "{err}");
+
     // A damaged blob is refused with a message, not a panic.
     let mut blob = std::fs::read(dir.join("policy.blob")).unwrap();
     let mid = blob.len() / 2;

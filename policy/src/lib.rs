@@ -26,7 +26,7 @@ pub mod preset;
 
 pub use blob::{BLOB_FORMAT_VERSION, PolicyBlob, PolicyHeader};
 pub use error::PolicyError;
-pub use net::{Actor, ActorCritic, Critic, Mlp};
+pub use net::{Actor, ActorCritic, Critic, Mlp, flat_parameters};
 pub use normalizer::{ObsNormalizer, RunningMeanStd};
 pub use preset::Preset;
 

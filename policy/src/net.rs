@@ -2,7 +2,7 @@
 //! CleanRL's gains (√2 hidden, 0.01 actor head, 1.0 critic head), and a state-independent
 //! log-std starting at 0.
 
-use burn::module::{Module, Param};
+use burn::module::{Module, ModuleVisitor, Param};
 use burn::nn::Linear;
 use burn::tensor::activation::relu;
 use burn::tensor::{Tensor, TensorData};
@@ -10,6 +10,23 @@ use burn::tensor::{Tensor, TensorData};
 use crate::Device;
 use crate::init::orthogonal;
 use crate::preset::Preset;
+
+struct Flatten(Vec<f32>);
+
+impl ModuleVisitor for Flatten {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let values = param.val().into_data().try_to_vec::<f32>();
+        self.0.extend(values.expect("f32 parameters"));
+    }
+}
+
+/// Every parameter value of `module`, in visiting order: the weights themselves, without
+/// the parameter ids that make two encodings of equal weights differ byte-wise.
+pub fn flat_parameters<M: Module>(module: &M) -> Vec<f32> {
+    let mut v = Flatten(Vec::new());
+    module.visit(&mut v);
+    v.0
+}
 
 /// A linear layer `inputs → outputs` with orthogonal weights × `gain` and zero bias.
 fn linear(inputs: usize, outputs: usize, gain: f32, seed: u64, device: &Device) -> Linear {

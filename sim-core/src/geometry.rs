@@ -67,6 +67,23 @@ impl Pose {
     }
 }
 
+/// Serde for [`Vec2`] as `[x, y]`, so state snapshots need no serde feature of the math crate.
+pub mod vec2_serde {
+    use super::Vec2;
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    /// Writes `v` as `[x, y]`.
+    pub fn serialize<S: Serializer>(v: &Vec2, s: S) -> Result<S::Ok, S::Error> {
+        [v.x, v.y].serialize(s)
+    }
+
+    /// Reads `[x, y]`.
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec2, D::Error> {
+        let [x, y] = <[f32; 2]>::deserialize(d)?;
+        Ok(Vec2::new(x, y))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -59,7 +59,8 @@ pub use reward::{FuzzyReward, Progress, RewardConfig, RewardKind, RewardModel, Z
 pub use robot::Velocity;
 pub use scenario::Scenario;
 pub use stats::{Counts, MeanSd, MinMaxMedian, Table3, Table4, table3, table4};
-pub use vec_env::{EpisodeSummary, StepBatch, VecEnv, derive_seed};
+pub use vec_env::{EpisodeSummary, StepBatch, VecEnv, VecEnvState, derive_seed};
 pub use world::{
     ACTION_DIM, CrashCause, EnvKind, Layout, Outcome, RobotLayout, STATE_DIM, StepInfo, World,
+    WorldState,
 };

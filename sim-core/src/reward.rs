@@ -260,7 +260,7 @@ impl FuzzyReward {
 }
 
 /// The quantities both rewards look at, for one robot at one step.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Progress {
     /// Distance to the goal ΔE (m).
     pub distance: f32,

@@ -9,7 +9,9 @@ use std::sync::Arc;
 use crate::config::WorldConfig;
 use crate::error::ConfigError;
 use crate::reward::{RewardKind, RewardModel};
-use crate::world::{ACTION_DIM, CrashCause, EnvKind, Outcome, STATE_DIM, StepInfo, World};
+use crate::world::{
+    ACTION_DIM, CrashCause, EnvKind, Outcome, STATE_DIM, StepInfo, World, WorldState,
+};
 
 /// The summary of one finished episode (what Table 3 and Table 4 are computed from).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -57,6 +59,19 @@ pub fn derive_seed(seed: u64, index: u64) -> u64 {
     crate::lidar::splitmix(seed ^ crate::lidar::splitmix(index))
 }
 
+/// Everything that changes while a [`VecEnv`] runs: each world's state, its RNG and the
+/// return of its running episode. Restored with [`VecEnv::restore`], a run continues bit
+/// for bit.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct VecEnvState {
+    /// One per environment.
+    pub worlds: Vec<WorldState>,
+    /// The reset RNG of each environment.
+    pub rngs: Vec<Pcg64Mcg>,
+    /// Return so far of each running episode.
+    pub returns: Vec<f32>,
+}
+
 /// N single-robot worlds, each with its own seeded RNG.
 #[derive(Clone, Debug)]
 pub struct VecEnv {
@@ -95,6 +110,52 @@ impl VecEnv {
             worlds,
             rngs,
             returns: vec![0.0; n],
+            kind,
+            scratch: [StepInfo::default()],
+        })
+    }
+
+    /// A snapshot for checkpoints.
+    pub fn state(&self) -> VecEnvState {
+        VecEnvState {
+            worlds: self.worlds.iter().map(World::state).collect(),
+            rngs: self.rngs.clone(),
+            returns: self.returns.clone(),
+        }
+    }
+
+    /// Environments of `env` continuing from `state` (taken with [`VecEnv::state`] under the
+    /// same config).
+    pub fn restore(
+        cfg: Arc<WorldConfig>,
+        rewards: Arc<RewardModel>,
+        env: EnvKind,
+        state: VecEnvState,
+    ) -> Result<Self, ConfigError> {
+        let n = state.worlds.len();
+        if n == 0 || state.rngs.len() != n || state.returns.len() != n {
+            return Err(ConfigError::Invalid {
+                field: "vec env state",
+                reason: format!(
+                    "{} worlds, {} RNGs and {} returns; expected the same non-zero count",
+                    n,
+                    state.rngs.len(),
+                    state.returns.len()
+                ),
+            });
+        }
+        let kind = rewards.config.kind;
+        let template = World::new(cfg, rewards, env, 1)?;
+        let mut worlds = Vec::with_capacity(n);
+        for w in state.worlds {
+            let mut world = template.clone();
+            world.set_state(w)?;
+            worlds.push(world);
+        }
+        Ok(Self {
+            worlds,
+            rngs: state.rngs,
+            returns: state.returns,
             kind,
             scratch: [StepInfo::default()],
         })
@@ -220,6 +281,45 @@ mod tests {
         assert!(!ea.is_empty());
         let (c, _) = run(12);
         assert_ne!(a, c);
+    }
+
+    #[test]
+    fn a_restored_snapshot_continues_bit_for_bit() {
+        let mut a = venv(21, 4);
+        let mut out = StepBatch::default();
+        let act = |k: usize| -> Vec<[f32; 2]> {
+            (0..4)
+                .map(|i| [((k + i) % 3) as f32 - 1.0, ((2 * k + i) % 3) as f32 - 1.0])
+                .collect()
+        };
+        for k in 0..700 {
+            a.step(&act(k), &mut out).unwrap();
+        }
+        let json = serde_json::to_string(&a.state()).unwrap();
+        let state: VecEnvState = serde_json::from_str(&json).unwrap();
+        let cfg = Arc::new(WorldConfig::default());
+        let rewards = Arc::new(RewardModel::new(RewardConfig::default()).unwrap());
+        let mut b = VecEnv::restore(cfg, rewards, EnvKind::Env4, state).unwrap();
+        let mut out_b = StepBatch::default();
+        let mut episodes = 0;
+        for k in 700..1800 {
+            a.step(&act(k), &mut out).unwrap();
+            b.step(&act(k), &mut out_b).unwrap();
+            assert_eq!(out.observations, out_b.observations, "step {k}");
+            assert_eq!(out.rewards, out_b.rewards, "step {k}");
+            assert_eq!(out.episodes, out_b.episodes, "step {k}");
+            episodes += out.episodes.len();
+        }
+        assert!(episodes > 0, "the comparison must cross resets");
+    }
+
+    #[test]
+    fn a_snapshot_of_another_environment_is_refused() {
+        let state = venv(1, 2).state();
+        let cfg = Arc::new(WorldConfig::default());
+        let rewards = Arc::new(RewardModel::new(RewardConfig::default()).unwrap());
+        let err = VecEnv::restore(cfg, rewards, EnvKind::Env1, state).unwrap_err();
+        assert!(err.to_string().contains("Environment 4"), "{err}");
     }
 
     #[test]

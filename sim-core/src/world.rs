@@ -171,15 +171,17 @@ pub struct Layout {
 }
 
 /// One robot's dynamic state.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct RobotState {
     /// Pose (world frame).
     pub pose: Pose,
     /// Last reported velocity (after the wheel round trip).
     pub velocity: Velocity,
     /// Goal (world frame, m).
+    #[serde(with = "crate::geometry::vec2_serde")]
     pub goal: Vec2,
     /// Its static obstacle, at the start–goal midpoint (world frame, m).
+    #[serde(with = "crate::geometry::vec2_serde")]
     pub static_obstacle: Vec2,
     /// Where its episode stands.
     pub outcome: Outcome,
@@ -193,6 +195,32 @@ pub struct RobotState {
     pub distance_travelled: f32,
     /// Steps taken while running.
     pub steps: u32,
+}
+
+/// One dynamic obstacle's trajectory: centre (world frame, m) and parameters.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DynamicState {
+    /// Trajectory centre (world frame, m).
+    #[serde(with = "crate::geometry::vec2_serde")]
+    pub centre: Vec2,
+    /// r1 and s.
+    pub params: DynamicParams,
+}
+
+/// Everything that changes while a world runs, for checkpoints: restoring it into a world
+/// of the same config, environment and robot count continues the episode bit for bit.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct WorldState {
+    /// The environment it was taken from.
+    pub env: EnvKind,
+    /// The robots.
+    pub robots: Vec<RobotState>,
+    /// R × (dynamic obstacles per robot), robot-major.
+    pub dynamics: Vec<DynamicState>,
+    /// Step index k.
+    pub k: u32,
+    /// The episode's LiDAR noise seed.
+    pub noise_seed: u64,
 }
 
 /// What one step did to one robot.
@@ -426,6 +454,72 @@ impl World {
     /// The trajectory centre and parameters of each dynamic obstacle.
     pub fn dynamic_params(&self) -> &[(Vec2, DynamicParams)] {
         &self.dynamics
+    }
+
+    /// A snapshot of everything that changes while the world runs.
+    pub fn state(&self) -> WorldState {
+        WorldState {
+            env: self.env,
+            robots: self.robots.clone(),
+            dynamics: self
+                .dynamics
+                .iter()
+                .map(|&(centre, params)| DynamicState { centre, params })
+                .collect(),
+            k: self.k,
+            noise_seed: self.noise_seed,
+        }
+    }
+
+    /// Restores a snapshot taken with [`World::state`] from a world of the same environment
+    /// and robot count; the obstacle and body circles follow from it.
+    pub fn set_state(&mut self, state: WorldState) -> Result<(), ConfigError> {
+        let invalid = |reason: String| ConfigError::Invalid {
+            field: "world state",
+            reason,
+        };
+        if state.env != self.env {
+            return Err(invalid(format!(
+                "taken in Environment {}, this is Environment {}",
+                state.env.number(),
+                self.env.number()
+            )));
+        }
+        if state.robots.len() != self.robots.len() {
+            return Err(invalid(format!(
+                "{} robots, this world has {}",
+                state.robots.len(),
+                self.robots.len()
+            )));
+        }
+        if state.dynamics.len() != self.dynamics.len() {
+            return Err(invalid(format!(
+                "{} dynamic obstacles, Environment {} has {}",
+                state.dynamics.len(),
+                self.env.number(),
+                self.dynamics.len()
+            )));
+        }
+        if state.k > self.cfg.max_steps {
+            return Err(invalid(format!(
+                "step {} is past max_steps {}",
+                state.k, self.cfg.max_steps
+            )));
+        }
+        self.robots = state.robots;
+        self.dynamics = state
+            .dynamics
+            .iter()
+            .map(|d| (d.centre, d.params))
+            .collect();
+        self.k = state.k;
+        self.noise_seed = state.noise_seed;
+        for (i, r) in self.robots.iter().enumerate() {
+            self.circles[i].centre = r.static_obstacle;
+        }
+        self.place_dynamics();
+        self.place_bodies();
+        Ok(())
     }
 
     /// Draws a fresh layout (SPEC §1, §4) and resets to it.

@@ -1,0 +1,184 @@
+//! Checkpoints: everything a run needs to continue exactly where it stopped.
+//!
+//! A checkpoint is a directory of four files:
+//!
+//! | file | holds |
+//! |---|---|
+//! | `learner.json` | format version, resolved config, counters, normaliser and its per-version snapshots, reward scaler, shuffle RNG, the episodes so far, each actor's [`ActorResume`] |
+//! | `model.bpk` | actor and critic weights (burnpack, with their parameter ids) |
+//! | `optimizer.bpk` | Adam's moments and step counts, keyed by those ids (burnpack) |
+//! | `policy.blob` | the current policy, loadable by `learner eval` and actors |
+//!
+//! It is written to `<dir>.tmp` and renamed over `<dir>` only once complete, so a crash
+//! while saving leaves the previous checkpoint intact.
+
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use actor::ActorResume;
+use policy::ObsNormalizer;
+use proto::EpisodeReport;
+
+use crate::reward_scale::RewardScaler;
+use crate::train::TrainConfig;
+
+/// Version of the checkpoint layout; a checkpoint of another version is refused.
+pub const CHECKPOINT_VERSION: u32 = 1;
+
+/// The learner's state besides the tensors (`learner.json`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LearnerState {
+    /// [`CHECKPOINT_VERSION`] at save time.
+    pub format_version: u32,
+    /// The run's resolved config.
+    pub config: TrainConfig,
+    /// Policy version (PPO updates done).
+    pub version: u64,
+    /// Environment steps consumed.
+    pub env_steps: u64,
+    /// Chunks dropped as stale.
+    pub stale_dropped: u64,
+    /// Chunks rejected as malformed.
+    pub rejected: u64,
+    /// The running observation normaliser.
+    pub normalizer: ObsNormalizer,
+    /// Normaliser snapshots of the versions actors may still be using.
+    pub snapshots: BTreeMap<u64, ObsNormalizer>,
+    /// Reward scaler with each stream's running return.
+    pub scaler: RewardScaler,
+    /// Minibatch shuffle RNG.
+    pub rng: rand_pcg::Pcg64Mcg,
+    /// Every finished episode, in order.
+    pub episodes: Vec<EpisodeReport>,
+    /// Each actor's state as of its last consumed chunk.
+    pub actors: Vec<ActorResume>,
+    /// True when `actors` match the learner exactly (synchronous runs); false when actors ran
+    /// ahead of the last update, so a resume continues them from their latest state.
+    pub exact: bool,
+}
+
+/// A checkpoint in memory: the state and the three binary parts.
+#[derive(Clone, Debug)]
+pub struct Checkpoint {
+    /// `learner.json`.
+    pub state: LearnerState,
+    /// `model.bpk`.
+    pub model: Vec<u8>,
+    /// `optimizer.bpk`.
+    pub optimizer: Vec<u8>,
+    /// `policy.blob`.
+    pub policy: Vec<u8>,
+}
+
+/// Why a checkpoint could not be saved or loaded.
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    /// A file could not be read or written.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// `learner.json` is not a learner state.
+    #[error("{path}: not a fuzzynav learner state: {reason}")]
+    Corrupt {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong with it.
+        reason: String,
+    },
+    /// A checkpoint of another layout version.
+    #[error("{path}: checkpoint format {found}, this learner reads {CHECKPOINT_VERSION}")]
+    Version {
+        /// The file.
+        path: PathBuf,
+        /// The version it holds.
+        found: u32,
+    },
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
+    move |source| CheckpointError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+impl Checkpoint {
+    /// Writes the checkpoint to `dir` atomically (via `<dir>.tmp`, then a rename).
+    pub fn save(&self, dir: &Path) -> Result<(), CheckpointError> {
+        let tmp = dir.with_extension("tmp");
+        if tmp.exists() {
+            std::fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
+        }
+        std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
+        let json = serde_json::to_vec(&self.state).map_err(|e| CheckpointError::Corrupt {
+            path: tmp.join("learner.json"),
+            reason: e.to_string(),
+        })?;
+        for (name, bytes) in [
+            ("learner.json", &json),
+            ("model.bpk", &self.model),
+            ("optimizer.bpk", &self.optimizer),
+            ("policy.blob", &self.policy),
+        ] {
+            let path = tmp.join(name);
+            std::fs::write(&path, bytes).map_err(io(&path))?;
+        }
+        let old = dir.with_extension("old");
+        if dir.exists() {
+            if old.exists() {
+                std::fs::remove_dir_all(&old).map_err(io(&old))?;
+            }
+            std::fs::rename(dir, &old).map_err(io(dir))?;
+        }
+        std::fs::rename(&tmp, dir).map_err(io(&tmp))?;
+        if old.exists() {
+            std::fs::remove_dir_all(&old).map_err(io(&old))?;
+        }
+        Ok(())
+    }
+
+    /// Reads a checkpoint directory; refuses other format versions and corrupt state. The
+    /// binary parts are checked when they are loaded into a model.
+    pub fn load(dir: &Path) -> Result<Self, CheckpointError> {
+        let read = |name: &str| {
+            let path = dir.join(name);
+            std::fs::read(&path).map_err(|source| CheckpointError::Io { path, source })
+        };
+        let path = dir.join("learner.json");
+        let json = read("learner.json")?;
+        // The version first, alone: a checkpoint of another layout gets a version error,
+        // not a confusing field error. (Not via serde_json::Value: it cannot hold the u128
+        // RNG states.)
+        #[derive(Deserialize)]
+        struct Head {
+            format_version: Option<u32>,
+        }
+        let corrupt = |e: serde_json::Error| CheckpointError::Corrupt {
+            path: path.clone(),
+            reason: e.to_string(),
+        };
+        let head: Head = serde_json::from_slice(&json).map_err(corrupt)?;
+        match head.format_version {
+            Some(CHECKPOINT_VERSION) => {}
+            Some(found) => return Err(CheckpointError::Version { path, found }),
+            None => {
+                return Err(CheckpointError::Corrupt {
+                    path,
+                    reason: "no format_version".into(),
+                });
+            }
+        }
+        let state = serde_json::from_slice(&json).map_err(corrupt)?;
+        Ok(Self {
+            state,
+            model: read("model.bpk")?,
+            optimizer: read("optimizer.bpk")?,
+            policy: read("policy.blob")?,
+        })
+    }
+}

@@ -1,0 +1,127 @@
+//! A run stopped at a checkpoint and resumed ends bit for bit where the uninterrupted run
+//! ends: same weights, same normaliser, same episodes. Two actor threads, Environment 4 (so
+//! dynamic obstacles and LiDAR noise are part of the state), checkpoints written to disk.
+
+use std::sync::atomic::AtomicBool;
+
+use learner::{Checkpoint, PpoConfig, TrainConfig, Trainer};
+use policy::flat_parameters;
+
+/// Steps of one update: actors × envs × horizon.
+const UPDATE: u64 = 2 * 4 * 32;
+
+fn config(steps: u64) -> TrainConfig {
+    TrainConfig {
+        env: 4,
+        episodes: None,
+        steps: Some(steps),
+        preset: "16,16".into(),
+        actors: 2,
+        envs_per_actor: 4,
+        horizon: 32,
+        seed: 9,
+        max_policy_lag: 0,
+        checkpoint_every: 2,
+        ppo: PpoConfig {
+            epochs: 2,
+            minibatches: 2,
+            ..PpoConfig::default()
+        },
+        ..TrainConfig::default()
+    }
+}
+
+fn run(trainer: &mut Trainer) {
+    trainer.run(&AtomicBool::new(false), |_| {}).unwrap();
+}
+
+/// Weights of actor and critic (encodings also carry random parameter ids, so bytes of equal
+/// models differ; values must not).
+fn weights(trainer: &Trainer) -> Vec<f32> {
+    flat_parameters(&trainer.model())
+}
+
+#[test]
+fn a_seeded_run_is_deterministic() {
+    let mut a = Trainer::new(config(4 * UPDATE)).unwrap();
+    run(&mut a);
+    let mut b = Trainer::new(config(4 * UPDATE)).unwrap();
+    run(&mut b);
+    assert!(weights(&a) == weights(&b), "same seed, different weights");
+    assert_eq!(a.episodes(), b.episodes());
+    let mut c = Trainer::new(TrainConfig {
+        seed: 10,
+        ..config(4 * UPDATE)
+    })
+    .unwrap();
+    run(&mut c);
+    assert!(weights(&a) != weights(&c), "the seed must matter");
+}
+
+#[test]
+fn resume_from_a_checkpoint_equals_the_uninterrupted_run() {
+    let total = 7 * UPDATE;
+    let mut whole = Trainer::new(config(total)).unwrap();
+    run(&mut whole);
+
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = dir.path().join("checkpoint");
+    let mut first = Trainer::new(config(3 * UPDATE)).unwrap();
+    first.checkpoint_to(&ckpt);
+    run(&mut first);
+    let saved = Checkpoint::load(&ckpt).unwrap();
+    assert_eq!(saved.state.version, 3);
+    assert!(saved.state.exact);
+    assert_eq!(saved.state.actors.len(), 2);
+
+    let mut second = Trainer::resume(saved, None, Some(total)).unwrap();
+    run(&mut second);
+
+    assert_eq!(second.checkpoint().unwrap().state.version, 7);
+    assert_eq!(whole.episodes(), second.episodes());
+    assert!(!whole.episodes().is_empty());
+    assert!(
+        weights(&whole) == weights(&second),
+        "resumed weights differ from the uninterrupted run"
+    );
+    let (a, b) = (whole.checkpoint().unwrap(), second.checkpoint().unwrap());
+    assert!(
+        a.state == b.state,
+        "normaliser, scaler, RNG or counters differ"
+    );
+}
+
+#[test]
+fn a_broken_or_foreign_checkpoint_is_a_clear_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = dir.path().join("checkpoint");
+    let mut t = Trainer::new(config(UPDATE)).unwrap();
+    t.checkpoint_to(&ckpt);
+    run(&mut t);
+
+    let json = ckpt.join("learner.json");
+    let text = std::fs::read_to_string(&json).unwrap();
+    std::fs::write(
+        &json,
+        text.replace("\"format_version\":1", "\"format_version\":99"),
+    )
+    .unwrap();
+    let err = Checkpoint::load(&ckpt).unwrap_err().to_string();
+    assert!(err.contains("format 99"), "{err}");
+
+    std::fs::write(&json, "{\"format_version\":1,\"config\":{}}").unwrap();
+    let err = Checkpoint::load(&ckpt).unwrap_err().to_string();
+    assert!(err.contains("not a fuzzynav learner state"), "{err}");
+
+    std::fs::write(&json, text).unwrap();
+    std::fs::write(ckpt.join("model.bpk"), b"garbage").unwrap();
+    let err = Trainer::resume(Checkpoint::load(&ckpt).unwrap(), None, None)
+        .err()
+        .expect("a corrupt model must not load")
+        .to_string();
+    assert!(err.contains("model.bpk"), "{err}");
+
+    std::fs::remove_file(ckpt.join("optimizer.bpk")).unwrap();
+    let err = Checkpoint::load(&ckpt).unwrap_err().to_string();
+    assert!(err.contains("optimizer.bpk"), "{err}");
+}
