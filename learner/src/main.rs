@@ -24,7 +24,7 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Train a policy (one command, local actors, no external services).
-    Train(TrainArgs),
+    Train(Box<TrainArgs>),
     /// Evaluate a trained policy with the paper's Table 4 (deterministic mean actions).
     Eval(EvalArgs),
 }
@@ -355,7 +355,7 @@ fn eval(args: EvalArgs) -> Result<()> {
 
 fn main() -> Result<()> {
     match Cli::parse().command {
-        Command::Train(a) => train(a),
+        Command::Train(a) => train(*a),
         Command::Eval(a) => eval(a),
     }
 }

@@ -59,6 +59,7 @@ fn ppo_beats_random_on_a_short_task() {
             ..PpoConfig::default()
         },
         sim: sim.clone(),
+        ..TrainConfig::default()
     };
     let mut trainer = Trainer::new(cfg).unwrap();
     let summary = trainer.run(&AtomicBool::new(false), |_| {}).unwrap();
