@@ -14,7 +14,7 @@ pub mod channel;
 pub mod rollout;
 
 pub use channel::{InProcess, LearnerEnd, in_process};
-pub use rollout::{ActorConfig, ActorLoop, ActorResume, LoadedPolicy};
+pub use rollout::{ActorConfig, ActorLoop, ActorResume, CollectTimings, LoadedPolicy};
 
 use std::sync::Arc;
 use thiserror::Error;

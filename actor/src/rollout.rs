@@ -7,6 +7,7 @@ use rand_distr::{Distribution, StandardNormal};
 use rand_pcg::Pcg64Mcg;
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
+use std::time::Instant;
 
 use policy::{Actor, Device, ObsNormalizer, PolicyBlob, PolicyError, gaussian};
 use proto::{EpisodeOutcome, EpisodeReport, FORMAT_VERSION, RolloutChunk};
@@ -98,6 +99,18 @@ pub struct ActorResume {
     pub rng: Pcg64Mcg,
 }
 
+/// Where an actor's time went since it started (s): simulation versus inference (the
+/// forward pass, sampling and log-probs).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct CollectTimings {
+    /// Environment steps taken (N per step).
+    pub env_steps: u64,
+    /// Seconds in `VecEnv::step`.
+    pub simulation: f64,
+    /// Seconds in the forward pass and action sampling.
+    pub inference: f64,
+}
+
 /// The running actor: its environments, its policy and its RNG.
 pub struct ActorLoop {
     cfg: ActorConfig,
@@ -108,6 +121,7 @@ pub struct ActorLoop {
     batch: StepBatch,
     obs: Vec<f32>,
     sequence: u64,
+    timings: CollectTimings,
 }
 
 /// Why the actor loop stopped.
@@ -199,7 +213,13 @@ impl ActorLoop {
             batch: StepBatch::default(),
             obs,
             sequence,
+            timings: CollectTimings::default(),
         })
+    }
+
+    /// Time spent so far in simulation and in inference.
+    pub fn timings(&self) -> CollectTimings {
+        self.timings
     }
 
     /// The state to resume from after the last collected chunk.
@@ -217,7 +237,8 @@ impl ActorLoop {
         self.policy.version
     }
 
-    fn adopt(&mut self, update: PolicyUpdate) -> Result<(), ActorError> {
+    /// Switches to `update` unless it is the policy in use.
+    pub fn adopt(&mut self, update: PolicyUpdate) -> Result<(), ActorError> {
         if update.version != self.policy.version {
             self.policy = LoadedPolicy::from_blob(&update.blob, &self.device)?;
         }
@@ -250,6 +271,7 @@ impl ActorLoop {
         let log_std = self.policy.log_std().to_vec();
         let mut actions = vec![[0.0f32; ACTION_DIM]; n];
         for t in 0..h {
+            let t0 = Instant::now();
             let means = self.policy.means(&self.obs, &self.device);
             for (i, a) in actions.iter_mut().enumerate() {
                 let m = &means[i * ACTION_DIM..(i + 1) * ACTION_DIM];
@@ -261,7 +283,12 @@ impl ActorLoop {
                 chunk.actions.extend_from_slice(a);
             }
             chunk.observations.extend_from_slice(&self.obs);
+            let t1 = Instant::now();
             self.envs.step(&actions, &mut self.batch)?;
+            let t2 = Instant::now();
+            self.timings.inference += (t1 - t0).as_secs_f64();
+            self.timings.simulation += (t2 - t1).as_secs_f64();
+            self.timings.env_steps += n as u64;
             chunk.rewards.extend_from_slice(&self.batch.rewards);
             for i in 0..n {
                 chunk.terminated.push(self.batch.terminated[i] as u8);

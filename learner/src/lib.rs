@@ -12,12 +12,14 @@
 
 #![warn(missing_docs)]
 
+pub mod bench;
 pub mod checkpoint;
 pub mod gae;
 pub mod ppo;
+pub mod report;
 pub mod reward_scale;
 pub mod train;
 
 pub use checkpoint::{CHECKPOINT_VERSION, Checkpoint, CheckpointError, LearnerState};
 pub use ppo::{Batch, PpoConfig, UpdateStats};
-pub use train::{Progress, RunSummary, TrainConfig, Trainer};
+pub use train::{Iteration, Progress, RunSummary, TrainConfig, Trainer};

@@ -27,6 +27,70 @@ enum Command {
     Train(Box<TrainArgs>),
     /// Evaluate a trained policy with the paper's Table 4 (deterministic mean actions).
     Eval(EvalArgs),
+    /// Plot a run's training curves like the paper's Figures 5–8 (PNG).
+    Report(ReportArgs),
+    /// Draw one episode of a trained policy like the paper's Figures 10–12 (PNG + SVG).
+    Render(RenderArgs),
+    /// Measure training throughput and where the time goes (simulation, inference, update).
+    Bench(BenchArgs),
+    /// Print the results table of a study directory (see scripts/study) as Markdown.
+    Summarize {
+        /// The study directory: env<E>-seed<S>/eval.json and baseline-env<E>.json.
+        dir: PathBuf,
+    },
+}
+
+#[derive(Args)]
+struct BenchArgs {
+    /// Network preset: `cpu`, `paper` or widths like `128,128`.
+    #[arg(long, default_value = "cpu")]
+    preset: String,
+    /// Environment 1–4.
+    #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u8).range(1..=4))]
+    env: u8,
+    /// Environments per actor.
+    #[arg(long, default_value_t = 16)]
+    envs_per_actor: usize,
+    /// Steps per environment per update.
+    #[arg(long, default_value_t = 128)]
+    horizon: usize,
+    /// Updates to time.
+    #[arg(long, default_value_t = 10)]
+    updates: usize,
+    /// Skip the second measurement through the threaded training loop.
+    #[arg(long)]
+    no_loop: bool,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args)]
+struct ReportArgs {
+    /// A run directory (with `episodes.csv`).
+    run_dir: PathBuf,
+    /// Output directory (default: RUN_DIR/plots).
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct RenderArgs {
+    /// A policy blob, or a run directory holding `policy.blob`.
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Environment 1–4.
+    #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u8).range(1..=4))]
+    env: u8,
+    /// Seed of the test layouts, as for `learner eval`.
+    #[arg(long, default_value_t = 1_000_000)]
+    seed: u64,
+    /// Which test episode to draw: episode I of `learner eval` with the same seed.
+    #[arg(long, default_value_t = 0)]
+    episode: u64,
+    /// Output path without extension (writes .png and .svg).
+    #[arg(long, default_value = "episode")]
+    out: PathBuf,
 }
 
 #[derive(Args)]
@@ -353,9 +417,116 @@ fn eval(args: EvalArgs) -> Result<()> {
     Ok(())
 }
 
+fn bench(args: BenchArgs) -> Result<()> {
+    let cfg = TrainConfig {
+        env: args.env,
+        preset: args.preset,
+        envs_per_actor: args.envs_per_actor,
+        horizon: args.horizon,
+        ..TrainConfig::default()
+    };
+    let r = learner::bench::throughput(&cfg, args.updates, !args.no_loop)?;
+    if args.json {
+        println!("{}", serde_json::to_string(&r)?);
+        return Ok(());
+    }
+    println!(
+        "preset {} ({} parameters), Env {}, {} envs × {} steps, {} updates",
+        r.preset, r.parameters, r.env, r.envs, r.horizon, r.updates
+    );
+    println!(
+        "  breakdown run: {:.0} env-steps/s",
+        r.breakdown_env_steps_per_second
+    );
+    let (s, u, sh) = (&r.seconds, &r.micros_per_env_step, &r.share);
+    for (name, sec, us, share) in [
+        ("simulation", s.simulation, u.simulation, sh.simulation),
+        ("inference", s.inference, u.inference, sh.inference),
+        ("assemble", s.assemble, u.assemble, sh.assemble),
+        ("update", s.update, u.update, sh.update),
+        ("broadcast", s.broadcast, u.broadcast, sh.broadcast),
+    ] {
+        println!(
+            "  {name:<10} {sec:>9.3} s {us:>10.2} µs/step {:>5.1} %",
+            100.0 * share
+        );
+    }
+    if let Some(v) = r.loop_env_steps_per_second {
+        println!("  training loop: {v:.0} env-steps/s");
+    }
+    Ok(())
+}
+
+fn report(args: ReportArgs) -> Result<()> {
+    let rows = learner::report::read_episodes(&args.run_dir.join("episodes.csv"))?;
+    if rows.is_empty() {
+        bail!("{}: no episodes yet", args.run_dir.display());
+    }
+    let label = std::fs::read_to_string(args.run_dir.join("config.toml"))
+        .ok()
+        .and_then(|t| toml::from_str::<TrainConfig>(&t).ok())
+        .map_or_else(
+            || args.run_dir.display().to_string(),
+            |c| format!("Env {}, {} reward, seed {}", c.env, reward_name(&c), c.seed),
+        );
+    let curves = learner::report::Curves::of(&rows, learner::report::WINDOW);
+    let out = args.out.unwrap_or_else(|| args.run_dir.join("plots"));
+    for p in learner::report::plot(&curves, &out, &label)? {
+        println!("{}", p.display());
+    }
+    Ok(())
+}
+
+fn render(args: RenderArgs) -> Result<()> {
+    use rand::SeedableRng;
+    use sim_core::render::{FigureGeometry, render_episode};
+    let (policy, cfg) = load_policy(&args.checkpoint)?;
+    let sim: SimConfig = cfg.map(|c| c.sim).unwrap_or_default();
+    let device = Device::default();
+    let env = EnvKind::from_number(args.env)?;
+    let mut world = World::new(
+        Arc::new(sim.world.clone()),
+        Arc::new(RewardModel::new(sim.reward.clone())?),
+        env,
+        1,
+    )?;
+    world.reset(&mut rand_pcg::Pcg64Mcg::seed_from_u64(
+        sim_core::derive_seed(args.seed, args.episode),
+    ))?;
+    let trace = sim_core::Trace::record(&mut world, |s| {
+        let m = policy.means(s, &device);
+        Some([m[0], m[1]])
+    });
+    let geometry = FigureGeometry {
+        arena_half_size: sim.world.arena_half_size,
+        obstacle_radius: sim.world.obstacles.radius,
+        body_radius: sim.world.robot.body_radius,
+        saturation: sim.world.lidar.saturation,
+    };
+    let title = format!(
+        "Env {} — policy v{}, test episode {} (seed {}): {} after {} steps",
+        args.env,
+        policy.version,
+        args.episode,
+        args.seed,
+        trace.outcome().as_str(),
+        trace.steps.len()
+    );
+    let (png, svg) = render_episode(&trace, &geometry, &title, &args.out)?;
+    println!("{}\n{}", png.display(), svg.display());
+    Ok(())
+}
+
 fn main() -> Result<()> {
     match Cli::parse().command {
         Command::Train(a) => train(*a),
+        Command::Report(a) => report(a),
+        Command::Render(a) => render(a),
+        Command::Bench(a) => bench(a),
+        Command::Summarize { dir } => {
+            print!("{}", learner::report::study_table(&dir)?);
+            Ok(())
+        }
         Command::Eval(a) => eval(a),
     }
 }

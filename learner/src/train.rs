@@ -106,6 +106,19 @@ pub struct Progress {
     pub update_seconds: f64,
 }
 
+/// What one [`Trainer::iterate`] did.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Iteration {
+    /// Losses and diagnostics of the update.
+    pub stats: UpdateStats,
+    /// Explained variance of the critic on the batch.
+    pub explained_variance: f64,
+    /// Seconds assembling the batch (normalising, critic values, GAE).
+    pub assemble_seconds: f64,
+    /// Seconds in the PPO epochs.
+    pub update_seconds: f64,
+}
+
 /// What a finished run reports.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct RunSummary {
@@ -317,10 +330,7 @@ impl Trainer {
     }
 
     fn publish(&self, end: &LearnerEnd) {
-        end.publish(PolicyUpdate {
-            version: self.version,
-            blob: Arc::new(self.policy_blob()),
-        });
+        end.publish(self.policy_update());
     }
 
     /// Episodes finished so far, in order.
@@ -487,6 +497,43 @@ impl Trainer {
         }
     }
 
+    /// One PPO iteration on accepted chunks (sorted by actor id): assemble the batch, run the
+    /// update, advance the version and keep the normaliser snapshot actors will use.
+    pub fn iterate(&mut self, chunks: &mut [RolloutChunk]) -> Iteration {
+        let t0 = Instant::now();
+        let (batch, explained_variance) = self.assemble(chunks);
+        let t1 = Instant::now();
+        let model = self.model.take().expect("model");
+        let (model, stats) = ppo::update(
+            model,
+            &mut self.optim,
+            &batch,
+            &self.cfg.ppo,
+            &mut self.rng,
+            &self.device,
+        );
+        self.model = Some(model);
+        let t2 = Instant::now();
+        self.version += 1;
+        self.snapshots.insert(self.version, self.normalizer.clone());
+        let keep_from = self.version.saturating_sub(self.cfg.max_policy_lag);
+        self.snapshots.retain(|v, _| *v >= keep_from);
+        Iteration {
+            stats,
+            explained_variance,
+            assemble_seconds: (t1 - t0).as_secs_f64(),
+            update_seconds: (t2 - t1).as_secs_f64(),
+        }
+    }
+
+    /// The current policy, ready to publish.
+    pub fn policy_update(&self) -> PolicyUpdate {
+        PolicyUpdate {
+            version: self.version,
+            blob: Arc::new(self.policy_blob()),
+        }
+    }
+
     /// Trains until the episode or step budget is spent or `stop` is set, calling
     /// `on_update` after every update. Actors run as threads over the in-process transport.
     pub fn run(
@@ -548,29 +595,13 @@ impl Trainer {
                 }
                 chunks.sort_by_key(|c| c.actor_id);
                 self.take_resume_states(&end, &chunks);
-                let (batch, ev) = self.assemble(&mut chunks);
-                let t0 = Instant::now();
-                let model = self.model.take().expect("model");
-                let (model, stats) = ppo::update(
-                    model,
-                    &mut self.optim,
-                    &batch,
-                    &self.cfg.ppo,
-                    &mut self.rng,
-                    &self.device,
-                );
-                self.model = Some(model);
-                let update_seconds = t0.elapsed().as_secs_f64();
-                self.version += 1;
-                self.snapshots.insert(self.version, self.normalizer.clone());
-                let keep_from = self.version.saturating_sub(self.cfg.max_policy_lag);
-                self.snapshots.retain(|v, _| *v >= keep_from);
+                let it = self.iterate(&mut chunks);
                 let every = self.cfg.checkpoint_every;
                 if every > 0 && self.version.is_multiple_of(every) && !self.done() {
                     self.save_checkpoint()?;
                 }
                 self.publish(&end);
-                last = self.progress(start, ev, stats, update_seconds);
+                last = self.progress(start, it.explained_variance, it.stats, it.update_seconds);
                 on_update(&last);
             }
             Ok(())

@@ -91,6 +91,31 @@ fn train_writes_a_run_directory_and_eval_reads_it() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("--resume"), "{err}");
 
+    // Figures 5–8 of the run, and one test episode drawn (Figures 10–12).
+    let o = learner(&["report", run]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for f in [
+        "fig5_reward.png",
+        "fig6_arrival_rate.png",
+        "fig7_crash_rate.png",
+        "fig8_score.png",
+    ] {
+        let png = std::fs::read(dir.join("plots").join(f)).unwrap();
+        assert!(png.starts_with(b"\x89PNG"), "{f}");
+    }
+    let stem = dir.join("episode");
+    let o = learner(&[
+        "render",
+        "--checkpoint",
+        run,
+        "--env",
+        "2",
+        "--out",
+        stem.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(stem.with_extension("png").exists() && stem.with_extension("svg").exists());
+
     // A damaged blob is refused with a message, not a panic.
     let mut blob = std::fs::read(dir.join("policy.blob")).unwrap();
     let mid = blob.len() / 2;
@@ -103,6 +128,31 @@ fn train_writes_a_run_directory_and_eval_reads_it() {
         "{}",
         String::from_utf8_lossy(&o.stderr)
     );
+}
+
+#[test]
+fn bench_reports_the_breakdown_as_json() {
+    let o = learner(&[
+        "bench",
+        "--preset",
+        "8",
+        "--envs-per-actor",
+        "2",
+        "--horizon",
+        "8",
+        "--updates",
+        "1",
+        "--no-loop",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["batch"], 16);
+    assert!(v["breakdown_env_steps_per_second"].as_f64().unwrap() > 0.0);
+    for phase in ["simulation", "inference", "assemble", "update", "broadcast"] {
+        assert!(v["share"][phase].as_f64().is_some(), "{phase}");
+    }
+    assert!(v["loop_env_steps_per_second"].is_null());
 }
 
 #[test]

@@ -27,7 +27,9 @@ const SERIES: [RGBColor; 4] = [
     RGBColor(214, 39, 40),
 ];
 
-fn register_font() {
+/// Registers the embedded DejaVu Sans as plotters' `sans-serif` (once per process), so
+/// figures need no system fonts.
+pub fn register_font() {
     static ONCE: Once = Once::new();
     ONCE.call_once(|| {
         // The bytes are DejaVu Sans from the `dejavu` crate: a valid font by construction.

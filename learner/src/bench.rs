@@ -1,0 +1,197 @@
+//! The training-throughput benchmark: env-steps/s of the whole loop and where the time goes.
+//!
+//! Two measurements of the same config:
+//! - a **breakdown**, one actor and the learner stepped in turn on one thread, timing
+//!   simulation, inference (forward pass + sampling), batch assembly (normalising, critic
+//!   values, GAE), the PPO update and the policy broadcast (encode + decode + load);
+//! - the **loop** as `learner train` runs it ([`Trainer::run`], actor threads), for the
+//!   env-steps/s a user sees.
+//!
+//! In a synchronous run (the default) actors wait for each policy, so the phases do not
+//! overlap and the breakdown adds up to the loop's time.
+
+use serde::Serialize;
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+use std::time::Instant;
+
+use actor::{ActorConfig, ActorLoop, in_process};
+use policy::{Device, flat_parameters};
+use sim_core::{EnvKind, RewardModel};
+
+use crate::train::{TrainConfig, Trainer};
+
+/// Seconds per phase, and each phase's share of their sum.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct Breakdown {
+    /// `VecEnv::step`.
+    pub simulation: f64,
+    /// Actor forward pass, sampling, log-probs.
+    pub inference: f64,
+    /// Learner batch assembly.
+    pub assemble: f64,
+    /// PPO epochs.
+    pub update: f64,
+    /// Encoding the new policy and loading it in the actor.
+    pub broadcast: f64,
+}
+
+impl Breakdown {
+    fn total(&self) -> f64 {
+        self.simulation + self.inference + self.assemble + self.update + self.broadcast
+    }
+
+    fn scaled(&self, k: f64) -> Self {
+        Self {
+            simulation: self.simulation * k,
+            inference: self.inference * k,
+            assemble: self.assemble * k,
+            update: self.update * k,
+            broadcast: self.broadcast * k,
+        }
+    }
+}
+
+/// What the benchmark measured.
+#[derive(Clone, Debug, Serialize)]
+pub struct ThroughputReport {
+    /// Network preset.
+    pub preset: String,
+    /// Parameters of actor and critic together.
+    pub parameters: usize,
+    /// Environment 1–4.
+    pub env: u8,
+    /// Environments per actor.
+    pub envs: usize,
+    /// Steps per environment per update.
+    pub horizon: usize,
+    /// PPO epochs × minibatches per update.
+    pub epochs: usize,
+    /// Minibatches per epoch.
+    pub minibatches: usize,
+    /// Updates timed.
+    pub updates: usize,
+    /// Environment steps per update.
+    pub batch: usize,
+    /// Env-steps/s of the breakdown run (phases in turn on one thread).
+    pub breakdown_env_steps_per_second: f64,
+    /// Seconds per phase over the breakdown run.
+    pub seconds: Breakdown,
+    /// Each phase's share of the breakdown run.
+    pub share: Breakdown,
+    /// Microseconds per environment step, per phase.
+    pub micros_per_env_step: Breakdown,
+    /// Env-steps/s of [`Trainer::run`] on the same config (actor threads), when measured.
+    pub loop_env_steps_per_second: Option<f64>,
+}
+
+/// Measures `updates` updates of `cfg` (one actor), then, when `whole_loop`, the same number
+/// through [`Trainer::run`].
+pub fn throughput(
+    cfg: &TrainConfig,
+    updates: usize,
+    whole_loop: bool,
+) -> anyhow::Result<ThroughputReport> {
+    anyhow::ensure!(updates >= 1, "at least one update");
+    let cfg = TrainConfig {
+        actors: 1,
+        max_policy_lag: 0,
+        ..cfg.clone()
+    };
+    let mut trainer = Trainer::new(cfg.clone())?;
+    let end = in_process(2);
+    end.publish(trainer.policy_update());
+    let mut transport = end.connect();
+    let actor_cfg = ActorConfig {
+        actor_id: 0,
+        env: EnvKind::from_number(cfg.env)?,
+        envs: cfg.envs_per_actor,
+        horizon: cfg.horizon,
+        seed: sim_core::derive_seed(cfg.seed, 1),
+        synchronous: true,
+    };
+    let mut actor = ActorLoop::new(
+        actor_cfg,
+        Arc::new(cfg.sim.world.clone()),
+        Arc::new(RewardModel::new(cfg.sim.reward.clone())?),
+        &mut transport,
+        Device::default(),
+    )?;
+    let mut seconds = Breakdown::default();
+    let start = Instant::now();
+    for _ in 0..updates {
+        let mut chunk = actor.collect()?;
+        let it = trainer.iterate(std::slice::from_mut(&mut chunk));
+        seconds.assemble += it.assemble_seconds;
+        seconds.update += it.update_seconds;
+        let t = Instant::now();
+        actor.adopt(trainer.policy_update())?;
+        seconds.broadcast += t.elapsed().as_secs_f64();
+    }
+    let wall = start.elapsed().as_secs_f64();
+    let timings = actor.timings();
+    seconds.simulation = timings.simulation;
+    seconds.inference = timings.inference;
+    let steps = timings.env_steps as f64;
+    let total = seconds.total();
+    let loop_rate = if whole_loop {
+        let batch = (cfg.envs_per_actor * cfg.horizon) as u64;
+        let mut t = Trainer::new(TrainConfig {
+            episodes: None,
+            steps: Some(batch * updates as u64),
+            checkpoint_every: 0,
+            ..cfg.clone()
+        })?;
+        let summary = t.run(&AtomicBool::new(false), |_| {})?;
+        Some(summary.last.env_steps as f64 / summary.seconds)
+    } else {
+        None
+    };
+    Ok(ThroughputReport {
+        preset: cfg.preset.clone(),
+        parameters: flat_parameters(&trainer.model()).len(),
+        env: cfg.env,
+        envs: cfg.envs_per_actor,
+        horizon: cfg.horizon,
+        epochs: cfg.ppo.epochs,
+        minibatches: cfg.ppo.minibatches,
+        updates,
+        batch: cfg.envs_per_actor * cfg.horizon,
+        breakdown_env_steps_per_second: steps / wall,
+        share: seconds.scaled(1.0 / total),
+        micros_per_env_step: seconds.scaled(1e6 / steps),
+        seconds,
+        loop_env_steps_per_second: loop_rate,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_breakdown_accounts_for_every_phase() {
+        let cfg = TrainConfig {
+            preset: "8".into(),
+            envs_per_actor: 2,
+            horizon: 8,
+            ppo: crate::PpoConfig {
+                epochs: 1,
+                minibatches: 2,
+                ..Default::default()
+            },
+            ..TrainConfig::default()
+        };
+        let r = throughput(&cfg, 2, true).unwrap();
+        assert_eq!(r.batch, 16);
+        assert_eq!(
+            r.parameters,
+            (11 * 8 + 8) + (8 * 2 + 2) + 2 + (11 * 8 + 8) + (8 + 1)
+        );
+        let s = &r.share;
+        let sum = s.simulation + s.inference + s.assemble + s.update + s.broadcast;
+        assert!((sum - 1.0).abs() < 1e-9, "{sum}");
+        assert!(r.seconds.simulation > 0.0 && r.seconds.update > 0.0);
+        assert!(r.loop_env_steps_per_second.is_some_and(|v| v > 0.0));
+    }
+}

@@ -1,0 +1,423 @@
+//! Training curves like the paper's Figures 5–8, from a run directory's `episodes.csv`.
+//!
+//! Every curve is over the last 100 episodes, as the paper's are: Figure 5 the episodic
+//! return and its moving average, Figure 6 the arrival rate, Figure 7 the crash rate and
+//! Figure 8 the score, arrival rate minus crash rate (percentage points).
+
+use plotters::prelude::*;
+use std::path::{Path, PathBuf};
+
+/// The moving window of the paper's curves (episodes).
+pub const WINDOW: usize = 100;
+
+/// One row of `episodes.csv`: the fields the curves need.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EpisodeRow {
+    /// "arrived", "crashed" or "timeout".
+    pub outcome: String,
+    /// Return of the training reward.
+    pub episode_return: f64,
+}
+
+/// The four curves, one value per episode.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Curves {
+    /// Episodic return (Figure 5, thin).
+    pub returns: Vec<f64>,
+    /// Mean return of the last ≤ 100 episodes (Figure 5, thick).
+    pub average_return: Vec<f64>,
+    /// Arrivals among the last ≤ 100 episodes, % (Figure 6).
+    pub arrival_rate: Vec<f64>,
+    /// Crashes among the last ≤ 100 episodes, % (Figure 7).
+    pub crash_rate: Vec<f64>,
+    /// Arrival rate − crash rate, percentage points (Figure 8).
+    pub score: Vec<f64>,
+}
+
+/// Why a report could not be made.
+#[derive(Debug, thiserror::Error)]
+pub enum ReportError {
+    /// `episodes.csv` could not be read.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// A line of `episodes.csv` is not what `learner train` writes.
+    #[error("{path}, line {line}: {reason}")]
+    Parse {
+        /// The file.
+        path: PathBuf,
+        /// 1-based line number.
+        line: usize,
+        /// What is wrong.
+        reason: String,
+    },
+    /// Plotting failed.
+    #[error("plotting {path}: {reason}")]
+    Plot {
+        /// The figure.
+        path: PathBuf,
+        /// The cause.
+        reason: String,
+    },
+}
+
+/// Reads a run's `episodes.csv` (header `episode,env,outcome,crash_cause,return,…`).
+pub fn read_episodes(path: &Path) -> Result<Vec<EpisodeRow>, ReportError> {
+    let text = std::fs::read_to_string(path).map_err(|source| ReportError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let parse = |line: usize, reason: String| ReportError::Parse {
+        path: path.to_path_buf(),
+        line,
+        reason,
+    };
+    let mut lines = text.lines().enumerate();
+    let header: Vec<&str> = match lines.next() {
+        Some((_, h)) => h.split(',').collect(),
+        None => return Err(parse(1, "empty file, expected a header".into())),
+    };
+    let column = |name: &str| {
+        header
+            .iter()
+            .position(|h| *h == name)
+            .ok_or_else(|| parse(1, format!("no `{name}` column")))
+    };
+    let (outcome, ret) = (column("outcome")?, column("return")?);
+    let mut rows = Vec::new();
+    for (i, line) in lines {
+        let fields: Vec<&str> = line.split(',').collect();
+        if fields.len() != header.len() {
+            return Err(parse(
+                i + 1,
+                format!("{} fields, the header has {}", fields.len(), header.len()),
+            ));
+        }
+        let o = fields[outcome];
+        if !matches!(o, "arrived" | "crashed" | "timeout") {
+            return Err(parse(i + 1, format!("unknown outcome `{o}`")));
+        }
+        let r: f64 = fields[ret]
+            .parse()
+            .map_err(|_| parse(i + 1, format!("return `{}` is not a number", fields[ret])))?;
+        rows.push(EpisodeRow {
+            outcome: o.to_string(),
+            episode_return: r,
+        });
+    }
+    Ok(rows)
+}
+
+impl Curves {
+    /// The curves of `episodes` over a moving window of `window` episodes.
+    pub fn of(episodes: &[EpisodeRow], window: usize) -> Self {
+        let mut c = Curves::default();
+        let window = window.max(1);
+        for end in 1..=episodes.len() {
+            let last = &episodes[end.saturating_sub(window)..end];
+            let n = last.len() as f64;
+            let share = |o: &str| 100.0 * last.iter().filter(|e| e.outcome == o).count() as f64 / n;
+            let (arrived, crashed) = (share("arrived"), share("crashed"));
+            c.returns.push(episodes[end - 1].episode_return);
+            c.average_return
+                .push(last.iter().map(|e| e.episode_return).sum::<f64>() / n);
+            c.arrival_rate.push(arrived);
+            c.crash_rate.push(crashed);
+            c.score.push(arrived - crashed);
+        }
+        c
+    }
+}
+
+type Series<'a> = (&'a str, &'a [f64], RGBColor, u32);
+
+fn line_plot(path: &Path, title: &str, y_desc: &str, series: &[Series]) -> Result<(), ReportError> {
+    let err = |e: String| ReportError::Plot {
+        path: path.to_path_buf(),
+        reason: e,
+    };
+    let n = series.iter().map(|s| s.1.len()).max().unwrap_or(0).max(2);
+    let (lo, hi) = series
+        .iter()
+        .flat_map(|s| s.1.iter().copied())
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
+            (a.min(v), b.max(v))
+        });
+    let (lo, hi) = if lo.is_finite() && hi > lo {
+        let pad = 0.05 * (hi - lo);
+        (lo - pad, hi + pad)
+    } else {
+        (lo.min(0.0) - 1.0, hi.max(0.0) + 1.0)
+    };
+    let root = BitMapBackend::new(path, (1200, 700)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 26))
+        .margin(20)
+        .x_label_area_size(50)
+        .y_label_area_size(70)
+        .build_cartesian_2d(1f64..n as f64, lo..hi)
+        .map_err(|e| err(e.to_string()))?;
+    chart
+        .configure_mesh()
+        .x_desc("episode")
+        .y_desc(y_desc)
+        .x_label_formatter(&|x| format!("{x:.0}"))
+        .y_label_formatter(&|y| format!("{y:.0}"))
+        .label_style(("sans-serif", 16))
+        .draw()
+        .map_err(|e| err(e.to_string()))?;
+    for &(name, ys, color, width) in series {
+        chart
+            .draw_series(LineSeries::new(
+                ys.iter().enumerate().map(|(i, y)| (i as f64 + 1.0, *y)),
+                color.stroke_width(width),
+            ))
+            .map_err(|e| err(e.to_string()))?
+            .label(name)
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(3))
+            });
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::LowerRight)
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 16))
+        .draw()
+        .map_err(|e| err(e.to_string()))?;
+    root.present().map_err(|e| err(e.to_string()))
+}
+
+/// Writes Figures 5–8 of `curves` as PNGs into `dir`; returns their paths.
+pub fn plot(curves: &Curves, dir: &Path, label: &str) -> Result<Vec<PathBuf>, ReportError> {
+    sim_core::render::register_font();
+    std::fs::create_dir_all(dir).map_err(|source| ReportError::Io {
+        path: dir.to_path_buf(),
+        source,
+    })?;
+    let blue = RGBColor(31, 119, 180);
+    let faint = RGBColor(170, 200, 225);
+    let figures: [(&str, String, &str, Vec<Series>); 4] = [
+        (
+            "fig5_reward.png",
+            format!("Figure 5 — episodic and average reward ({label})"),
+            "return",
+            vec![
+                ("episodic", &curves.returns, faint, 1),
+                ("average of last 100", &curves.average_return, blue, 3),
+            ],
+        ),
+        (
+            "fig6_arrival_rate.png",
+            format!("Figure 6 — arrival rate, last 100 episodes ({label})"),
+            "arrived (%)",
+            vec![(
+                "arrival rate",
+                &curves.arrival_rate,
+                RGBColor(44, 160, 44),
+                3,
+            )],
+        ),
+        (
+            "fig7_crash_rate.png",
+            format!("Figure 7 — crash rate, last 100 episodes ({label})"),
+            "crashed (%)",
+            vec![("crash rate", &curves.crash_rate, RGBColor(214, 39, 40), 3)],
+        ),
+        (
+            "fig8_score.png",
+            format!("Figure 8 — score = arrival rate − crash rate ({label})"),
+            "score (percentage points)",
+            vec![("score", &curves.score, blue, 3)],
+        ),
+    ];
+    let mut out = Vec::new();
+    for (file, title, y, series) in figures {
+        let path = dir.join(file);
+        line_plot(&path, &title, y, &series)?;
+        out.push(path);
+    }
+    Ok(out)
+}
+
+/// The paper's Table 4 (fuzzy reward, 1000 training episodes): arrival % per environment.
+pub const PAPER_ARRIVAL: [u32; 4] = [100, 100, 100, 91];
+/// The paper's Table 4 crash % per environment (only Env 4 reports crashes).
+pub const PAPER_CRASH: [u32; 4] = [0, 0, 0, 7];
+
+fn table4_counts(path: &Path) -> Result<Option<(f64, f64)>, ReportError> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(source) => {
+            return Err(ReportError::Io {
+                path: path.to_path_buf(),
+                source,
+            });
+        }
+    };
+    let parse = |reason: String| ReportError::Parse {
+        path: path.to_path_buf(),
+        line: 1,
+        reason,
+    };
+    let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| parse(e.to_string()))?;
+    let t = &v["table4"];
+    let share = |key: &str| {
+        let count = t[key].as_f64();
+        let n = t["episodes"].as_f64().filter(|n| *n > 0.0);
+        match (count, n) {
+            (Some(c), Some(n)) => Ok(100.0 * c / n),
+            _ => Err(parse(format!("no table4.{key} / table4.episodes"))),
+        }
+    };
+    Ok(Some((share("arrived")?, share("crashed")?)))
+}
+
+fn mean_sd(xs: &[f64]) -> String {
+    let n = xs.len() as f64;
+    let mean = xs.iter().sum::<f64>() / n;
+    let sd = (xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0)).sqrt();
+    format!("{mean:.0} ± {sd:.0}")
+}
+
+/// The results table of a study directory: for Env 1–4, the arrival and crash % of every
+/// `env{E}-seed{S}/eval.json` (mean ± sd over seeds, and each seed), beside the paper's
+/// Table 4 and `baseline-env{E}.json` (the baseline controller), as Markdown.
+pub fn study_table(dir: &Path) -> Result<String, ReportError> {
+    let mut out = String::from(
+        "| Env | fuzzynav arrived % | fuzzynav crashed % | per seed (arrived/crashed) | paper arrived / crashed % | baseline arrived / crashed % |\n\
+         |---|---|---|---|---|---|\n",
+    );
+    let entries = std::fs::read_dir(dir).map_err(|source| ReportError::Io {
+        path: dir.to_path_buf(),
+        source,
+    })?;
+    let mut runs: Vec<(u8, u64, PathBuf)> = Vec::new();
+    for entry in entries.flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        let Some((env, seed)) = name
+            .strip_prefix("env")
+            .and_then(|r| r.split_once("-seed"))
+            .and_then(|(e, s)| Some((e.parse().ok()?, s.parse().ok()?)))
+        else {
+            continue;
+        };
+        runs.push((env, seed, entry.path().join("eval.json")));
+    }
+    runs.sort();
+    for env in 1..=4u8 {
+        let mut arrived = Vec::new();
+        let mut crashed = Vec::new();
+        let mut seeds = Vec::new();
+        for (_, seed, path) in runs.iter().filter(|r| r.0 == env) {
+            if let Some((a, c)) = table4_counts(path)? {
+                arrived.push(a);
+                crashed.push(c);
+                seeds.push(format!("s{seed}: {a:.0}/{c:.0}"));
+            }
+        }
+        if arrived.is_empty() {
+            continue;
+        }
+        let baseline = table4_counts(&dir.join(format!("baseline-env{env}.json")))?
+            .map_or("—".into(), |(a, c)| format!("{a:.0} / {c:.0}"));
+        let i = env as usize - 1;
+        out.push_str(&format!(
+            "| {env} | {} | {} | {} | {} / {} | {baseline} |\n",
+            mean_sd(&arrived),
+            mean_sd(&crashed),
+            seeds.join(", "),
+            PAPER_ARRIVAL[i],
+            PAPER_CRASH[i]
+        ));
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(outcome: &str, r: f64) -> EpisodeRow {
+        EpisodeRow {
+            outcome: outcome.into(),
+            episode_return: r,
+        }
+    }
+
+    #[test]
+    fn curves_are_over_the_last_window_episodes() {
+        let eps = [
+            row("crashed", -10.0),
+            row("arrived", 20.0),
+            row("timeout", 2.0),
+            row("arrived", 30.0),
+        ];
+        let c = Curves::of(&eps, 2);
+        assert_eq!(c.returns, vec![-10.0, 20.0, 2.0, 30.0]);
+        assert_eq!(c.average_return, vec![-10.0, 5.0, 11.0, 16.0]);
+        assert_eq!(c.arrival_rate, vec![0.0, 50.0, 50.0, 50.0]);
+        assert_eq!(c.crash_rate, vec![100.0, 50.0, 0.0, 0.0]);
+        assert_eq!(c.score, vec![-100.0, 0.0, 50.0, 50.0]);
+    }
+
+    #[test]
+    fn a_damaged_csv_names_the_line() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("episodes.csv");
+        std::fs::write(
+            &p,
+            "episode,env,outcome,crash_cause,return,length,arrival_time,distance\n\
+             1,1,arrived,,12.5,100,12.8,3.1\n\
+             2,1,exploded,,1,1,,0\n",
+        )
+        .unwrap();
+        let err = read_episodes(&p).unwrap_err().to_string();
+        assert!(err.contains("line 3") && err.contains("exploded"), "{err}");
+        std::fs::write(&p, "episode,outcome\n").unwrap();
+        let err = read_episodes(&p).unwrap_err().to_string();
+        assert!(err.contains("`return`"), "{err}");
+    }
+
+    #[test]
+    fn the_study_table_averages_seeds_beside_paper_and_baseline() {
+        let dir = tempfile::tempdir().unwrap();
+        let eval = |a: u32, c: u32| {
+            format!(r#"{{"table4":{{"episodes":100,"arrived":{a},"crashed":{c}}}}}"#)
+        };
+        for (seed, a, c) in [(1, 80, 10), (2, 90, 6)] {
+            let run = dir.path().join(format!("env4-seed{seed}"));
+            std::fs::create_dir_all(&run).unwrap();
+            std::fs::write(run.join("eval.json"), eval(a, c)).unwrap();
+        }
+        std::fs::write(dir.path().join("baseline-env4.json"), eval(58, 41)).unwrap();
+        let t = study_table(dir.path()).unwrap();
+        let row = t.lines().find(|l| l.starts_with("| 4 |")).expect(&t);
+        assert_eq!(
+            row,
+            "| 4 | 85 ± 7 | 8 ± 3 | s1: 80/10, s2: 90/6 | 91 / 7 | 58 / 41 |"
+        );
+        assert!(!t.contains("| 1 |"), "no runs of Env 1: no row");
+    }
+
+    #[test]
+    fn the_four_figures_are_written() {
+        let eps: Vec<EpisodeRow> = (0..250)
+            .map(|i| row(if i % 3 == 0 { "arrived" } else { "crashed" }, i as f64))
+            .collect();
+        let dir = tempfile::tempdir().unwrap();
+        let paths = plot(&Curves::of(&eps, WINDOW), dir.path(), "test").unwrap();
+        assert_eq!(paths.len(), 4);
+        for p in paths {
+            let bytes = std::fs::read(&p).unwrap();
+            assert!(bytes.starts_with(b"\x89PNG"), "{}", p.display());
+        }
+    }
+}
