@@ -1,20 +1,24 @@
 //! # learner — PPO on burn, fed by actors
 //!
 //! PPO as SPEC §10 describes it ([`ppo`], [`gae`], [`reward_scale`]), batch assembly from
-//! many actors with a staleness bound, and training runs that write a run directory
-//! ([`train`]). The `learner` binary's `train` spawns actors and shows progress; `eval`
+//! many actors with a staleness bound, training runs that write a run directory
+//! ([`train`]), exact checkpoints ([`checkpoint`]), the paper's training figures
+//! ([`report`]), the throughput benchmark ([`bench`]) and the gRPC `Learner` service
+//! ([`grpc`]). The `learner` binary's `train` spawns actors and shows progress; `eval`
 //! tests a trained policy with the paper's Table 4.
 //!
 //! It knows nothing of the simulator's internals beyond `sim-core`'s public API.
 //!
-//! Tests: `cargo test -p learner` (the PPO math against hand-computed values, and a small
-//! seeded learning test).
+//! Tests: `cargo test -p learner` (the PPO math against hand-computed values, checkpoint →
+//! resume equality, the CLI as a user runs it, the gRPC service over a real socket, and a
+//! small seeded learning test).
 
 #![warn(missing_docs)]
 
 pub mod bench;
 pub mod checkpoint;
 pub mod gae;
+pub mod grpc;
 pub mod ppo;
 pub mod report;
 pub mod reward_scale;

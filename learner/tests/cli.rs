@@ -184,3 +184,51 @@ fn bad_flags_and_configs_are_refused() {
         String::from_utf8_lossy(&o.stderr)
     );
 }
+
+#[test]
+fn ctrl_c_stops_cleanly_with_a_final_checkpoint() {
+    let dir = std::env::temp_dir().join(format!("learner-sigint-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let child = Command::new(env!("CARGO_BIN_EXE_learner"))
+        .args([
+            "train",
+            "--env",
+            "1",
+            "--steps",
+            "100000000",
+            "--envs-per-actor",
+            "4",
+            "--horizon",
+            "16",
+            "--preset",
+            "16",
+            "--quiet",
+            "--run-dir",
+            dir.to_str().unwrap(),
+        ])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let updates = dir.join("updates.jsonl");
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+    while std::fs::read_to_string(&updates).map_or(true, |t| t.lines().count() < 3) {
+        assert!(std::time::Instant::now() < deadline, "no updates in 60 s");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    let kill = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(kill.success());
+    let out = child.wait_with_output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let ckpt = learner::Checkpoint::load(&dir.join("checkpoint")).unwrap();
+    assert!(ckpt.state.version >= 3);
+    assert!(dir.join("policy.blob").exists() && dir.join("summary.json").exists());
+    let _ = std::fs::remove_dir_all(&dir);
+}

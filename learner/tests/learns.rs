@@ -15,10 +15,13 @@ use sim_core::{
 
 fn short_task() -> SimConfig {
     let mut world = WorldConfig::default();
-    world.reset.spawn_half_size = 1.2;
-    world.reset.min_start_goal_distance = 0.6;
+    // Start and goal in [−0.6, 0.6]², at least 0.3 m apart (≤ 1.7 m), a 5 cm obstacle
+    // between them, 200 steps (25.6 s): a policy must turn to the goal and drive there, which
+    // random velocity increments never do.
+    world.reset.spawn_half_size = 0.6;
+    world.reset.min_start_goal_distance = 0.3;
     world.obstacles.radius = 0.05;
-    world.max_steps = 150;
+    world.max_steps = 200;
     let mut sim = SimConfig {
         world,
         ..SimConfig::default()
@@ -84,8 +87,9 @@ fn ppo_beats_random_on_a_short_task() {
         "arrivals out of 100: trained {trained}, random {random}; {:?}",
         summary.last
     );
+    // Measured: trained 35, random 0 (seeds 4 and 5 give 17); a flipped surrogate sign: 2.
     assert!(
-        trained >= random + 10,
+        trained >= random + 15,
         "trained {trained} vs random {random}"
     );
 }

@@ -1,8 +1,9 @@
 //! # proto — the contract between actors and the learner
 //!
-//! The messages every transport carries, whatever it is (the in-process channel now; shared
-//! memory and gRPC with their `.proto` files in the transports issue): rollout chunks with
-//! their finished-episode reports, and the checks a receiver runs before trusting one.
+//! The messages every transport carries, whatever it is (the in-process channel, shared
+//! memory, gRPC): rollout chunks with their finished-episode reports, and the checks a
+//! receiver runs before trusting one. `proto/fuzzynav/v1/fuzzynav.proto` is the contract;
+//! [`wire::pb`] is the code generated from it (with protox: no system `protoc`).
 //!
 //! It knows nothing of simulation or learning logic: these are plain data.
 
@@ -10,6 +11,10 @@
 
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
+
+pub mod wire;
+
+pub use wire::pb;
 
 /// Version of the message layout; receivers refuse other versions.
 pub const FORMAT_VERSION: u32 = 1;

@@ -1,0 +1,240 @@
+//! The gRPC `Learner` service over a real socket: register, subscribe to policies, upload
+//! rollouts, and every bad chunk refused with the right reason and counted; a call without
+//! the token is refused with UNAUTHENTICATED.
+
+use std::sync::Arc;
+
+use actor::PolicyUpdate;
+use learner::grpc::{Hub, LearnerService, POLICY_PIECE_BYTES, token_interceptor};
+use proto::pb::learner_client::LearnerClient;
+use proto::{FORMAT_VERSION, RolloutChunk, pb};
+use tokio_stream::StreamExt;
+use tonic::transport::{Channel, Server};
+
+const TOKEN: &str = "s3cret";
+
+async fn serve(hub: Arc<Hub>) -> String {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let svc = LearnerService::new(hub).into_server();
+    tokio::spawn(async move {
+        Server::builder()
+            .add_service(tonic::service::interceptor::InterceptedService::new(
+                svc,
+                token_interceptor(Some(TOKEN.into())),
+            ))
+            .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener))
+            .await
+            .unwrap();
+    });
+    format!("http://{addr}")
+}
+
+fn authed<T>(msg: T) -> tonic::Request<T> {
+    let mut req = tonic::Request::new(msg);
+    req.metadata_mut()
+        .insert("authorization", format!("Bearer {TOKEN}").parse().unwrap());
+    req
+}
+
+fn chunk(actor_id: u32, policy_version: u64) -> pb::RolloutChunk {
+    let (n, h, d) = (2usize, 2usize, 11usize);
+    pb::RolloutChunk::from(RolloutChunk {
+        format_version: FORMAT_VERSION,
+        actor_id,
+        sequence: 0,
+        policy_version,
+        num_envs: n as u32,
+        horizon: h as u32,
+        obs_dim: d as u32,
+        action_dim: 2,
+        observations: vec![0.5; n * h * d],
+        actions: vec![0.1; n * h * 2],
+        log_probs: vec![-1.0; n * h],
+        rewards: vec![0.25; n * h],
+        terminated: vec![0; n * h],
+        truncated: vec![0; n * h],
+        truncation_index: vec![],
+        truncation_observations: vec![],
+        last_observations: vec![0.0; n * d],
+        episodes: vec![],
+    })
+}
+
+async fn upload(
+    client: &mut LearnerClient<Channel>,
+    chunks: Vec<pb::RolloutChunk>,
+) -> Vec<pb::ChunkAck> {
+    let n = chunks.len();
+    let acks = client
+        .upload_rollouts(authed(tokio_stream::iter(chunks)))
+        .await
+        .unwrap()
+        .into_inner();
+    let acks: Vec<_> = acks.take(n).collect::<Result<_, _>>().await.unwrap();
+    assert_eq!(acks.len(), n);
+    acks
+}
+
+#[tokio::test]
+async fn the_learner_service_registers_streams_policies_and_validates_chunks() {
+    let (hub, mut trainer_end) = Hub::new(8, 4, (11, 2), 1, "env = 4\n".into());
+    hub.publish(PolicyUpdate {
+        version: 3,
+        blob: Arc::new(vec![7u8; POLICY_PIECE_BYTES + 10]),
+    });
+    let addr = serve(hub.clone()).await;
+    let mut client = LearnerClient::connect(addr.clone()).await.unwrap();
+
+    // Without the token: refused.
+    let err = client
+        .heartbeat(pb::HeartbeatRequest::default())
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), tonic::Code::Unauthenticated);
+    let mut wrong = tonic::Request::new(pb::HeartbeatRequest::default());
+    wrong
+        .metadata_mut()
+        .insert("authorization", "Bearer nope".parse().unwrap());
+    assert_eq!(
+        client.heartbeat(wrong).await.unwrap_err().code(),
+        tonic::Code::Unauthenticated
+    );
+
+    // Register: ids after the local actors, the run config and the policy version.
+    let env = pb::EnvConfig {
+        env: 4,
+        num_envs: 2,
+        horizon: 2,
+        seed: 1,
+    };
+    let reg = client
+        .register(authed(pb::RegisterRequest {
+            format_version: FORMAT_VERSION,
+            name: "test".into(),
+            env: Some(env),
+            previous_actor_id: None,
+        }))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(reg.actor_id, 4);
+    assert_eq!(reg.policy_version, 3);
+    assert_eq!(reg.run_config_toml, "env = 4\n");
+    let bad = client
+        .register(authed(pb::RegisterRequest {
+            format_version: FORMAT_VERSION + 1,
+            env: Some(env),
+            ..Default::default()
+        }))
+        .await
+        .unwrap_err();
+    assert_eq!(bad.code(), tonic::Code::FailedPrecondition);
+
+    // The newest policy at once, in pieces under the limit; then the next one.
+    let mut policies = client
+        .subscribe_policy(authed(pb::SubscribePolicyRequest {
+            actor_id: 4,
+            have_version: 0,
+        }))
+        .await
+        .unwrap()
+        .into_inner();
+    let first: Vec<pb::PolicyChunk> = (&mut policies)
+        .take(2)
+        .collect::<Result<_, _>>()
+        .await
+        .unwrap();
+    assert_eq!(
+        first.iter().map(|p| p.data.len()).sum::<usize>(),
+        POLICY_PIECE_BYTES + 10
+    );
+    assert!(first.iter().all(|p| p.version == 3 && p.count == 2));
+    hub.publish(PolicyUpdate {
+        version: 4,
+        blob: Arc::new(vec![1, 2, 3]),
+    });
+    let next = policies.next().await.unwrap().unwrap();
+    assert_eq!((next.version, next.data), (4, vec![1, 2, 3]));
+
+    // Chunks: one good, then one of each kind of bad.
+    let mut nan = chunk(4, 4);
+    nan.rewards[1] = f32::NAN;
+    let mut version = chunk(4, 4);
+    version.format_version = 99;
+    let mut shape = chunk(4, 4);
+    shape.observations.pop();
+    let mut no_outcome = chunk(4, 4);
+    no_outcome.episodes.push(pb::EpisodeReport {
+        env: 4,
+        ..Default::default()
+    });
+    let acks = upload(
+        &mut client,
+        vec![
+            chunk(4, 4),
+            nan,
+            version,
+            shape,
+            chunk(9, 4),
+            chunk(4, 2),
+            chunk(4, 7),
+            no_outcome,
+        ],
+    )
+    .await;
+    let reasons: Vec<&str> = acks.iter().map(|a| a.reject_reason.as_str()).collect();
+    assert_eq!(
+        reasons,
+        [
+            "",
+            "non_finite",
+            "version",
+            "shape",
+            "unknown_actor",
+            "stale",
+            "future_version",
+            "flag"
+        ]
+    );
+    assert!(acks[0].accepted && acks[1..].iter().all(|a| !a.accepted));
+    let got = trainer_end.recv().await.unwrap();
+    assert_eq!((got.actor_id, got.policy_version), (4, 4));
+    assert!(
+        trainer_end.try_recv().is_err(),
+        "only the good chunk is queued"
+    );
+    let rejected = hub.rejected();
+    assert_eq!(rejected.values().sum::<u64>(), 7);
+    assert_eq!(rejected["stale"], 1);
+
+    // An oversized message is refused by the server, not buffered.
+    let mut huge = chunk(4, 4);
+    huge.observations = vec![0.0; (learner::grpc::MAX_MESSAGE_BYTES / 4) + 1];
+    let status = client
+        .upload_rollouts(authed(tokio_stream::iter(vec![huge])))
+        .await;
+    let err = match status {
+        Err(e) => e,
+        Ok(resp) => resp
+            .into_inner()
+            .next()
+            .await
+            .expect("an answer")
+            .expect_err("oversized must fail"),
+    };
+    assert_eq!(err.code(), tonic::Code::OutOfRange, "{err}");
+    assert_eq!(hub.accepted(), 1);
+
+    // Heartbeat reports the newest version.
+    let hb = client
+        .heartbeat(authed(pb::HeartbeatRequest {
+            actor_id: 4,
+            policy_version: 4,
+            env_steps_per_second: 1.0,
+        }))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(hb.policy_version, 4);
+}
