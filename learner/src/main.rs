@@ -371,9 +371,16 @@ fn train(args: TrainArgs) -> Result<()> {
 
 fn load_policy(path: &Path) -> Result<(LoadedPolicy, Option<TrainConfig>)> {
     let (blob, cfg) = if path.is_dir() {
-        let cfg = std::fs::read_to_string(path.join("config.toml"))
-            .ok()
-            .and_then(|t| toml::from_str(&t).ok());
+        let file = path.join("config.toml");
+        // A run directory's config decides the world the policy is tested in: a damaged one
+        // is an error, not a silent fall-back to the defaults.
+        let cfg = match std::fs::read_to_string(&file) {
+            Ok(text) => {
+                Some(toml::from_str(&text).with_context(|| format!("config {}", file.display()))?)
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
+            Err(e) => return Err(e).with_context(|| format!("reading {}", file.display())),
+        };
         (path.join("policy.blob"), cfg)
     } else {
         (path.to_path_buf(), None)
@@ -386,17 +393,26 @@ fn load_policy(path: &Path) -> Result<(LoadedPolicy, Option<TrainConfig>)> {
     ))
 }
 
-fn eval(args: EvalArgs) -> Result<()> {
-    let (policy, cfg) = load_policy(&args.checkpoint)?;
+/// A trained policy and a world of `env` with `robots` robots under the run's config.
+fn policy_world(
+    checkpoint: &Path,
+    env: u8,
+    robots: usize,
+) -> Result<(LoadedPolicy, SimConfig, World)> {
+    let (policy, cfg) = load_policy(checkpoint)?;
     let sim: SimConfig = cfg.map(|c| c.sim).unwrap_or_default();
-    let device = Device::default();
-    let env = EnvKind::from_number(args.env)?;
-    let mut world = World::new(
+    let world = World::new(
         Arc::new(sim.world.clone()),
         Arc::new(RewardModel::new(sim.reward.clone())?),
-        env,
-        args.robots as usize,
+        EnvKind::from_number(env)?,
+        robots,
     )?;
+    Ok((policy, sim, world))
+}
+
+fn eval(args: EvalArgs) -> Result<()> {
+    let (policy, _, mut world) = policy_world(&args.checkpoint, args.env, args.robots as usize)?;
+    let device = Device::default();
     let episodes = evaluate(&mut world, args.episodes, args.seed, |s| {
         let m = policy.means(s, &device);
         [m[0], m[1]]
@@ -480,16 +496,8 @@ fn report(args: ReportArgs) -> Result<()> {
 fn render(args: RenderArgs) -> Result<()> {
     use rand::SeedableRng;
     use sim_core::render::{FigureGeometry, render_episode};
-    let (policy, cfg) = load_policy(&args.checkpoint)?;
-    let sim: SimConfig = cfg.map(|c| c.sim).unwrap_or_default();
+    let (policy, sim, mut world) = policy_world(&args.checkpoint, args.env, 1)?;
     let device = Device::default();
-    let env = EnvKind::from_number(args.env)?;
-    let mut world = World::new(
-        Arc::new(sim.world.clone()),
-        Arc::new(RewardModel::new(sim.reward.clone())?),
-        env,
-        1,
-    )?;
     world.reset(&mut rand_pcg::Pcg64Mcg::seed_from_u64(
         sim_core::derive_seed(args.seed, args.episode),
     ))?;
@@ -497,12 +505,7 @@ fn render(args: RenderArgs) -> Result<()> {
         let m = policy.means(s, &device);
         Some([m[0], m[1]])
     });
-    let geometry = FigureGeometry {
-        arena_half_size: sim.world.arena_half_size,
-        obstacle_radius: sim.world.obstacles.radius,
-        body_radius: sim.world.robot.body_radius,
-        saturation: sim.world.lidar.saturation,
-    };
+    let geometry = FigureGeometry::of(&sim.world);
     let title = format!(
         "Env {} — policy v{}, test episode {} (seed {}): {} after {} steps",
         args.env,

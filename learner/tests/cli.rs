@@ -128,6 +128,13 @@ fn train_writes_a_run_directory_and_eval_reads_it() {
         "{}",
         String::from_utf8_lossy(&o.stderr)
     );
+
+    // So is a damaged config.toml: it decides the test world, so no silent defaults.
+    std::fs::write(dir.join("config.toml"), "env = \"four\"\n").unwrap();
+    let o = learner(&["eval", "--checkpoint", run, "--episodes", "1"]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("config.toml"), "{err}");
 }
 
 #[test]

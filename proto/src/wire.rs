@@ -78,28 +78,36 @@ impl TryFrom<pb::EpisodeReport> for EpisodeReport {
     }
 }
 
+/// Builds `$ty` from chunk `$c`, moving every field but the episodes, which are `$episodes`.
+macro_rules! move_chunk {
+    ($c:ident => $($ty:ident)::+, episodes: $episodes:expr) => {
+        $($ty)::+ {
+            format_version: $c.format_version,
+            actor_id: $c.actor_id,
+            sequence: $c.sequence,
+            policy_version: $c.policy_version,
+            num_envs: $c.num_envs,
+            horizon: $c.horizon,
+            obs_dim: $c.obs_dim,
+            action_dim: $c.action_dim,
+            observations: $c.observations,
+            actions: $c.actions,
+            log_probs: $c.log_probs,
+            rewards: $c.rewards,
+            terminated: $c.terminated,
+            truncated: $c.truncated,
+            truncation_index: $c.truncation_index,
+            truncation_observations: $c.truncation_observations,
+            last_observations: $c.last_observations,
+            episodes: $episodes,
+        }
+    };
+}
+
 impl From<RolloutChunk> for pb::RolloutChunk {
     fn from(c: RolloutChunk) -> Self {
-        pb::RolloutChunk {
-            format_version: c.format_version,
-            actor_id: c.actor_id,
-            sequence: c.sequence,
-            policy_version: c.policy_version,
-            num_envs: c.num_envs,
-            horizon: c.horizon,
-            obs_dim: c.obs_dim,
-            action_dim: c.action_dim,
-            observations: c.observations,
-            actions: c.actions,
-            log_probs: c.log_probs,
-            rewards: c.rewards,
-            terminated: c.terminated,
-            truncated: c.truncated,
-            truncation_index: c.truncation_index,
-            truncation_observations: c.truncation_observations,
-            last_observations: c.last_observations,
-            episodes: c.episodes.into_iter().map(Into::into).collect(),
-        }
+        let episodes = c.episodes.into_iter().map(Into::into).collect();
+        move_chunk!(c => pb::RolloutChunk, episodes: episodes)
     }
 }
 
@@ -109,30 +117,12 @@ impl TryFrom<pb::RolloutChunk> for RolloutChunk {
     /// Moves the fields over and checks the episode reports; call
     /// [`RolloutChunk::validate`] for the rest.
     fn try_from(c: pb::RolloutChunk) -> Result<Self, ChunkError> {
-        Ok(RolloutChunk {
-            format_version: c.format_version,
-            actor_id: c.actor_id,
-            sequence: c.sequence,
-            policy_version: c.policy_version,
-            num_envs: c.num_envs,
-            horizon: c.horizon,
-            obs_dim: c.obs_dim,
-            action_dim: c.action_dim,
-            observations: c.observations,
-            actions: c.actions,
-            log_probs: c.log_probs,
-            rewards: c.rewards,
-            terminated: c.terminated,
-            truncated: c.truncated,
-            truncation_index: c.truncation_index,
-            truncation_observations: c.truncation_observations,
-            last_observations: c.last_observations,
-            episodes: c
-                .episodes
-                .into_iter()
-                .map(EpisodeReport::try_from)
-                .collect::<Result<_, _>>()?,
-        })
+        let episodes = c
+            .episodes
+            .into_iter()
+            .map(EpisodeReport::try_from)
+            .collect::<Result<_, _>>()?;
+        Ok(move_chunk!(c => RolloutChunk, episodes: episodes))
     }
 }
 

@@ -187,6 +187,18 @@ pub struct FigureGeometry {
     pub saturation: f32,
 }
 
+impl FigureGeometry {
+    /// The geometry of `world`.
+    pub fn of(world: &crate::config::WorldConfig) -> Self {
+        Self {
+            arena_half_size: world.arena_half_size,
+            obstacle_radius: world.obstacles.radius,
+            body_radius: world.robot.body_radius,
+            saturation: world.lidar.saturation,
+        }
+    }
+}
+
 fn draw_figure<DB: DrawingBackend>(
     root: DrawingArea<DB, Shift>,
     t: &Trace,

@@ -388,12 +388,7 @@ fn render(args: RenderArgs) -> Result<()> {
             )
         }
     };
-    let geometry = FigureGeometry {
-        arena_half_size: cfg.world.arena_half_size,
-        obstacle_radius: cfg.world.obstacles.radius,
-        body_radius: cfg.world.robot.body_radius,
-        saturation: cfg.world.lidar.saturation,
-    };
+    let geometry = FigureGeometry::of(&cfg.world);
     let title = format!(
         "{title}: {} after {} steps",
         trace.outcome().as_str(),
