@@ -3,18 +3,28 @@
 //! An actor holds N environments ([`sim_core::VecEnv`]) and the newest policy it has seen.
 //! It steps all N with one batched forward pass on a non-autodiff device, samples actions
 //! from the Gaussian policy, and every H steps sends a [`proto::RolloutChunk`] through a
-//! [`Transport`]. The loop is the same whatever the transport: the in-process channel here,
-//! shared memory and gRPC in the transports issue.
+//! [`Transport`]. The loop is the same whatever the transport: the in-process channel
+//! ([`channel`]), iceoryx2 shared memory ([`shm`]) or gRPC ([`grpc`]); the `actor` binary
+//! ([`cli`]) runs it as a process that finds its learner, and finds it again after a restart.
 //!
 //! It knows nothing of PPO or of serving.
 
 #![warn(missing_docs)]
 
 pub mod channel;
+pub mod cli;
+pub mod grpc;
+pub mod remote;
 pub mod rollout;
+pub mod shm;
 
 pub use channel::{InProcess, LearnerEnd, in_process};
-pub use rollout::{ActorConfig, ActorLoop, ActorResume, CollectTimings, LoadedPolicy};
+pub use grpc::GrpcTransport;
+pub use remote::{Remote, RemoteConfig};
+pub use rollout::{
+    ActorConfig, ActorError, ActorLoop, ActorResume, ChunkTimings, CollectTimings, LoadedPolicy,
+};
+pub use shm::ShmTransport;
 
 use std::sync::Arc;
 use thiserror::Error;

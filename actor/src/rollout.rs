@@ -111,6 +111,17 @@ pub struct CollectTimings {
     pub inference: f64,
 }
 
+/// Where one [`ActorLoop::step`] spent its time (s).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct ChunkTimings {
+    /// Collecting the chunk (simulation and inference).
+    pub collect: f64,
+    /// Handing it to the transport (waits while the learner pushes back).
+    pub send: f64,
+    /// Picking up (or, when synchronous, waiting for) the next policy.
+    pub policy: f64,
+}
+
 /// The running actor: its environments, its policy and its RNG.
 pub struct ActorLoop {
     cfg: ActorConfig,
@@ -310,28 +321,45 @@ impl ActorLoop {
         Ok(chunk)
     }
 
+    /// One round of the loop: collect a chunk, send it, pick up the next policy (waiting for
+    /// it when synchronous). `None` when the transport has disconnected.
+    pub fn step(
+        &mut self,
+        transport: &mut dyn Transport,
+    ) -> Result<Option<ChunkTimings>, ActorError> {
+        let t0 = Instant::now();
+        let chunk = self.collect()?;
+        if transport.keeps_resume() {
+            transport.save_resume(self.snapshot());
+        }
+        let used = chunk.policy_version;
+        let t1 = Instant::now();
+        match transport.send(chunk) {
+            Ok(()) => {}
+            Err(TransportError::Disconnected) => return Ok(None),
+        }
+        let t2 = Instant::now();
+        let next = if self.cfg.synchronous {
+            Some(transport.wait_policy(Some(used)))
+        } else {
+            transport.try_policy().map(Ok)
+        };
+        match next {
+            Some(Ok(update)) => self.adopt(update)?,
+            Some(Err(TransportError::Disconnected)) => return Ok(None),
+            None => {}
+        }
+        let t3 = Instant::now();
+        Ok(Some(ChunkTimings {
+            collect: (t1 - t0).as_secs_f64(),
+            send: (t2 - t1).as_secs_f64(),
+            policy: (t3 - t2).as_secs_f64(),
+        }))
+    }
+
     /// Runs until the transport disconnects: collect, send, pick up the next policy.
     pub fn run(&mut self, transport: &mut dyn Transport) -> Result<(), ActorError> {
-        loop {
-            let chunk = self.collect()?;
-            if transport.keeps_resume() {
-                transport.save_resume(self.snapshot());
-            }
-            let used = chunk.policy_version;
-            match transport.send(chunk) {
-                Ok(()) => {}
-                Err(TransportError::Disconnected) => return Ok(()),
-            }
-            let next = if self.cfg.synchronous {
-                Some(transport.wait_policy(Some(used)))
-            } else {
-                transport.try_policy().map(Ok)
-            };
-            match next {
-                Some(Ok(update)) => self.adopt(update)?,
-                Some(Err(TransportError::Disconnected)) => return Ok(()),
-                None => {}
-            }
-        }
+        while self.step(transport)?.is_some() {}
+        Ok(())
     }
 }

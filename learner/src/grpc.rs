@@ -32,6 +32,9 @@ pub const POLICY_PIECE_BYTES: usize = 1 << 20;
 /// Largest message the server decodes (bytes); bigger ones fail with `OUT_OF_RANGE`.
 pub const MAX_MESSAGE_BYTES: usize = 16 << 20;
 
+/// An actor not heard from (chunk or heartbeat) for this long counts as gone.
+pub const ACTOR_SILENCE: std::time::Duration = std::time::Duration::from_secs(10);
+
 /// What the hub knows about one remote actor.
 #[derive(Clone, Debug)]
 pub struct RemoteActor {
@@ -39,6 +42,8 @@ pub struct RemoteActor {
     pub name: String,
     /// Its environment config.
     pub env: pb::EnvConfig,
+    /// How its rollouts travel (`grpc` or `shm`).
+    pub transport: String,
     /// When it was last heard from.
     pub last_seen: Instant,
     /// Policy version it last reported.
@@ -62,6 +67,7 @@ pub struct Hub {
     action_dim: u32,
     max_policy_lag: u64,
     run_config_toml: String,
+    shm_namespace: Mutex<String>,
 }
 
 impl Hub {
@@ -86,8 +92,38 @@ impl Hub {
             action_dim: dims.1,
             max_policy_lag,
             run_config_toml,
+            shm_namespace: Mutex::default(),
         };
         (Arc::new(hub), rx)
+    }
+
+    /// Announces the shared-memory namespace to actors that register from now on.
+    pub fn offer_shm(&self, namespace: &str) {
+        *self.shm_namespace.lock().expect("hub") = namespace.to_string();
+    }
+
+    /// Forgets actors not heard from for `silence` and updates the connected-actors gauge;
+    /// returns the ids forgotten.
+    pub fn expire(&self, silence: std::time::Duration) -> Vec<u32> {
+        let mut s = self.state.lock().expect("hub");
+        let gone: Vec<u32> = s
+            .actors
+            .iter()
+            .filter(|(_, a)| a.last_seen.elapsed() > silence)
+            .map(|(id, _)| *id)
+            .collect();
+        for id in &gone {
+            s.actors.remove(id);
+        }
+        for transport in ["grpc", "shm"] {
+            let n = s
+                .actors
+                .values()
+                .filter(|a| a.transport == transport)
+                .count();
+            metrics::gauge!("fuzzynav_actors_connected", "transport" => transport).set(n as f64);
+        }
+        gone
     }
 
     /// Makes `update` the policy every subscriber gets next.
@@ -132,6 +168,15 @@ impl Hub {
                 env.env, env.num_envs, env.horizon
             )));
         }
+        let transport = match req.transport.as_str() {
+            "" | "grpc" => "grpc",
+            "shm" => "shm",
+            other => {
+                return Err(Status::invalid_argument(format!(
+                    "register: transport must be grpc or shm, not {other:?}"
+                )));
+            }
+        };
         let mut s = self.state.lock().expect("hub");
         let id = match req.previous_actor_id {
             Some(id) if s.actors.contains_key(&id) => id,
@@ -145,16 +190,25 @@ impl Hub {
             id,
             RemoteActor {
                 name: req.name,
+                transport: transport.into(),
                 env,
                 last_seen: Instant::now(),
                 policy_version: 0,
             },
         );
+        drop(s);
+        self.expire(ACTOR_SILENCE);
+        tracing::info!(actor_id = id, transport, "actor registered");
         Ok(pb::RegisterResponse {
             actor_id: id,
             policy_version: self.policy_version(),
             run_config_toml: self.run_config_toml.clone(),
             max_policy_lag: self.max_policy_lag,
+            shm_namespace: if transport == "shm" {
+                self.shm_namespace.lock().expect("hub").clone()
+            } else {
+                String::new()
+            },
         })
     }
 
@@ -182,31 +236,33 @@ impl Hub {
         if chunk.policy_version > version {
             return Err("future_version");
         }
-        if version - chunk.policy_version > self.max_policy_lag {
+        let lag = version - chunk.policy_version;
+        metrics::histogram!("fuzzynav_policy_lag").record(lag as f64);
+        if lag > self.max_policy_lag {
             return Err("stale");
         }
         Ok(chunk)
     }
 
-    /// Validates one chunk and queues it for the trainer (waiting while the queue is full);
-    /// the ack says whether it was taken and, if not, why.
-    pub async fn ingest(&self, wire: pb::RolloutChunk) -> pb::ChunkAck {
-        let sequence = wire.sequence;
-        let verdict = match self.check(wire) {
-            Ok(chunk) => match self.chunks.send(chunk).await {
-                Ok(()) => Ok(()),
-                Err(_) => Err("learner_stopped"),
-            },
-            Err(reason) => Err(reason),
-        };
+    /// Counts a verdict and turns it into an ack.
+    fn verdict(
+        &self,
+        sequence: u64,
+        transport: &'static str,
+        verdict: Result<(), &'static str>,
+    ) -> pb::ChunkAck {
         let mut s = self.state.lock().expect("hub");
         let reject_reason = match verdict {
             Ok(()) => {
                 s.accepted += 1;
+                metrics::counter!("fuzzynav_rollouts_received_total", "transport" => transport)
+                    .increment(1);
                 String::new()
             }
             Err(reason) => {
                 *s.rejected.entry(reason).or_default() += 1;
+                metrics::counter!("fuzzynav_rollouts_rejected_total", "reason" => reason)
+                    .increment(1);
                 reason.to_string()
             }
         };
@@ -216,6 +272,34 @@ impl Hub {
             reject_reason,
             policy_version: self.policy_version(),
         }
+    }
+
+    /// Counts a chunk refused before it reached the hub's checks (a bad shared-memory frame).
+    pub fn reject(&self, reason: &'static str) {
+        self.verdict(0, "shm", Err(reason));
+    }
+
+    /// [`Hub::ingest`] for callers outside the async runtime (the shared-memory thread):
+    /// blocks while the queue is full.
+    pub fn ingest_blocking(&self, wire: pb::RolloutChunk, transport: &'static str) -> pb::ChunkAck {
+        let sequence = wire.sequence;
+        let verdict = self.check(wire).and_then(|chunk| {
+            self.chunks
+                .blocking_send(chunk)
+                .map_err(|_| "learner_stopped")
+        });
+        self.verdict(sequence, transport, verdict)
+    }
+
+    /// Validates one chunk and queues it for the trainer (waiting while the queue is full);
+    /// the ack says whether it was taken and, if not, why.
+    pub async fn ingest(&self, wire: pb::RolloutChunk) -> pb::ChunkAck {
+        let sequence = wire.sequence;
+        let verdict = match self.check(wire) {
+            Ok(chunk) => self.chunks.send(chunk).await.map_err(|_| "learner_stopped"),
+            Err(reason) => Err(reason),
+        };
+        self.verdict(sequence, "grpc", verdict)
     }
 }
 

@@ -3,9 +3,11 @@
 //! PPO as SPEC §10 describes it ([`ppo`], [`gae`], [`reward_scale`]), batch assembly from
 //! many actors with a staleness bound, training runs that write a run directory
 //! ([`train`]), exact checkpoints ([`checkpoint`]), the paper's training figures
-//! ([`report`]), the throughput benchmark ([`bench`]) and the gRPC `Learner` service
-//! ([`grpc`]). The `learner` binary's `train` spawns actors and shows progress; `eval`
-//! tests a trained policy with the paper's Table 4.
+//! ([`report`]), the throughput benchmark ([`bench`]), and the distributed side: the gRPC
+//! `Learner` service ([`grpc`]), iceoryx2 shared memory ([`shm`]), supervised actor
+//! processes ([`supervise`]) tied together by [`cluster`], with Prometheus metrics
+//! ([`metrics`]). The `learner` binary's `train` spawns and supervises actors and shows
+//! progress; `eval` tests a trained policy with the paper's Table 4.
 //!
 //! It knows nothing of the simulator's internals beyond `sim-core`'s public API.
 //!
@@ -17,13 +19,17 @@
 
 pub mod bench;
 pub mod checkpoint;
+pub mod cluster;
 pub mod gae;
 pub mod grpc;
+pub mod metrics;
 pub mod ppo;
 pub mod report;
 pub mod reward_scale;
+pub mod shm;
+pub mod supervise;
 pub mod train;
 
 pub use checkpoint::{CHECKPOINT_VERSION, Checkpoint, CheckpointError, LearnerState};
 pub use ppo::{Batch, PpoConfig, UpdateStats};
-pub use train::{Iteration, Progress, RunSummary, TrainConfig, Trainer};
+pub use train::{Iteration, LocalTransport, Progress, RunSummary, Source, TrainConfig, Trainer};

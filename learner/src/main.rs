@@ -33,6 +33,9 @@ enum Command {
     Render(RenderArgs),
     /// Measure training throughput and where the time goes (simulation, inference, update).
     Bench(BenchArgs),
+    /// Run an actor process for a learner (what `learner train` starts; see also `actor`).
+    #[command(hide = true)]
+    Actor(actor::cli::ActorArgs),
     /// Print the results table of a study directory (see scripts/study) as Markdown.
     Summarize {
         /// The study directory: env<E>-seed<S>/eval.json and baseline-env<E>.json.
@@ -119,9 +122,26 @@ struct TrainArgs {
     /// Network preset: `cpu`, `paper` or widths like `128,128`.
     #[arg(long)]
     preset: Option<String>,
-    /// Actor threads.
+    /// Local actors (processes, or threads with --transport inproc).
     #[arg(long)]
     actors: Option<usize>,
+    /// How local actors talk to the learner: shm (processes, iceoryx2), grpc (processes,
+    /// loopback gRPC) or inproc (threads: deterministic, exactly resumable).
+    #[arg(long, value_enum)]
+    transport: Option<learner::LocalTransport>,
+    /// Chunks more than this many policy versions old are dropped; 0: synchronous.
+    #[arg(long)]
+    max_policy_lag: Option<u64>,
+    /// Where the gRPC server for actors listens. Loopback by default; give a routable
+    /// address (e.g. 0.0.0.0:50051) to let actors on other hosts join.
+    #[arg(long, value_name = "ADDR", default_value = "127.0.0.1:0")]
+    grpc: std::net::SocketAddr,
+    /// Refuse every actor call without `authorization: Bearer TOKEN` (or set FUZZYNAV_TOKEN).
+    #[arg(long, env = "FUZZYNAV_TOKEN", hide_env_values = true)]
+    token: Option<String>,
+    /// Serve Prometheus metrics at ADDR/metrics.
+    #[arg(long, value_name = "ADDR")]
+    metrics: Option<std::net::SocketAddr>,
     /// Environments per actor.
     #[arg(long)]
     envs_per_actor: Option<usize>,
@@ -205,7 +225,15 @@ fn resolve(args: &TrainArgs) -> Result<TrainConfig> {
     macro_rules! set {
         ($($f:ident),*) => { $(if let Some(v) = &args.$f { cfg.$f = v.clone(); })* };
     }
-    set!(preset, actors, envs_per_actor, horizon, seed);
+    set!(
+        preset,
+        actors,
+        envs_per_actor,
+        horizon,
+        seed,
+        transport,
+        max_policy_lag
+    );
     Ok(cfg)
 }
 
@@ -227,6 +255,8 @@ fn start(args: &TrainArgs) -> Result<(Trainer, PathBuf)> {
             ("--fuzzy", args.fuzzy.is_some()),
             ("--preset", args.preset.is_some()),
             ("--actors", args.actors.is_some()),
+            ("--transport", args.transport.is_some()),
+            ("--max-policy-lag", args.max_policy_lag.is_some()),
             ("--envs-per-actor", args.envs_per_actor.is_some()),
             ("--horizon", args.horizon.is_some()),
             ("--seed", args.seed.is_some()),
@@ -260,6 +290,10 @@ fn start(args: &TrainArgs) -> Result<(Trainer, PathBuf)> {
 }
 
 fn train(args: TrainArgs) -> Result<()> {
+    init_logging(if args.quiet { "info" } else { "warn" });
+    if let Some(addr) = args.metrics {
+        learner::metrics::install(addr).with_context(|| format!("serving metrics on {addr}"))?;
+    }
     let (mut trainer, dir) = start(&args)?;
     let cfg = trainer.config().clone();
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -287,7 +321,7 @@ fn train(args: TrainArgs) -> Result<()> {
         .open(dir.join("updates.jsonl"))?;
     let mut updates = std::io::BufWriter::new(updates);
     let quiet = args.quiet;
-    let summary = trainer.run(&stop, |p| {
+    let on_update = |p: &learner::Progress| {
         let msg = format!(
             "{:.0} steps/s  arrive {:.0}%  crash {:.0}%  S_L100 {}  v{}",
             p.steps_per_second,
@@ -302,7 +336,28 @@ fn train(args: TrainArgs) -> Result<()> {
             eprintln!("episodes {}  {msg}", p.episodes);
         }
         let _ = serde_json::to_writer(&mut updates, p).map(|_| updates.write_all(b"\n"));
-    })?;
+    };
+    let summary = if cfg.transport == learner::LocalTransport::Inproc {
+        trainer.run(&stop, on_update)?
+    } else {
+        let listening = {
+            let (bar, dir) = (bar.clone(), dir.clone());
+            move |addr: std::net::SocketAddr| {
+                bar.println(format!("learner listening on {addr} (gRPC)"));
+                let _ = std::fs::write(dir.join("learner.addr"), addr.to_string());
+            }
+        };
+        let opts = learner::cluster::ClusterOptions {
+            grpc: args.grpc,
+            token: args.token.clone(),
+            actor_command: (
+                std::env::current_exe().context("locating the learner executable")?,
+                vec!["actor".into()],
+            ),
+            on_listening: Some(Arc::new(listening)),
+        };
+        learner::cluster::run(&mut trainer, opts, stop.clone(), on_update)?
+    };
     bar.finish();
     updates.flush()?;
     let mut csv = std::io::BufWriter::new(std::fs::File::create(dir.join("episodes.csv"))?);
@@ -520,8 +575,30 @@ fn render(args: RenderArgs) -> Result<()> {
     Ok(())
 }
 
+/// Logs to stderr, filtered by `RUST_LOG` (default `default`).
+fn init_logging(default: &str) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
+}
+
+fn actor(args: actor::cli::ActorArgs) -> Result<()> {
+    actor::cli::init_logging();
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        ctrlc::set_handler(move || stop.store(true, Ordering::Relaxed))
+            .context("installing the Ctrl-C handler")?;
+    }
+    actor::cli::run(args, stop)
+}
+
 fn main() -> Result<()> {
     match Cli::parse().command {
+        Command::Actor(a) => actor(a),
         Command::Train(a) => train(*a),
         Command::Report(a) => report(a),
         Command::Render(a) => render(a),

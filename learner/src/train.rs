@@ -1,7 +1,10 @@
-//! A training run: the learner loop over in-process actors.
+//! A training run: the learner loop over a [`Source`] of chunks — actor threads in this
+//! process ([`Trainer::run`]) or actor processes over shared memory and gRPC
+//! ([`crate::cluster`]).
 //!
-//! Each update: gather one chunk per actor (sorted by actor id, so a seeded run is
-//! deterministic), drop chunks older than `max_policy_lag` versions (counted), normalise
+//! Each update: gather chunks until the batch holds `actors × envs_per_actor × horizon`
+//! transitions, from whichever actors sent them (sorted by actor id and sequence, so a
+//! seeded synchronous run over in-process actors is deterministic), drop chunks older than `max_policy_lag` versions (counted), normalise
 //! observations with the very normaliser snapshot the actor used, scale rewards, bootstrap
 //! values with the learner's critic (V(final observation) on truncation, 0 on termination),
 //! GAE, PPO epochs, then publish the next policy blob (weights + normaliser).
@@ -39,8 +42,13 @@ pub struct TrainConfig {
     pub steps: Option<u64>,
     /// Network preset: `paper`, `cpu` or comma-separated widths.
     pub preset: String,
-    /// Actor threads.
+    /// Local actors (threads or processes, see `transport`); the batch is
+    /// `max(actors, 1) × envs_per_actor × horizon` transitions from any actors.
     pub actors: usize,
+    /// How `learner train` runs its local actors: `shm` (processes over iceoryx2 shared
+    /// memory), `grpc` (processes over loopback gRPC) or `inproc` (threads in the learner:
+    /// deterministic and exactly resumable). [`Trainer::run`] always uses threads.
+    pub transport: LocalTransport,
     /// Environments per actor (N).
     pub envs_per_actor: usize,
     /// Steps per environment per chunk (H); the batch is actors × N × H.
@@ -66,6 +74,7 @@ impl Default for TrainConfig {
             steps: None,
             preset: "cpu".into(),
             actors: 1,
+            transport: LocalTransport::Shm,
             envs_per_actor: 16,
             horizon: 128,
             seed: 1,
@@ -74,6 +83,56 @@ impl Default for TrainConfig {
             ppo: PpoConfig::default(),
             sim: SimConfig::default(),
         }
+    }
+}
+
+/// How local actors run and talk to the learner.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum LocalTransport {
+    /// Actor processes over iceoryx2 shared memory.
+    #[default]
+    Shm,
+    /// Actor processes over gRPC on loopback.
+    Grpc,
+    /// Actor threads in the learner's process.
+    Inproc,
+}
+
+/// Where an update's chunks come from and where its policies go.
+pub trait Source {
+    /// Makes `update` the policy every actor collects with next.
+    fn publish(&mut self, update: PolicyUpdate);
+    /// The next chunk, waiting up to `timeout`; an error when no actor can send any more.
+    fn next(&mut self, timeout: Duration) -> anyhow::Result<Option<RolloutChunk>>;
+    /// Each actor's state as of its last chunk, when the source keeps them (in-process).
+    fn resume_states(&self) -> Option<BTreeMap<u32, ActorResume>> {
+        None
+    }
+}
+
+struct Threads<'a> {
+    end: &'a LearnerEnd,
+    handles: &'a [std::thread::JoinHandle<anyhow::Result<()>>],
+}
+
+impl Source for Threads<'_> {
+    fn publish(&mut self, update: PolicyUpdate) {
+        self.end.publish(update);
+    }
+
+    fn next(&mut self, timeout: Duration) -> anyhow::Result<Option<RolloutChunk>> {
+        match self.end.recv_timeout(timeout) {
+            Some(c) => Ok(Some(c)),
+            None if self.handles.iter().all(|h| h.is_finished()) => {
+                anyhow::bail!("every actor has stopped")
+            }
+            None => Ok(None),
+        }
+    }
+
+    fn resume_states(&self) -> Option<BTreeMap<u32, ActorResume>> {
+        Some(self.end.resume_states())
     }
 }
 
@@ -212,11 +271,9 @@ impl Trainer {
         let optim = ppo::adam(&s.config.ppo)
             .from_bytes(Bytes::from_bytes_vec(ckpt.optimizer))
             .map_err(|e| anyhow::anyhow!("checkpoint optimizer.bpk: {e}"))?;
-        if let Some(a) = s
-            .actors
-            .iter()
-            .find(|a| a.actor_id as usize >= s.config.actors)
-        {
+        if let Some(a) = s.actors.iter().find(|a| {
+            s.config.transport == LocalTransport::Inproc && a.actor_id as usize >= s.config.actors
+        }) {
             anyhow::bail!(
                 "checkpoint holds actor {} but the run has {} actors",
                 a.actor_id,
@@ -253,6 +310,11 @@ impl Trainer {
     /// The resolved config.
     pub fn config(&self) -> &TrainConfig {
         &self.cfg
+    }
+
+    /// The policy version (updates so far).
+    pub fn version(&self) -> u64 {
+        self.version
     }
 
     /// The state as of the last update, as a checkpoint.
@@ -299,8 +361,12 @@ impl Trainer {
         EnvKind::from_number(cfg.env)?;
         let preset: Preset = cfg.preset.parse()?;
         anyhow::ensure!(
-            cfg.actors >= 1 && cfg.envs_per_actor >= 1 && cfg.horizon >= 1,
-            "actors, envs_per_actor and horizon must be at least 1"
+            cfg.envs_per_actor >= 1 && cfg.horizon >= 1,
+            "envs_per_actor and horizon must be at least 1"
+        );
+        anyhow::ensure!(
+            cfg.actors >= 1 || cfg.transport != LocalTransport::Inproc,
+            "in-process training needs at least one actor"
         );
         anyhow::ensure!(
             cfg.episodes.is_some_and(|e| e > 0) || cfg.steps.is_some(),
@@ -329,10 +395,6 @@ impl Trainer {
             .encode()
     }
 
-    fn publish(&self, end: &LearnerEnd) {
-        end.publish(self.policy_update());
-    }
-
     /// Episodes finished so far, in order.
     pub fn episodes(&self) -> &[EpisodeReport] {
         &self.episodes
@@ -350,24 +412,36 @@ impl Trainer {
         let fits = chunk.validate().is_ok()
             && chunk.obs_dim as usize == STATE_DIM
             && chunk.action_dim as usize == ACTION_DIM
-            && (chunk.actor_id as usize) < self.cfg.actors
             && chunk.policy_version <= self.version;
         if !fits {
             self.rejected += 1;
+            metrics::counter!("fuzzynav_rollouts_rejected_total", "reason" => "shape").increment(1);
             return false;
         }
+        // A chunk fresh when it arrived can go stale while it waits for the update.
         if self.version - chunk.policy_version > self.cfg.max_policy_lag {
             self.stale_dropped += 1;
+            metrics::counter!("fuzzynav_rollouts_rejected_total", "reason" => "stale").increment(1);
             return false;
         }
         true
     }
 
+    /// Transitions per update.
+    pub fn batch_transitions(&self) -> usize {
+        self.cfg.actors.max(1) * self.cfg.envs_per_actor * self.cfg.horizon
+    }
+
     /// Keeps each consumed chunk's actor state for checkpoints. In a synchronous run the
     /// actor saved it just before sending the chunk, so it is exactly the state after that
     /// chunk; otherwise the actor may have run ahead and the checkpoint is marked inexact.
-    fn take_resume_states(&mut self, end: &LearnerEnd, chunks: &[RolloutChunk]) {
-        let mut states = end.resume_states();
+    fn take_resume_states(&mut self, source: &dyn Source, chunks: &[RolloutChunk]) {
+        let Some(mut states) = source.resume_states() else {
+            // Actor processes keep their own state: a resumed run restarts them.
+            self.actor_states.clear();
+            self.exact = false;
+            return;
+        };
         let mut exact = self.cfg.max_policy_lag == 0;
         for c in chunks {
             match states.remove(&c.actor_id) {
@@ -539,14 +613,16 @@ impl Trainer {
     pub fn run(
         &mut self,
         stop: &AtomicBool,
-        mut on_update: impl FnMut(&Progress),
+        on_update: impl FnMut(&Progress),
     ) -> anyhow::Result<RunSummary> {
-        let start = Instant::now();
+        anyhow::ensure!(
+            self.cfg.actors >= 1,
+            "in-process training needs at least one actor"
+        );
         let world = Arc::new(self.cfg.sim.world.clone());
         let rewards = Arc::new(RewardModel::new(self.cfg.sim.reward.clone())?);
         let env = EnvKind::from_number(self.cfg.env)?;
         let end = in_process(self.cfg.actors * 2);
-        self.publish(&end);
         let mut handles = Vec::new();
         for id in 0..self.cfg.actors {
             let cfg = ActorConfig {
@@ -576,45 +652,70 @@ impl Trainer {
                 Ok(())
             }));
         }
-        let mut last = Progress::default();
-        let result = (|| -> anyhow::Result<()> {
-            while !self.done() && !stop.load(Ordering::Relaxed) {
-                let mut chunks: Vec<RolloutChunk> = Vec::new();
-                while chunks.len() < self.cfg.actors {
-                    if stop.load(Ordering::Relaxed) {
-                        return Ok(());
-                    }
-                    if let Some(chunk) = end.recv_timeout(Duration::from_millis(200)) {
-                        if self.accept(&chunk) {
-                            chunks.retain(|c| c.actor_id != chunk.actor_id);
-                            chunks.push(chunk);
-                        }
-                    } else if handles.iter().all(|h| h.is_finished()) {
-                        anyhow::bail!("every actor has stopped");
-                    }
-                }
-                chunks.sort_by_key(|c| c.actor_id);
-                self.take_resume_states(&end, &chunks);
-                let it = self.iterate(&mut chunks);
-                let every = self.cfg.checkpoint_every;
-                if every > 0 && self.version.is_multiple_of(every) && !self.done() {
-                    self.save_checkpoint()?;
-                }
-                self.publish(&end);
-                last = self.progress(start, it.explained_variance, it.stats, it.update_seconds);
-                on_update(&last);
-            }
-            Ok(())
-        })();
+        let mut source = Threads {
+            end: &end,
+            handles: &handles,
+        };
+        let result = self.run_on(&mut source, stop, on_update);
         end.close();
-        if result.is_ok() {
-            self.save_checkpoint()?;
-        }
         for h in handles {
             match h.join() {
                 Ok(r) => r?,
                 Err(_) => anyhow::bail!("an actor thread panicked"),
             }
+        }
+        result
+    }
+
+    /// The training loop over any [`Source`]; checkpoints as configured and once more at the
+    /// end. The source's policy is published before the first chunk is awaited.
+    pub fn run_on(
+        &mut self,
+        source: &mut dyn Source,
+        stop: &AtomicBool,
+        mut on_update: impl FnMut(&Progress),
+    ) -> anyhow::Result<RunSummary> {
+        let start = Instant::now();
+        let mut recorder = crate::metrics::Recorder::default();
+        source.publish(self.policy_update());
+        let mut last = Progress::default();
+        let target = self.batch_transitions();
+        let result = (|| -> anyhow::Result<()> {
+            while !self.done() && !stop.load(Ordering::Relaxed) {
+                let mut chunks: Vec<RolloutChunk> = Vec::new();
+                let mut transitions = 0;
+                while transitions < target {
+                    if stop.load(Ordering::Relaxed) {
+                        return Ok(());
+                    }
+                    if let Some(chunk) = source.next(Duration::from_millis(200))?
+                        && self.accept(&chunk)
+                    {
+                        transitions += chunk.len();
+                        chunks.push(chunk);
+                    }
+                }
+                chunks.sort_by_key(|c| (c.actor_id, c.sequence));
+                self.take_resume_states(source, &chunks);
+                let (episodes_before, steps_before) = (self.episodes.len(), self.env_steps);
+                let it = self.iterate(&mut chunks);
+                let every = self.cfg.checkpoint_every;
+                if every > 0 && self.version.is_multiple_of(every) && !self.done() {
+                    self.save_checkpoint()?;
+                }
+                source.publish(self.policy_update());
+                last = self.progress(start, it.explained_variance, it.stats, it.update_seconds);
+                recorder.record(
+                    &last,
+                    &self.episodes[episodes_before..],
+                    self.env_steps - steps_before,
+                );
+                on_update(&last);
+            }
+            Ok(())
+        })();
+        if result.is_ok() {
+            self.save_checkpoint()?;
         }
         result?;
         let e = self

@@ -114,6 +114,7 @@ async fn the_learner_service_registers_streams_policies_and_validates_chunks() {
             name: "test".into(),
             env: Some(env),
             previous_actor_id: None,
+            transport: "grpc".into(),
         }))
         .await
         .unwrap()

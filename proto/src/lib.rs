@@ -12,6 +12,7 @@
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
+pub mod shm;
 pub mod wire;
 
 pub use wire::pb;

@@ -1,0 +1,290 @@
+//! The `actor` process: `actor --learner ADDR --transport shm|grpc --envs N --env E --seed S
+//! [--token T]`. The same code runs as `learner actor …` when `learner train` supervises its
+//! local actors.
+//!
+//! It registers with the learner (which hands out the actor id and the run config — the
+//! world and the reward every actor must simulate), then runs the actor loop until it is
+//! told to stop (Ctrl-C, SIGTERM, or its supervising parent exiting). A learner that goes
+//! away is waited for and found again; its restarts cost the actor nothing but the chunks
+//! in flight.
+
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use clap::{Args, ValueEnum};
+use serde::Deserialize;
+use tracing::{info, warn};
+
+use policy::Device;
+use proto::pb;
+use sim_core::{EnvKind, RewardModel, SimConfig};
+
+use crate::remote::{Registration, Remote, RemoteConfig};
+use crate::{ActorConfig, ActorLoop, GrpcTransport, ShmTransport, Transport};
+
+/// How chunks and policies travel.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum TransportKind {
+    /// iceoryx2 shared memory (the learner must be on this host).
+    Shm,
+    /// gRPC (any host).
+    Grpc,
+}
+
+/// The actor's command line.
+#[derive(Args, Clone, Debug)]
+pub struct ActorArgs {
+    /// The learner's gRPC address: `host:port` or `http://host:port`.
+    #[arg(long, value_name = "ADDR")]
+    pub learner: String,
+    /// Transport for rollouts and policies (shm: registration still uses ADDR).
+    #[arg(long, value_enum, default_value = "grpc")]
+    pub transport: TransportKind,
+    /// Environments stepped together (N).
+    #[arg(long, default_value_t = 16, value_parser = clap::value_parser!(u32).range(1..=4096))]
+    pub envs: u32,
+    /// Environment 1–4.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=4))]
+    pub env: u32,
+    /// Seed of the environments and of action sampling.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Steps per environment per chunk (H).
+    #[arg(long, default_value_t = 128, value_parser = clap::value_parser!(u32).range(1..=100_000))]
+    pub horizon: u32,
+    /// Bearer token the learner requires (or set FUZZYNAV_TOKEN).
+    #[arg(long, env = "FUZZYNAV_TOKEN", hide_env_values = true)]
+    pub token: Option<String>,
+    /// A name for the learner's logs (default: host name and process id).
+    #[arg(long)]
+    pub name: Option<String>,
+    /// Serve this actor's Prometheus metrics at ADDR/metrics.
+    #[arg(long, value_name = "ADDR")]
+    pub metrics: Option<SocketAddr>,
+    /// Exit when the process with this id is no longer the parent (set by a supervisor).
+    #[arg(long, hide = true)]
+    pub parent_pid: Option<u32>,
+}
+
+/// The run config as far as an actor needs it.
+#[derive(Deserialize)]
+struct RunConfig {
+    #[serde(default)]
+    sim: SimConfig,
+}
+
+fn endpoint(addr: &str) -> String {
+    if addr.starts_with("http://") || addr.starts_with("https://") {
+        addr.to_string()
+    } else {
+        format!("http://{addr}")
+    }
+}
+
+/// Describes the actor's metrics (HELP text) and serves them when asked to.
+fn install_metrics(addr: Option<SocketAddr>) -> Result<()> {
+    let Some(addr) = addr else { return Ok(()) };
+    metrics_exporter_prometheus::PrometheusBuilder::new()
+        .with_http_listener(addr)
+        .set_buckets(&[1e-4, 3e-4, 1e-3, 3e-3, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0])
+        .context("histogram buckets")?
+        .install()
+        .with_context(|| format!("serving metrics on {addr}"))?;
+    use metrics::{describe_counter, describe_gauge, describe_histogram};
+    describe_counter!(
+        "fuzzynav_actor_env_steps_total",
+        "Environment steps this actor has taken."
+    );
+    describe_gauge!(
+        "fuzzynav_actor_env_steps_per_second",
+        "Environment steps per second over the last chunk."
+    );
+    describe_gauge!(
+        "fuzzynav_actor_inference_seconds_per_step",
+        "Forward pass and sampling time per environment step, seconds, since the start."
+    );
+    describe_gauge!(
+        "fuzzynav_actor_simulation_seconds_per_step",
+        "Simulation time per environment step, seconds, since the start."
+    );
+    describe_histogram!(
+        "fuzzynav_actor_send_seconds",
+        "Time to hand one chunk to the transport, seconds (includes backpressure)."
+    );
+    describe_histogram!(
+        "fuzzynav_actor_policy_wait_seconds",
+        "Time between sending a chunk and having the policy for the next, seconds."
+    );
+    describe_gauge!(
+        "fuzzynav_actor_policy_version",
+        "Version of the policy this actor collects with."
+    );
+    describe_counter!(
+        "fuzzynav_actor_reconnects_total",
+        "Times this actor lost its learner and registered again."
+    );
+    describe_counter!(
+        "fuzzynav_actor_chunks_rejected_total",
+        "Chunks the learner refused, by reason."
+    );
+    Ok(())
+}
+
+/// Sets `stop` when the supervising parent is gone, and exits if the loop does not stop.
+fn watch_parent(parent: u32, stop: Arc<AtomicBool>) {
+    std::thread::spawn(move || {
+        loop {
+            std::thread::sleep(Duration::from_millis(250));
+            if std::os::unix::process::parent_id() != parent {
+                warn!("the supervising learner is gone; stopping");
+                stop.store(true, Ordering::Relaxed);
+                std::thread::sleep(Duration::from_secs(3));
+                std::process::exit(0);
+            }
+        }
+    });
+}
+
+fn hostname() -> String {
+    std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .map(|h| h.trim().to_string())
+        .unwrap_or_else(|_| "actor".into())
+}
+
+/// Runs the actor until it is told to stop.
+pub fn run(args: ActorArgs, stop: Arc<AtomicBool>) -> Result<()> {
+    install_metrics(args.metrics)?;
+    if let Some(parent) = args.parent_pid {
+        watch_parent(parent, stop.clone());
+    }
+    let env = EnvKind::from_number(args.env as u8)?;
+    let mut cfg = RemoteConfig::new(
+        endpoint(&args.learner),
+        pb::EnvConfig {
+            env: args.env,
+            num_envs: args.envs,
+            horizon: args.horizon,
+            seed: args.seed,
+        },
+    );
+    cfg.token = args.token.clone();
+    cfg.name = args
+        .name
+        .clone()
+        .unwrap_or_else(|| format!("{}-{}", hostname(), std::process::id()));
+    let mut transport: Box<dyn RemoteTransport> = match args.transport {
+        TransportKind::Grpc => Box::new(GrpcTransport::connect(cfg, stop.clone())?),
+        TransportKind::Shm => Box::new(ShmTransport::connect(cfg, stop.clone())?),
+    };
+    info!(learner = %args.learner, transport = ?args.transport, "connecting");
+    let reg = first_registration(transport.remote(), &stop)?;
+    let Some(reg) = reg else { return Ok(()) };
+    let run: RunConfig = toml::from_str(&reg.run_config_toml)
+        .context("the learner's run config (RegisterResponse.run_config_toml)")?;
+    let world = Arc::new(run.sim.world);
+    let rewards = Arc::new(RewardModel::new(run.sim.reward)?);
+    let actor_cfg = ActorConfig {
+        actor_id: reg.actor_id,
+        env,
+        envs: args.envs as usize,
+        horizon: args.horizon as usize,
+        seed: args.seed,
+        synchronous: reg.max_policy_lag == 0,
+    };
+    let mut actor = match ActorLoop::new(
+        actor_cfg,
+        world,
+        rewards,
+        transport.as_transport(),
+        Device::default(),
+    ) {
+        Ok(a) => a,
+        Err(crate::ActorError::Transport(_)) => return Ok(()),
+        Err(e) => return Err(e.into()),
+    };
+    info!(
+        actor_id = reg.actor_id,
+        env = args.env,
+        envs = args.envs,
+        synchronous = reg.max_policy_lag == 0,
+        "collecting"
+    );
+    let mut last = Instant::now();
+    while let Some(t) = actor.step(transport.as_transport())? {
+        let steps = u64::from(args.envs) * u64::from(args.horizon);
+        let rate = steps as f64 / last.elapsed().as_secs_f64().max(1e-9);
+        last = Instant::now();
+        transport.remote().report_steps_per_second(rate);
+        let timings = actor.timings();
+        let per_step = |s: f64| s / timings.env_steps.max(1) as f64;
+        metrics::counter!("fuzzynav_actor_env_steps_total").increment(steps);
+        metrics::gauge!("fuzzynav_actor_env_steps_per_second").set(rate);
+        metrics::gauge!("fuzzynav_actor_inference_seconds_per_step")
+            .set(per_step(timings.inference));
+        metrics::gauge!("fuzzynav_actor_simulation_seconds_per_step")
+            .set(per_step(timings.simulation));
+        metrics::histogram!("fuzzynav_actor_send_seconds").record(t.send);
+        metrics::histogram!("fuzzynav_actor_policy_wait_seconds").record(t.policy);
+        metrics::gauge!("fuzzynav_actor_policy_version").set(actor.policy_version() as f64);
+    }
+    info!("stopped");
+    Ok(())
+}
+
+/// Waits for the first registration, saying every few seconds why it has not happened yet.
+fn first_registration(remote: &Remote, stop: &AtomicBool) -> Result<Option<Registration>> {
+    let mut told = Instant::now();
+    loop {
+        if stop.load(Ordering::Relaxed) {
+            return Ok(None);
+        }
+        if let Some(r) = remote.current() {
+            return Ok(Some(r));
+        }
+        if told.elapsed() > Duration::from_secs(5) {
+            told = Instant::now();
+            warn!(
+                error = remote.last_error().as_deref().unwrap_or("no answer yet"),
+                "waiting for the learner"
+            );
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// A transport with a control session (both network transports).
+trait RemoteTransport: Transport {
+    fn remote(&self) -> &Remote;
+    fn as_transport(&mut self) -> &mut dyn Transport;
+}
+
+impl RemoteTransport for GrpcTransport {
+    fn remote(&self) -> &Remote {
+        GrpcTransport::remote(self)
+    }
+    fn as_transport(&mut self) -> &mut dyn Transport {
+        self
+    }
+}
+
+impl RemoteTransport for ShmTransport {
+    fn remote(&self) -> &Remote {
+        ShmTransport::remote(self)
+    }
+    fn as_transport(&mut self) -> &mut dyn Transport {
+        self
+    }
+}
+
+/// Logs to stderr, filtered by `RUST_LOG` (default `info`).
+pub fn init_logging() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
+}

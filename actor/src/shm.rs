@@ -1,0 +1,449 @@
+//! iceoryx2 shared memory between actors and a learner on one host: the services of a run
+//! (opened the same way by both sides) and the actor's [`ShmTransport`].
+//!
+//! Rollouts flow actor → learner on a publish-subscribe service whose subscriber holds at
+//! most [`ROLLOUT_BUFFER`] chunks per actor: when the learner falls behind, an actor's
+//! publish waits ([`SEND_PATIENCE`] at most), so memory stays bounded and the learner pushes
+//! back. Policies flow learner → actors on a service with history 1, so an actor that joins
+//! late gets the newest blob first. Each direction pairs the data with an event service so
+//! the receiver sleeps until something arrives. Frames are laid out by [`proto::shm`].
+//!
+//! Registration and liveness stay on the learner's gRPC endpoint (loopback for local
+//! actors): it hands out actor ids and the run's shared-memory namespace, and a failed
+//! heartbeat tells the actor its learner is gone, after which the ports are reopened under
+//! the namespace of the learner it registers with next.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use iceoryx2::port::BackpressureAction;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::{event, publish_subscribe};
+use tracing::warn;
+
+use proto::pb;
+use proto::shm::{FrameKind, ShmNames, decode_frame, file_prefix, frame_len, write_frame};
+
+use crate::remote::{Registration, Remote, RemoteConfig};
+use crate::{PolicyUpdate, Transport, TransportError};
+
+/// The iceoryx2 service flavour: its ports are `Send`, so they may live in the actor's thread
+/// and in the learner's ingest thread.
+pub type Svc = ipc_threadsafe::Service;
+
+/// Most actors (publishers of rollouts, subscribers of policies) one run's services admit.
+pub const MAX_ACTORS: usize = 64;
+
+/// Rollout chunks buffered per actor on the learner's side.
+pub const ROLLOUT_BUFFER: usize = 4;
+
+/// How long an actor's publish waits for room in the learner's buffer before it gives up on
+/// that chunk (the learner is gone or stuck).
+pub const SEND_PATIENCE: Duration = Duration::from_secs(10);
+
+/// Policy samples the learner preallocates: the worst case iceoryx2 would reserve is one per
+/// subscriber buffer slot, which for the `paper` preset (≈ 100 MB a blob) and
+/// [`MAX_ACTORS`] subscribers would be gigabytes of /dev/shm; subscribers drain at once, so
+/// a few suffice.
+pub const POLICY_SAMPLES: usize = 4;
+
+/// Why shared memory could not be used.
+#[derive(Debug, thiserror::Error)]
+#[error("shared memory ({what}): {detail}")]
+pub struct ShmError {
+    what: &'static str,
+    detail: String,
+}
+
+impl ShmError {
+    /// An error of `what`, described by iceoryx2's debug output of `e`.
+    pub fn from_debug(what: &'static str, e: impl std::fmt::Debug) -> Self {
+        Self {
+            what,
+            detail: format!("{e:?}"),
+        }
+    }
+}
+
+/// The iceoryx2 config of a run: every file it creates carries the run's prefix
+/// ([`proto::shm::file_prefix`]).
+pub fn config(namespace: &str) -> Result<Config, ShmError> {
+    let mut config = Config::default();
+    config.global.prefix = FileName::new(file_prefix(namespace).as_bytes())
+        .map_err(|e| ShmError::from_debug("namespace", e))?;
+    Ok(config)
+}
+
+/// A node of the run `namespace` (iceoryx2 leaves signals to us).
+pub fn node(namespace: &str, name: &str) -> Result<Node<Svc>, ShmError> {
+    let config = config(namespace)?;
+    let name = NodeName::new(name).map_err(|e| ShmError::from_debug("node name", e))?;
+    NodeBuilder::new()
+        .config(&config)
+        .name(&name)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<Svc>()
+        .map_err(|e| ShmError::from_debug("node", e))
+}
+
+/// Removes what crashed processes of the run `namespace` left behind; returns how many dead
+/// nodes were cleaned up.
+pub fn cleanup_dead_nodes(namespace: &str) -> Result<usize, ShmError> {
+    let config = config(namespace)?;
+    let mut dead = Vec::new();
+    Node::<Svc>::list(&config, |state| {
+        if let NodeState::Dead(view) = state {
+            dead.push(view);
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| ShmError::from_debug("listing nodes", e))?;
+    let mut cleaned = 0;
+    for view in dead {
+        if view.try_remove_stale_resources().is_ok() {
+            cleaned += 1;
+        }
+    }
+    Ok(cleaned)
+}
+
+/// Removes the run's last file (iceoryx2's per-domain node counter, which outlives every
+/// node) once no live node of `namespace` is left; true when removed.
+pub fn remove_namespace_if_unused(namespace: &str) -> Result<bool, ShmError> {
+    cleanup_dead_nodes(namespace)?;
+    let config = config(namespace)?;
+    let mut alive = 0;
+    Node::<Svc>::list(&config, |state| {
+        if !matches!(state, NodeState::Dead(_)) {
+            alive += 1;
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| ShmError::from_debug("listing nodes", e))?;
+    if alive > 0 {
+        return Ok(false);
+    }
+    // SAFETY: the namespace is this run's alone and no node of it is alive; an actor that
+    // registers later is told a new namespace by its next learner.
+    unsafe { iceoryx2::testing::remove_global_mgmt_segment::<Svc>(&config) }
+        .map_err(|e| ShmError::from_debug("removing the node counter", e))
+}
+
+fn service_name(name: &str) -> Result<ServiceName, ShmError> {
+    ServiceName::new(name).map_err(|e| ShmError::from_debug("service name", e))
+}
+
+/// `open_or_create` can fail for a moment while another process creates or cleans up the
+/// same service: retry briefly.
+fn retry<T, E: std::fmt::Debug>(
+    what: &'static str,
+    mut f: impl FnMut() -> Result<T, E>,
+) -> Result<T, ShmError> {
+    let deadline = Instant::now() + Duration::from_secs(2);
+    loop {
+        match f() {
+            Ok(v) => return Ok(v),
+            Err(e) if Instant::now() >= deadline => return Err(ShmError::from_debug(what, e)),
+            Err(_) => std::thread::sleep(Duration::from_millis(20)),
+        }
+    }
+}
+
+/// The four services of a run, opened (or created) with the settings both sides share.
+pub struct Services {
+    /// Rollouts, actor → learner.
+    pub rollouts: publish_subscribe::PortFactory<Svc, [u8], ()>,
+    /// "A rollout is waiting."
+    pub rollouts_ready: event::PortFactory<Svc>,
+    /// Policies, learner → actors.
+    pub policy: publish_subscribe::PortFactory<Svc, [u8], ()>,
+    /// "A policy is waiting."
+    pub policy_ready: event::PortFactory<Svc>,
+}
+
+impl Services {
+    /// Opens the services of `names` on `node`.
+    pub fn open(node: &Node<Svc>, names: &ShmNames) -> Result<Self, ShmError> {
+        let nodes = 2 * MAX_ACTORS + 4;
+        let rollouts = retry("rollout service", || {
+            node.service_builder(&service_name(&names.rollouts)?)
+                .publish_subscribe::<[u8]>()
+                .max_publishers(MAX_ACTORS)
+                .max_subscribers(2)
+                .max_nodes(nodes)
+                .history_size(0)
+                .subscriber_max_buffer_size(ROLLOUT_BUFFER)
+                .enable_safe_overflow(false)
+                .open_or_create()
+                .map_err(|e| ShmError::from_debug("rollout service", e))
+        })?;
+        let policy = retry("policy service", || {
+            node.service_builder(&service_name(&names.policy)?)
+                .publish_subscribe::<[u8]>()
+                .max_publishers(2)
+                .max_subscribers(MAX_ACTORS)
+                .max_nodes(nodes)
+                .history_size(1)
+                .subscriber_max_buffer_size(1)
+                .enable_safe_overflow(true)
+                .open_or_create()
+                .map_err(|e| ShmError::from_debug("policy service", e))
+        })?;
+        let event = |name: &str, what: &'static str| {
+            retry(what, || {
+                node.service_builder(&service_name(name)?)
+                    .event()
+                    .max_notifiers(MAX_ACTORS + 2)
+                    .max_listeners(MAX_ACTORS + 2)
+                    .max_nodes(nodes)
+                    .open_or_create()
+                    .map_err(|e| ShmError::from_debug(what, e))
+            })
+        };
+        Ok(Self {
+            rollouts,
+            rollouts_ready: event(&names.rollouts_ready, "rollout event")?,
+            policy,
+            policy_ready: event(&names.policy_ready, "policy event")?,
+        })
+    }
+}
+
+/// Publishes `msg` as one frame of `kind`; returns the frame's length (bytes).
+pub fn publish(
+    publisher: &Publisher<Svc, [u8], ()>,
+    kind: FrameKind,
+    msg: &impl prost::Message,
+) -> Result<usize, ShmError> {
+    let len = frame_len(msg);
+    let sample = publisher
+        .loan_slice_uninit(len)
+        .map_err(|e| ShmError::from_debug("loan", e))?;
+    let mut sample = sample.write_from_fn(|_| 0u8);
+    write_frame(kind, msg, sample.payload_mut());
+    sample.send().map_err(|e| ShmError::from_debug("send", e))?;
+    Ok(len)
+}
+
+/// The actor's shared-memory ports of one learner session.
+struct Ports {
+    _node: Node<Svc>,
+    rollouts: Publisher<Svc, [u8], ()>,
+    rollouts_ready: Notifier<Svc>,
+    policy: Subscriber<Svc, [u8], ()>,
+    policy_ready: Listener<Svc>,
+    session: u64,
+}
+
+impl Ports {
+    fn open(reg: &Registration, first_chunk_bytes: usize) -> Result<Self, ShmError> {
+        let node = node(
+            &reg.shm_namespace,
+            &format!("actor-{}-{}", reg.actor_id, std::process::id()),
+        )?;
+        let services = Services::open(&node, &ShmNames::new(&reg.shm_namespace))?;
+        let rollouts = services
+            .rollouts
+            .publisher_builder()
+            .initial_max_slice_len(first_chunk_bytes.max(4096))
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .set_backpressure_handler(|info: &iceoryx2::port::BackpressureInfo| {
+                if info.elapsed_time > SEND_PATIENCE {
+                    BackpressureAction::DiscardDataAndFail
+                } else {
+                    std::thread::sleep(Duration::from_micros(200));
+                    BackpressureAction::Retry
+                }
+            })
+            .create()
+            .map_err(|e| ShmError::from_debug("rollout publisher", e))?;
+        let policy = services
+            .policy
+            .subscriber_builder()
+            .buffer_size(1)
+            .history_request(1)
+            .create()
+            .map_err(|e| ShmError::from_debug("policy subscriber", e))?;
+        Ok(Self {
+            rollouts,
+            rollouts_ready: services
+                .rollouts_ready
+                .notifier_builder()
+                .create()
+                .map_err(|e| ShmError::from_debug("rollout notifier", e))?,
+            policy,
+            policy_ready: services
+                .policy_ready
+                .listener_builder()
+                .create()
+                .map_err(|e| ShmError::from_debug("policy listener", e))?,
+            _node: node,
+            session: reg.session,
+        })
+    }
+
+    /// The newest policy waiting, if any (older ones are skipped).
+    fn newest_policy(&self) -> Result<Option<PolicyUpdate>, ShmError> {
+        let mut newest = None;
+        while let Some(sample) = self
+            .policy
+            .receive()
+            .map_err(|e| ShmError::from_debug("receive policy", e))?
+        {
+            match decode_frame::<pb::PolicyChunk>(FrameKind::Policy, sample.payload()) {
+                Ok(p) if p.index == 0 && p.count == 1 && p.data.len() as u64 == p.total_bytes => {
+                    newest = Some(PolicyUpdate {
+                        version: p.version,
+                        blob: Arc::new(p.data),
+                    })
+                }
+                Ok(p) => warn!(version = p.version, "ignoring a partial policy frame"),
+                Err(e) => warn!(error = %e, "ignoring a bad policy frame"),
+            }
+        }
+        Ok(newest)
+    }
+}
+
+/// The actor's side over shared memory: chunks and policies through iceoryx2, registration
+/// and liveness through the learner's gRPC endpoint.
+pub struct ShmTransport {
+    remote: Remote,
+    ports: Option<Ports>,
+    stopped: Arc<AtomicBool>,
+    seen: Option<(u64, u64)>,
+    sent_session: u64,
+}
+
+impl ShmTransport {
+    /// Starts the control session with the learner at `cfg.endpoint` (policies and rollouts
+    /// go through shared memory, whatever `cfg.upload` / `cfg.subscribe` say).
+    pub fn connect(mut cfg: RemoteConfig, stopped: Arc<AtomicBool>) -> std::io::Result<Self> {
+        cfg.upload = false;
+        cfg.subscribe = false;
+        Ok(Self {
+            remote: Remote::start(cfg, stopped.clone())?,
+            ports: None,
+            stopped,
+            seen: None,
+            sent_session: 0,
+        })
+    }
+
+    /// The control session.
+    pub fn remote(&self) -> &Remote {
+        &self.remote
+    }
+
+    /// The ports of the live session, reopened after the learner changed.
+    fn ports(&mut self, chunk_bytes: usize) -> Result<&Ports, TransportError> {
+        let reg = self.open_ports(chunk_bytes)?;
+        debug_assert_eq!(self.ports.as_ref().map(|p| p.session), Some(reg.session));
+        Ok(self.ports.as_ref().expect("ports are open"))
+    }
+
+    /// Opens the ports of the live session unless they are open; returns its registration.
+    fn open_ports(&mut self, chunk_bytes: usize) -> Result<Registration, TransportError> {
+        loop {
+            let reg = self.remote.registration()?;
+            if reg.shm_namespace.is_empty() {
+                warn!("the learner offers no shared memory; use --transport grpc");
+                return Err(TransportError::Disconnected);
+            }
+            if self
+                .ports
+                .as_ref()
+                .is_some_and(|p| p.session == reg.session)
+            {
+                return Ok(reg);
+            }
+            self.ports = None;
+            match Ports::open(&reg, chunk_bytes) {
+                Ok(p) => self.ports = Some(p),
+                Err(e) => {
+                    warn!(error = %e, "opening shared memory failed; retrying");
+                    std::thread::sleep(Duration::from_millis(200));
+                }
+            }
+        }
+    }
+}
+
+impl Transport for ShmTransport {
+    fn send(&mut self, chunk: proto::RolloutChunk) -> Result<(), TransportError> {
+        let mut wire = pb::RolloutChunk::from(chunk);
+        loop {
+            let reg = self.open_ports(frame_len(&wire))?;
+            let ports = self.ports.as_ref().expect("ports are open");
+            wire.actor_id = reg.actor_id;
+            let session = ports.session;
+            let sent = publish(&ports.rollouts, FrameKind::Rollout, &wire).and_then(|_| {
+                ports
+                    .rollouts_ready
+                    .notify()
+                    .map_err(|e| ShmError::from_debug("notify", e))
+            });
+            match sent {
+                Ok(_) => {
+                    self.sent_session = session;
+                    return Ok(());
+                }
+                Err(e) => {
+                    // The learner stopped reading: drop this session's ports and wait for
+                    // the control session to tell whether it is back.
+                    warn!(error = %e, "publishing a rollout failed");
+                    self.ports = None;
+                    if self.stopped.load(Ordering::Relaxed) {
+                        return Err(TransportError::Disconnected);
+                    }
+                    std::thread::sleep(Duration::from_millis(200));
+                }
+            }
+        }
+    }
+
+    fn try_policy(&mut self) -> Option<PolicyUpdate> {
+        let ports = self.ports(4096).ok()?;
+        let session = ports.session;
+        let update = ports.newest_policy().ok().flatten()?;
+        if self.seen == Some((session, update.version)) {
+            return None;
+        }
+        self.seen = Some((session, update.version));
+        Some(update)
+    }
+
+    fn wait_policy(&mut self, version: Option<u64>) -> Result<PolicyUpdate, TransportError> {
+        loop {
+            let sent_session = self.sent_session;
+            let ports = self.ports(4096)?;
+            let session = ports.session;
+            match ports.newest_policy() {
+                Ok(Some(update))
+                    if version.is_none_or(|v| update.version > v) || session != sent_session =>
+                {
+                    self.seen = Some((session, update.version));
+                    return Ok(update);
+                }
+                Ok(_) => {}
+                Err(e) => {
+                    warn!(error = %e, "receiving a policy failed");
+                    self.ports = None;
+                    continue;
+                }
+            }
+            let _ = ports
+                .policy_ready
+                .timed_wait(|_| {}, Duration::from_millis(100));
+            if self.stopped.load(Ordering::Relaxed) {
+                return Err(TransportError::Disconnected);
+            }
+        }
+    }
+}

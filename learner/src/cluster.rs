@@ -1,0 +1,232 @@
+//! A training run over actor processes: the learner's gRPC server and shared memory feeding
+//! one [`Hub`], supervised local actors, and remote actors joining at any time.
+//!
+//! ```text
+//!  local actors (processes) ──shm──► ShmHub ──┐
+//!                                             ├─► Hub (checks, counts, bounded queue) ─► Trainer
+//!  remote actors ────────────gRPC──► Learner ─┘                                          │
+//!        ▲    ▲                                                                          │
+//!        └────┴──────────── policy: shm publisher + SubscribePolicy ◄────────────────────┘
+//! ```
+//!
+//! Every actor registers over gRPC (loopback for local ones), which hands out ids, the run
+//! config and the shared-memory namespace. The server binds where `grpc` says — loopback
+//! unless told otherwise — and with a token refuses every call without it.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+use std::time::Duration;
+
+use anyhow::Context;
+use tokio::sync::mpsc;
+use tonic::service::interceptor::InterceptedService;
+use tracing::{info, warn};
+
+use actor::PolicyUpdate;
+use proto::RolloutChunk;
+use sim_core::{ACTION_DIM, STATE_DIM};
+
+use crate::grpc::{ACTOR_SILENCE, Hub, LearnerService, token_interceptor};
+use crate::shm::{ShmHub, fresh_namespace};
+use crate::supervise::{LaunchSpec, Supervisor};
+use crate::train::{LocalTransport, RunSummary, Source};
+use crate::{Progress, Trainer};
+
+/// How the learner serves its actors.
+#[derive(Clone)]
+pub struct ClusterOptions {
+    /// Where the gRPC server listens (port 0: any free port).
+    pub grpc: SocketAddr,
+    /// Bearer token every Learner call must carry.
+    pub token: Option<String>,
+    /// The program and leading arguments that start an actor process (`learner actor`).
+    pub actor_command: (PathBuf, Vec<String>),
+    /// Called with the bound gRPC address once actors can connect.
+    pub on_listening: Option<Arc<dyn Fn(SocketAddr) + Send + Sync>>,
+}
+
+struct HubSource {
+    hub: Arc<Hub>,
+    shm: Option<ShmHub>,
+    chunks: mpsc::Receiver<RolloutChunk>,
+    runtime: tokio::runtime::Handle,
+}
+
+impl Source for HubSource {
+    fn publish(&mut self, update: PolicyUpdate) {
+        if let Some(shm) = &self.shm
+            && let Err(e) = shm.publish(&update)
+        {
+            warn!(error = %e, version = update.version, "broadcasting over shared memory");
+        }
+        self.hub.publish(update);
+    }
+
+    fn next(&mut self, timeout: Duration) -> anyhow::Result<Option<RolloutChunk>> {
+        let chunks = &mut self.chunks;
+        Ok(self
+            .runtime
+            .block_on(async { tokio::time::timeout(timeout, chunks.recv()).await })
+            .ok()
+            .flatten())
+    }
+}
+
+/// The seed of local actor `slot`'s `start`-th process: the in-process seed at a fresh start,
+/// a new stream for every restart and every resumed run.
+pub fn actor_seed(run_seed: u64, slot: usize, start: u64, version: u64) -> u64 {
+    let base = sim_core::derive_seed(run_seed, 1 + slot as u64);
+    if start == 0 && version == 0 {
+        base
+    } else {
+        sim_core::derive_seed(base, (version << 16) | start)
+    }
+}
+
+/// Trains `trainer` with `cfg.actors` supervised actor processes plus any remote ones.
+pub fn run(
+    trainer: &mut Trainer,
+    opts: ClusterOptions,
+    stop: Arc<AtomicBool>,
+    on_update: impl FnMut(&Progress),
+) -> anyhow::Result<RunSummary> {
+    let cfg = trainer.config().clone();
+    anyhow::ensure!(
+        cfg.transport != LocalTransport::Inproc,
+        "in-process actors run with Trainer::run"
+    );
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .thread_name("fuzzynav-learner-io")
+        .enable_all()
+        .build()
+        .context("starting the I/O runtime")?;
+    let queue = (2 * cfg.actors).max(4);
+    let (hub, chunks) = Hub::new(
+        queue,
+        0,
+        (STATE_DIM as u32, ACTION_DIM as u32),
+        cfg.max_policy_lag,
+        toml::to_string(&cfg)?,
+    );
+    let namespace = fresh_namespace();
+    let shm = match ShmHub::start(&namespace, hub.clone()) {
+        Ok(s) => Some(s),
+        Err(e) if cfg.transport == LocalTransport::Grpc => {
+            warn!(error = %e, "no shared memory; actors must use gRPC");
+            None
+        }
+        Err(e) => return Err(e).context("starting shared memory (try --transport grpc)"),
+    };
+    let listener = runtime
+        .block_on(tokio::net::TcpListener::bind(opts.grpc))
+        .with_context(|| format!("binding the gRPC server to {}", opts.grpc))?;
+    let addr = listener.local_addr()?;
+    let (shutdown, shutdown_rx) = tokio::sync::oneshot::channel::<()>();
+    let server = {
+        let svc = InterceptedService::new(
+            LearnerService::new(hub.clone()).into_server(),
+            token_interceptor(opts.token.clone()),
+        );
+        runtime.spawn(
+            tonic::transport::Server::builder()
+                .add_service(svc)
+                .serve_with_incoming_shutdown(
+                    tokio_stream::wrappers::TcpListenerStream::new(listener),
+                    async {
+                        let _ = shutdown_rx.await;
+                    },
+                ),
+        )
+    };
+    {
+        let hub = hub.clone();
+        runtime.spawn(async move {
+            let mut tick = tokio::time::interval(Duration::from_secs(1));
+            loop {
+                tick.tick().await;
+                for id in hub.expire(ACTOR_SILENCE) {
+                    info!(actor_id = id, "actor silent; forgotten");
+                }
+            }
+        });
+    }
+    info!(%addr, namespace, "learner listening");
+    if let Some(f) = &opts.on_listening {
+        f(addr);
+    }
+    let endpoint = format!("http://{}", loopback_for(addr));
+    let transport = match cfg.transport {
+        LocalTransport::Grpc => "grpc",
+        _ => "shm",
+    };
+    let (program, prefix) = opts.actor_command.clone();
+    let version = trainer.version();
+    let launch_cfg = cfg.clone();
+    let token = opts.token.clone();
+    let parent = std::process::id().to_string();
+    let launch = move |slot: usize, start: u64| {
+        let mut args = prefix.clone();
+        let seed = actor_seed(launch_cfg.seed, slot, start, version);
+        for (flag, value) in [
+            ("--learner", endpoint.clone()),
+            ("--transport", transport.to_string()),
+            ("--envs", launch_cfg.envs_per_actor.to_string()),
+            ("--env", launch_cfg.env.to_string()),
+            ("--horizon", launch_cfg.horizon.to_string()),
+            ("--seed", seed.to_string()),
+            ("--name", format!("local-{slot}")),
+            ("--parent-pid", parent.clone()),
+        ] {
+            args.push(flag.into());
+            args.push(value);
+        }
+        LaunchSpec {
+            program: program.clone(),
+            args,
+            env: token
+                .iter()
+                .map(|t| ("FUZZYNAV_TOKEN".to_string(), t.clone()))
+                .collect(),
+        }
+    };
+    let cleanup_ns = namespace.clone();
+    let mut supervisor =
+        Supervisor::start(cfg.actors, Box::new(launch), stop.clone(), move |_slot| {
+            if let Err(e) = actor::shm::cleanup_dead_nodes(&cleanup_ns) {
+                warn!(error = %e, "cleaning up after a dead actor");
+            }
+        })
+        .context("starting local actors")?;
+    let mut source = HubSource {
+        hub,
+        shm,
+        chunks,
+        runtime: runtime.handle().clone(),
+    };
+    let result = trainer.run_on(&mut source, &stop, on_update);
+    supervisor.stop();
+    if let Some(mut shm) = source.shm.take() {
+        shm.shutdown();
+    }
+    let _ = shutdown.send(());
+    let _ = runtime.block_on(async { tokio::time::timeout(Duration::from_secs(2), server).await });
+    runtime.shutdown_timeout(Duration::from_secs(1));
+    result
+}
+
+/// The address local actors dial: the bound one, or loopback when bound to all interfaces.
+fn loopback_for(addr: SocketAddr) -> SocketAddr {
+    if addr.ip().is_unspecified() {
+        let ip = if addr.is_ipv4() {
+            std::net::Ipv4Addr::LOCALHOST.into()
+        } else {
+            std::net::Ipv6Addr::LOCALHOST.into()
+        };
+        SocketAddr::new(ip, addr.port())
+    } else {
+        addr
+    }
+}

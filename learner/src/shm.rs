@@ -1,0 +1,217 @@
+//! The learner's side of iceoryx2 shared memory: one thread that takes rollout frames from
+//! every local actor into the [`Hub`], and the policy publisher.
+//!
+//! A frame that does not parse is counted (`malformed`, `version`) and dropped; a parsed
+//! chunk goes through the same checks as one from gRPC. While the hub's queue is full the
+//! thread waits with the sample in hand, so actors' publishes wait in turn (backpressure).
+//! On shutdown the ports close and the resources of actors that died are removed.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::prelude::AllocationStrategy;
+use tracing::{debug, warn};
+
+use actor::PolicyUpdate;
+use actor::shm::{POLICY_SAMPLES, Services, ShmError, Svc, cleanup_dead_nodes, node, publish};
+use proto::pb;
+use proto::shm::{FrameKind, ShmNames, decode_frame};
+
+use crate::grpc::Hub;
+
+struct PolicyPorts {
+    publisher: Publisher<Svc, [u8], ()>,
+    notifier: Notifier<Svc>,
+    // Keeps the services' resources alive for as long as the ports are.
+    _node: iceoryx2::node::Node<Svc>,
+}
+
+/// Shared memory of one learner: the ingest thread and the policy publisher.
+pub struct ShmHub {
+    namespace: String,
+    policy: Arc<Mutex<Option<PolicyPorts>>>,
+    stop: Arc<AtomicBool>,
+    thread: Option<JoinHandle<()>>,
+}
+
+/// A namespace no other learner on this host uses: the process id and the start time.
+pub fn fresh_namespace() -> String {
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.subsec_nanos());
+    format!("{:x}{:08x}", std::process::id(), nanos)
+}
+
+impl ShmHub {
+    /// Creates the run's services under `namespace` and starts taking rollouts into `hub`;
+    /// actors that register from now on are told the namespace.
+    pub fn start(namespace: &str, hub: Arc<Hub>) -> Result<Self, ShmError> {
+        cleanup_dead_nodes(namespace)?;
+        let names = ShmNames::new(namespace);
+        let pub_node = node(namespace, "learner-policy")?;
+        let services = Services::open(&pub_node, &names)?;
+        let publisher = services
+            .policy
+            .publisher_builder()
+            .initial_max_slice_len(1 << 16)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .override_sample_preallocation(|n| n.min(POLICY_SAMPLES))
+            .create()
+            .map_err(|e| shm_error("policy publisher", e))?;
+        let notifier = services
+            .policy_ready
+            .notifier_builder()
+            .create()
+            .map_err(|e| shm_error("policy notifier", e))?;
+        let stop = Arc::new(AtomicBool::new(false));
+        let policy = Arc::new(Mutex::new(Some(PolicyPorts {
+            publisher,
+            notifier,
+            _node: pub_node,
+        })));
+        let (ready_tx, ready_rx) = std::sync::mpsc::channel();
+        let thread = {
+            let (namespace, names, stop) = (namespace.to_string(), names.clone(), stop.clone());
+            let policy = policy.clone();
+            std::thread::Builder::new()
+                .name("fuzzynav-shm-ingest".into())
+                .spawn(move || {
+                    let r = ingest_loop(&namespace, &names, &hub, &policy, &stop, &ready_tx);
+                    if let Err(e) = r {
+                        let _ = ready_tx.send(Err(e));
+                    }
+                })
+                .map_err(|e| shm_error("ingest thread", e))?
+        };
+        match ready_rx.recv() {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => return Err(e),
+            Err(_) => return Err(shm_error("ingest thread", "exited at start")),
+        }
+        Ok(Self {
+            namespace: namespace.to_string(),
+            policy,
+            stop,
+            thread: Some(thread),
+        })
+    }
+
+    /// The run's namespace.
+    pub fn namespace(&self) -> &str {
+        &self.namespace
+    }
+
+    /// Publishes a policy to every shared-memory actor (late joiners get the newest).
+    pub fn publish(&self, update: &PolicyUpdate) -> Result<(), ShmError> {
+        let guard = self.policy.lock().expect("policy ports");
+        let Some(ports) = guard.as_ref() else {
+            return Ok(());
+        };
+        let msg = pb::PolicyChunk {
+            version: update.version,
+            index: 0,
+            count: 1,
+            total_bytes: update.blob.len() as u64,
+            data: update.blob.to_vec(),
+        };
+        publish(&ports.publisher, FrameKind::Policy, &msg)?;
+        ports
+            .notifier
+            .notify()
+            .map_err(|e| shm_error("policy notify", e))?;
+        Ok(())
+    }
+
+    /// Stops the ingest thread, closes the ports and removes what dead actors left.
+    pub fn shutdown(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+        self.policy.lock().expect("policy ports").take();
+        match cleanup_dead_nodes(&self.namespace) {
+            Ok(0) => {}
+            Ok(n) => debug!(nodes = n, "removed resources of dead actors"),
+            Err(e) => warn!(error = %e, "cleaning up shared memory"),
+        }
+        match actor::shm::remove_namespace_if_unused(&self.namespace) {
+            Ok(true) => {}
+            Ok(false) => debug!("actors still use shared memory; leaving the run's node counter"),
+            Err(e) => warn!(error = %e, "cleaning up shared memory"),
+        }
+    }
+}
+
+impl Drop for ShmHub {
+    fn drop(&mut self) {
+        self.shutdown();
+    }
+}
+
+fn shm_error(what: &'static str, e: impl std::fmt::Debug) -> ShmError {
+    ShmError::from_debug(what, e)
+}
+
+fn ingest_loop(
+    namespace: &str,
+    names: &ShmNames,
+    hub: &Hub,
+    policy: &Mutex<Option<PolicyPorts>>,
+    stop: &AtomicBool,
+    ready: &std::sync::mpsc::Sender<Result<(), ShmError>>,
+) -> Result<(), ShmError> {
+    let node = node(namespace, "learner-ingest")?;
+    let services = Services::open(&node, names)?;
+    let subscriber = services
+        .rollouts
+        .subscriber_builder()
+        .create()
+        .map_err(|e| shm_error("rollout subscriber", e))?;
+    let listener = services
+        .rollouts_ready
+        .listener_builder()
+        .create()
+        .map_err(|e| shm_error("rollout listener", e))?;
+    hub.offer_shm(namespace);
+    let _ = ready.send(Ok(()));
+    while !stop.load(Ordering::Relaxed) {
+        // Events only wake the thread; the samples themselves are drained below, so a
+        // missed or merged event costs at most one timeout.
+        let _ = listener.timed_wait(|_| {}, Duration::from_millis(20));
+        // A publisher hands its history (the newest policy) to subscribers that joined since
+        // it last sent only when it updates its connections: do that for late joiners.
+        if let Some(p) = policy.lock().expect("policy ports").as_ref()
+            && let Err(e) = p.publisher.update_connections()
+        {
+            debug!(error = ?e, "updating policy connections");
+        }
+        loop {
+            let sample = match subscriber.receive() {
+                Ok(Some(s)) => s,
+                Ok(None) => break,
+                Err(e) => {
+                    warn!(error = ?e, "receiving a rollout");
+                    break;
+                }
+            };
+            match decode_frame::<pb::RolloutChunk>(FrameKind::Rollout, sample.payload()) {
+                Ok(wire) => {
+                    let ack = hub.ingest_blocking(wire, "shm");
+                    if !ack.accepted {
+                        debug!(reason = %ack.reject_reason, "shared-memory chunk refused");
+                    }
+                }
+                Err(e) => {
+                    warn!(error = %e, "bad rollout frame");
+                    hub.reject(e.reason());
+                }
+            }
+        }
+    }
+    Ok(())
+}
