@@ -230,6 +230,9 @@ pub fn run(args: ActorArgs, stop: Arc<AtomicBool>) -> Result<()> {
         metrics::histogram!("fuzzynav_actor_policy_wait_seconds").record(t.policy);
         metrics::gauge!("fuzzynav_actor_policy_version").set(actor.policy_version() as f64);
     }
+    if let Some(why) = transport.remote().fatal() {
+        anyhow::bail!("{why}");
+    }
     info!("stopped");
     Ok(())
 }
@@ -238,6 +241,9 @@ pub fn run(args: ActorArgs, stop: Arc<AtomicBool>) -> Result<()> {
 fn first_registration(remote: &Remote, stop: &AtomicBool) -> Result<Option<Registration>> {
     let mut told = Instant::now();
     loop {
+        if let Some(why) = remote.fatal() {
+            anyhow::bail!("{why}");
+        }
         if stop.load(Ordering::Relaxed) {
             return Ok(None);
         }

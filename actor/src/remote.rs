@@ -91,6 +91,7 @@ struct State {
     policy: Option<(u64, PolicyUpdate)>,
     closed: bool,
     last_error: Option<String>,
+    fatal: Option<String>,
 }
 
 type Shared = Arc<(Mutex<State>, Condvar)>;
@@ -185,6 +186,12 @@ impl Remote {
     /// The last connection error, for logs and error messages.
     pub fn last_error(&self) -> Option<String> {
         self.shared.0.lock().expect("remote").last_error.clone()
+    }
+
+    /// Why the learner refused this actor for good (a wrong token, another format version,
+    /// a bad config): retrying cannot help, so the session has stopped.
+    pub fn fatal(&self) -> Option<String> {
+        self.shared.0.lock().expect("remote").fatal.clone()
     }
 
     /// Queues a chunk for the rollout stream (waits while two are in flight or the learner is
@@ -309,6 +316,22 @@ async fn session_loop(
         notify(&shared, |s| s.registration = None);
         match result {
             Err(SessionError::Stopped) | Ok(()) => return,
+            Err(SessionError::Status(status))
+                if matches!(
+                    status.code(),
+                    tonic::Code::Unauthenticated
+                        | tonic::Code::FailedPrecondition
+                        | tonic::Code::InvalidArgument
+                ) =>
+            {
+                let why = format!("the learner refused this actor: {}", status.message());
+                tracing::error!("{why}");
+                notify(&shared, |s| {
+                    s.fatal = Some(why);
+                    s.closed = true;
+                });
+                return;
+            }
             Err(e) => {
                 if registered {
                     counters.reconnects.fetch_add(1, Ordering::Relaxed);

@@ -113,8 +113,8 @@ pub fn cleanup_dead_nodes(namespace: &str) -> Result<usize, ShmError> {
 }
 
 /// Removes the run's last file (iceoryx2's per-domain node counter, which outlives every
-/// node) once no live node of `namespace` is left; true when removed.
-pub fn remove_namespace_if_unused(namespace: &str) -> Result<bool, ShmError> {
+/// node) once no live node of `namespace` is left; returns the live nodes (0: all gone).
+pub fn remove_namespace_if_unused(namespace: &str) -> Result<usize, ShmError> {
     cleanup_dead_nodes(namespace)?;
     let config = config(namespace)?;
     let mut alive = 0;
@@ -126,12 +126,13 @@ pub fn remove_namespace_if_unused(namespace: &str) -> Result<bool, ShmError> {
     })
     .map_err(|e| ShmError::from_debug("listing nodes", e))?;
     if alive > 0 {
-        return Ok(false);
+        return Ok(alive);
     }
     // SAFETY: the namespace is this run's alone and no node of it is alive; an actor that
     // registers later is told a new namespace by its next learner.
     unsafe { iceoryx2::testing::remove_global_mgmt_segment::<Svc>(&config) }
-        .map_err(|e| ShmError::from_debug("removing the node counter", e))
+        .map_err(|e| ShmError::from_debug("removing the node counter", e))?;
+    Ok(0)
 }
 
 fn service_name(name: &str) -> Result<ServiceName, ShmError> {

@@ -56,12 +56,16 @@ struct HubSource {
 
 impl Source for HubSource {
     fn publish(&mut self, update: PolicyUpdate) {
+        // The hub learns the version first: a shared-memory actor can answer with a chunk of
+        // the new version before this function returns, and the hub must not call it a
+        // chunk from the future.
+        let version = update.version;
+        self.hub.publish(update.clone());
         if let Some(shm) = &self.shm
             && let Err(e) = shm.publish(&update)
         {
-            warn!(error = %e, version = update.version, "broadcasting over shared memory");
+            warn!(error = %e, version, "broadcasting over shared memory");
         }
-        self.hub.publish(update);
     }
 
     fn next(&mut self, timeout: Duration) -> anyhow::Result<Option<RolloutChunk>> {

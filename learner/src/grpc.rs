@@ -32,6 +32,19 @@ pub const POLICY_PIECE_BYTES: usize = 1 << 20;
 /// Largest message the server decodes (bytes); bigger ones fail with `OUT_OF_RANGE`.
 pub const MAX_MESSAGE_BYTES: usize = 16 << 20;
 
+/// Every reason a chunk can be refused or dropped, as counted.
+pub const REJECT_REASONS: [&str; 9] = [
+    "version",
+    "shape",
+    "non_finite",
+    "flag",
+    "malformed",
+    "unknown_actor",
+    "future_version",
+    "stale",
+    "learner_stopped",
+];
+
 /// An actor not heard from (chunk or heartbeat) for this long counts as gone.
 pub const ACTOR_SILENCE: std::time::Duration = std::time::Duration::from_secs(10);
 
@@ -224,6 +237,12 @@ impl Hub {
                 Some(a) => {
                     a.last_seen = Instant::now();
                     a.policy_version = chunk.policy_version;
+                    metrics::gauge!(
+                        "fuzzynav_actor_policy_version",
+                        "actor_id" => chunk.actor_id.to_string(),
+                        "transport" => a.transport.clone()
+                    )
+                    .set(chunk.policy_version as f64);
                     true
                 }
                 None => false,
@@ -380,7 +399,8 @@ impl Learner for LearnerService {
         &self,
         req: Request<pb::SubscribePolicyRequest>,
     ) -> Result<Response<Self::SubscribePolicyStream>, Status> {
-        let mut sent = req.into_inner().have_version;
+        // `have_version` 0 means "none" (the proto's contract): version 0 is sent too.
+        let mut sent = Some(req.into_inner().have_version).filter(|v| *v > 0);
         let mut policy = self.hub.policy.subscribe();
         let (tx, rx) = mpsc::channel(8);
         tokio::spawn(async move {
@@ -388,14 +408,14 @@ impl Learner for LearnerService {
                 let newest = policy
                     .borrow_and_update()
                     .clone()
-                    .filter(|p| p.version > sent);
+                    .filter(|p| sent.is_none_or(|s| p.version > s));
                 if let Some(update) = newest {
                     for piece in policy_pieces(&update) {
                         if tx.send(Ok(piece)).await.is_err() {
                             return;
                         }
                     }
-                    sent = update.version;
+                    sent = Some(update.version);
                 }
                 if policy.changed().await.is_err() {
                     return;

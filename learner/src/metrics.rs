@@ -40,6 +40,17 @@ pub fn install(addr: SocketAddr) -> Result<(), BuildError> {
         .set_buckets(&seconds)?
         .install()?;
     describe();
+    // Series that exist from the start read as 0 rather than as missing.
+    for reason in crate::grpc::REJECT_REASONS {
+        counter!("fuzzynav_rollouts_rejected_total", "reason" => reason).increment(0);
+    }
+    for transport in ["grpc", "shm"] {
+        counter!("fuzzynav_rollouts_received_total", "transport" => transport).increment(0);
+        gauge!("fuzzynav_actors_connected", "transport" => transport).set(0.0);
+    }
+    counter!("fuzzynav_actor_restarts_total").increment(0);
+    counter!("fuzzynav_env_steps_total").increment(0);
+    gauge!("fuzzynav_policy_version").set(0.0);
     Ok(())
 }
 

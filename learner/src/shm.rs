@@ -140,8 +140,11 @@ impl ShmHub {
             Err(e) => warn!(error = %e, "cleaning up shared memory"),
         }
         match actor::shm::remove_namespace_if_unused(&self.namespace) {
-            Ok(true) => {}
-            Ok(false) => debug!("actors still use shared memory; leaving the run's node counter"),
+            Ok(0) => {}
+            Ok(n) => debug!(
+                nodes = n,
+                "actors still use shared memory; leaving the node counter"
+            ),
             Err(e) => warn!(error = %e, "cleaning up shared memory"),
         }
     }
