@@ -76,12 +76,18 @@ struct RunConfig {
     sim: SimConfig,
 }
 
-fn endpoint(addr: &str) -> String {
-    if addr.starts_with("http://") || addr.starts_with("https://") {
+fn endpoint(addr: &str) -> Result<String> {
+    if addr.starts_with("https://") {
+        anyhow::bail!(
+            "--learner {addr}: this build does not speak TLS; dial a TLS-originating sidecar \
+             on loopback instead (docs/transports.md, Security)"
+        );
+    }
+    Ok(if addr.starts_with("http://") {
         addr.to_string()
     } else {
         format!("http://{addr}")
-    }
+    })
 }
 
 /// Describes the actor's metrics (HELP text) and serves them when asked to.
@@ -162,7 +168,7 @@ pub fn run(args: ActorArgs, stop: Arc<AtomicBool>) -> Result<()> {
     }
     let env = EnvKind::from_number(args.env as u8)?;
     let mut cfg = RemoteConfig::new(
-        endpoint(&args.learner),
+        endpoint(&args.learner)?,
         pb::EnvConfig {
             env: args.env,
             num_envs: args.envs,

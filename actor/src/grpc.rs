@@ -54,9 +54,9 @@ impl Transport for GrpcTransport {
         let sent = self.sent_session;
         // A policy of another learner session counts as new whatever its version: a
         // restarted learner may count from 0 again.
-        let (session, update) = self
-            .remote
-            .wait_policy(|session, p| version.is_none_or(|v| p.version > v) || session != sent)?;
+        let (session, update) = self.remote.wait_policy(|session, p| {
+            version.is_none_or(|v| p.version > v) || (sent != 0 && session != sent)
+        })?;
         self.seen = Some((session, update.version));
         Ok(update)
     }

@@ -27,7 +27,10 @@ use iceoryx2::service::port_factory::{event, publish_subscribe};
 use tracing::warn;
 
 use proto::pb;
-use proto::shm::{FrameKind, ShmNames, decode_frame, file_prefix, frame_len, write_frame};
+use proto::shm::{
+    FrameKind, ShmNames, decode_frame, file_prefix, frame_len, rollout_frame_len, write_frame,
+    write_rollout,
+};
 
 use crate::remote::{Registration, Remote, RemoteConfig};
 use crate::{PolicyUpdate, Transport, TransportError};
@@ -231,6 +234,22 @@ pub fn publish(
     Ok(len)
 }
 
+/// Publishes `chunk` in the rollout layout of [`proto::shm`], written straight into the
+/// loaned sample.
+pub fn publish_rollout(
+    publisher: &Publisher<Svc, [u8], ()>,
+    chunk: &proto::RolloutChunk,
+) -> Result<usize, ShmError> {
+    let len = rollout_frame_len(chunk);
+    let sample = publisher
+        .loan_slice_uninit(len)
+        .map_err(|e| ShmError::from_debug("loan", e))?;
+    let mut sample = sample.write_from_fn(|_| 0u8);
+    write_rollout(chunk, sample.payload_mut());
+    sample.send().map_err(|e| ShmError::from_debug("send", e))?;
+    Ok(len)
+}
+
 /// The actor's shared-memory ports of one learner session.
 struct Ports {
     _node: Node<Svc>,
@@ -258,7 +277,13 @@ impl Ports {
                 if info.elapsed_time > SEND_PATIENCE {
                     BackpressureAction::DiscardDataAndFail
                 } else {
-                    std::thread::sleep(Duration::from_micros(200));
+                    // The learner drains in microseconds when it is keeping up: yield first,
+                    // sleep only once it is clearly behind.
+                    if info.elapsed_time < Duration::from_millis(2) {
+                        std::thread::yield_now();
+                    } else {
+                        std::thread::sleep(Duration::from_micros(100));
+                    }
                     BackpressureAction::Retry
                 }
             })
@@ -378,13 +403,13 @@ impl ShmTransport {
 
 impl Transport for ShmTransport {
     fn send(&mut self, chunk: proto::RolloutChunk) -> Result<(), TransportError> {
-        let mut wire = pb::RolloutChunk::from(chunk);
+        let mut chunk = chunk;
         loop {
-            let reg = self.open_ports(frame_len(&wire))?;
+            let reg = self.open_ports(rollout_frame_len(&chunk))?;
             let ports = self.ports.as_ref().expect("ports are open");
-            wire.actor_id = reg.actor_id;
+            chunk.actor_id = reg.actor_id;
             let session = ports.session;
-            let sent = publish(&ports.rollouts, FrameKind::Rollout, &wire).and_then(|_| {
+            let sent = publish_rollout(&ports.rollouts, &chunk).and_then(|_| {
                 ports
                     .rollouts_ready
                     .notify()
@@ -427,7 +452,8 @@ impl Transport for ShmTransport {
             let session = ports.session;
             match ports.newest_policy() {
                 Ok(Some(update))
-                    if version.is_none_or(|v| update.version > v) || session != sent_session =>
+                    if version.is_none_or(|v| update.version > v)
+                        || (sent_session != 0 && session != sent_session) =>
                 {
                     self.seen = Some((session, update.version));
                     return Ok(update);

@@ -225,8 +225,7 @@ impl Hub {
         })
     }
 
-    fn check(&self, wire: pb::RolloutChunk) -> Result<RolloutChunk, &'static str> {
-        let chunk = RolloutChunk::try_from(wire).map_err(|e| e.reason())?;
+    fn check(&self, chunk: RolloutChunk) -> Result<RolloutChunk, &'static str> {
         chunk.validate().map_err(|e| e.reason())?;
         if chunk.obs_dim != self.obs_dim || chunk.action_dim != self.action_dim {
             return Err("shape");
@@ -300,9 +299,9 @@ impl Hub {
 
     /// [`Hub::ingest`] for callers outside the async runtime (the shared-memory thread):
     /// blocks while the queue is full.
-    pub fn ingest_blocking(&self, wire: pb::RolloutChunk, transport: &'static str) -> pb::ChunkAck {
-        let sequence = wire.sequence;
-        let verdict = self.check(wire).and_then(|chunk| {
+    pub fn ingest_blocking(&self, chunk: RolloutChunk, transport: &'static str) -> pb::ChunkAck {
+        let sequence = chunk.sequence;
+        let verdict = self.check(chunk).and_then(|chunk| {
             self.chunks
                 .blocking_send(chunk)
                 .map_err(|_| "learner_stopped")
@@ -314,7 +313,10 @@ impl Hub {
     /// the ack says whether it was taken and, if not, why.
     pub async fn ingest(&self, wire: pb::RolloutChunk) -> pb::ChunkAck {
         let sequence = wire.sequence;
-        let verdict = match self.check(wire) {
+        let checked = RolloutChunk::try_from(wire)
+            .map_err(|e| e.reason())
+            .and_then(|c| self.check(c));
+        let verdict = match checked {
             Ok(chunk) => self.chunks.send(chunk).await.map_err(|_| "learner_stopped"),
             Err(reason) => Err(reason),
         };

@@ -36,6 +36,9 @@ enum Command {
     /// Run an actor process for a learner (what `learner train` starts; see also `actor`).
     #[command(hide = true)]
     Actor(actor::cli::ActorArgs),
+    /// Measure the transports: rollout throughput over shm and gRPC, policy-broadcast
+    /// latency, end-to-end env-steps/s with several actor processes.
+    BenchTransport(BenchTransportArgs),
     /// Print the results table of a study directory (see scripts/study) as Markdown.
     Summarize {
         /// The study directory: env<E>-seed<S>/eval.json and baseline-env<E>.json.
@@ -63,6 +66,34 @@ struct BenchArgs {
     /// Skip the second measurement through the threaded training loop.
     #[arg(long)]
     no_loop: bool,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args)]
+struct BenchTransportArgs {
+    /// Chunks per throughput measurement.
+    #[arg(long, default_value_t = 200)]
+    chunks: usize,
+    /// Environments per chunk.
+    #[arg(long, default_value_t = 16)]
+    envs: usize,
+    /// Steps per chunk.
+    #[arg(long, default_value_t = 128)]
+    horizon: usize,
+    /// Presets whose broadcast latency is measured (comma-separated).
+    #[arg(long, default_value = "cpu,paper", value_delimiter = ',')]
+    presets: Vec<String>,
+    /// Broadcasts timed per preset and transport.
+    #[arg(long, default_value_t = 5)]
+    repeats: usize,
+    /// Actor counts of the end-to-end runs (comma-separated; empty: skip).
+    #[arg(long, default_value = "1,2,4", value_delimiter = ',')]
+    actors: Vec<usize>,
+    /// Env steps per end-to-end run.
+    #[arg(long, default_value_t = 40_960)]
+    steps: u64,
     /// Print JSON.
     #[arg(long)]
     json: bool,
@@ -332,7 +363,7 @@ fn train(args: TrainArgs) -> Result<()> {
         );
         bar.set_position(p.episodes.min(target.max(p.episodes)));
         bar.set_message(msg.clone());
-        if quiet && p.version % 10 == 0 {
+        if quiet && p.version.is_multiple_of(10) {
             eprintln!("episodes {}  {msg}", p.episodes);
         }
         let _ = serde_json::to_writer(&mut updates, p).map(|_| updates.write_all(b"\n"));
@@ -528,6 +559,58 @@ fn bench(args: BenchArgs) -> Result<()> {
     Ok(())
 }
 
+fn bench_transport(args: BenchTransportArgs) -> Result<()> {
+    init_logging("warn");
+    let cfg = learner::bench_transport::TransportBenchConfig {
+        chunks: args.chunks,
+        envs: args.envs,
+        horizon: args.horizon,
+        presets: args.presets,
+        repeats: args.repeats.max(1),
+        actors: args.actors,
+        steps: args.steps,
+        actor_command: (
+            std::env::current_exe().context("locating the learner executable")?,
+            vec!["actor".into()],
+        ),
+    };
+    let r = learner::bench_transport::run(&cfg)?;
+    if args.json {
+        println!("{}", serde_json::to_string(&r)?);
+        return Ok(());
+    }
+    println!(
+        "rollouts ({} envs × {} steps per chunk):",
+        r.envs, r.horizon
+    );
+    for t in &r.rollouts {
+        println!(
+            "  {:<4} {:>8.0} chunks/s {:>8.1} MB/s ({} B per chunk)",
+            t.transport, t.chunks_per_second, t.mb_per_second, t.chunk_bytes
+        );
+    }
+    println!("  shm / gRPC: {:.1}×", r.shm_speedup);
+    println!("policy broadcast:");
+    for b in &r.broadcast {
+        println!(
+            "  {:<5} {:<4} {:>11} B  delivery p50 {:.4} s (max {:.4})  load p50 {:.4} s",
+            b.preset,
+            b.transport,
+            b.blob_bytes,
+            b.delivery_seconds_p50,
+            b.delivery_seconds_max,
+            b.load_seconds_p50
+        );
+    }
+    for e in &r.end_to_end {
+        println!(
+            "end to end, {} actor(s) over {}: {:.0} env-steps/s ({} steps, {} updates)",
+            e.actors, e.transport, e.env_steps_per_second, e.env_steps, e.updates
+        );
+    }
+    Ok(())
+}
+
 fn report(args: ReportArgs) -> Result<()> {
     let rows = learner::report::read_episodes(&args.run_dir.join("episodes.csv"))?;
     if rows.is_empty() {
@@ -603,6 +686,7 @@ fn main() -> Result<()> {
         Command::Report(a) => report(a),
         Command::Render(a) => render(a),
         Command::Bench(a) => bench(a),
+        Command::BenchTransport(a) => bench_transport(a),
         Command::Summarize { dir } => {
             print!("{}", learner::report::study_table(&dir)?);
             Ok(())

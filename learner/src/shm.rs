@@ -20,7 +20,7 @@ use tracing::{debug, warn};
 use actor::PolicyUpdate;
 use actor::shm::{POLICY_SAMPLES, Services, ShmError, Svc, cleanup_dead_nodes, node, publish};
 use proto::pb;
-use proto::shm::{FrameKind, ShmNames, decode_frame};
+use proto::shm::{FrameKind, ShmNames, decode_rollout};
 
 use crate::grpc::Hub;
 
@@ -202,9 +202,9 @@ fn ingest_loop(
                     break;
                 }
             };
-            match decode_frame::<pb::RolloutChunk>(FrameKind::Rollout, sample.payload()) {
-                Ok(wire) => {
-                    let ack = hub.ingest_blocking(wire, "shm");
+            match decode_rollout(sample.payload()) {
+                Ok(chunk) => {
+                    let ack = hub.ingest_blocking(chunk, "shm");
                     if !ack.accepted {
                         debug!(reason = %ack.reject_reason, "shared-memory chunk refused");
                     }

@@ -1,7 +1,7 @@
 //! Actor processes with a real learner process: two supervised shared-memory actors and one
 //! gRPC actor train one policy; an actor killed with SIGKILL is restarted and the learner
-//! keeps training; nothing of the run is left in /dev/shm afterwards; a gRPC actor finds a
-//! learner that was killed and started again; an actor without the token is refused; and
+//! keeps training; nothing of the run is left in /dev/shm afterwards; gRPC and shared-memory
+//! actors started by hand find a learner that was killed and started again; an actor without the token is refused; and
 //! `/metrics` parses and carries every metric the docs list.
 
 use std::collections::BTreeMap;
@@ -47,18 +47,15 @@ fn learner(dir: &Path, grpc: u16, metrics: u16, actors: usize, extra: &[&str]) -
 }
 
 fn grpc_actor(grpc: u16, token: Option<&str>) -> Command {
+    actor_cmd(grpc, "grpc", token)
+}
+
+/// An actor started by hand (not supervised by the learner).
+fn actor_cmd(grpc: u16, transport: &str, token: Option<&str>) -> Command {
     let mut cmd = Command::new(BIN);
     cmd.args(["actor", "--learner", &format!("127.0.0.1:{grpc}")])
-        .args([
-            "--transport",
-            "grpc",
-            "--envs",
-            "4",
-            "--horizon",
-            "32",
-            "--seed",
-            "77",
-        ])
+        .args(["--transport", transport])
+        .args(["--envs", "4", "--horizon", "32", "--seed", "77"])
         .env("RUST_LOG", "warn")
         .env_remove("FUZZYNAV_TOKEN")
         .stdout(Stdio::null());
@@ -334,15 +331,17 @@ fn shm_and_grpc_actors_train_one_policy_and_a_killed_actor_is_replaced() {
 }
 
 #[test]
-fn a_grpc_actor_finds_a_restarted_learner_and_a_wrong_token_is_refused() {
+fn actors_find_a_restarted_learner_and_a_wrong_token_is_refused() {
     let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
     let (grpc, m1, m2) = (free_port(), free_port(), free_port());
     let token = ["--token", "s3cret", "--transport", "grpc"];
     let mut first = learner(a.path(), grpc, m1, 0, &token);
     let _actor = Proc(grpc_actor(grpc, Some("s3cret")).spawn().unwrap());
+    let _shm_actor = Proc(actor_cmd(grpc, "shm", Some("s3cret")).spawn().unwrap());
     let limit = Duration::from_secs(60);
-    wait_for(m1, limit, "the gRPC actor's chunks", |e| {
+    wait_for(m1, limit, "both actors' chunks", |e| {
         value(e, "fuzzynav_rollouts_received_total{transport=\"grpc\"}") >= 2.0
+            && value(e, "fuzzynav_rollouts_received_total{transport=\"shm\"}") >= 2.0
     });
 
     // A wrong token: the actor stops at once and says why.
@@ -357,7 +356,8 @@ fn a_grpc_actor_finds_a_restarted_learner_and_a_wrong_token_is_refused() {
         "{err}"
     );
 
-    // Kill the learner outright, start another on the same address: the actor reconnects.
+    // Kill the learner outright, start another on the same address: both actors reconnect
+    // (the shared-memory one under the new learner's namespace).
     signal(first.0.id(), libc::SIGKILL);
     first.0.wait().unwrap();
     let _second = learner(b.path(), grpc, m2, 0, &token);

@@ -10,13 +10,27 @@
 //! | 6–7 | [`FrameKind`] |
 //! | 8–15 | body length (bytes) |
 //!
-//! The body is the same message gRPC carries ([`crate::pb::RolloutChunk`] for rollouts, a
-//! [`crate::pb::PolicyChunk`] holding the whole blob for policies), so one set of checks serves
-//! both transports. The service names of a run live here too: every actor and the learner
+//! A policy's body is the [`crate::pb::PolicyChunk`] gRPC carries, holding the whole blob. A
+//! rollout's body is laid out for copying, not parsing — shared memory exists to avoid
+//! serialisation — as a 48-byte little-endian field block followed by the arrays of
+//! [`RolloutChunk`] in this order, each packed:
+//!
+//! | field block (u32 unless noted) | arrays |
+//! | --- | --- |
+//! | format_version, actor_id, sequence (u64), policy_version (u64), num_envs, horizon, obs_dim, action_dim, truncations, episode_bytes | observations, actions, log_probs, rewards, truncation_index (u32), truncation_observations, last_observations (f32 unless noted), terminated, truncated (u8), episodes (a protobuf `RolloutChunk` with only `episodes` set) |
+//!
+//! Every length follows from the field block; a frame whose size disagrees is refused
+//! before anything is allocated. The receiver then runs the same [`RolloutChunk::validate`]
+//! as for gRPC. The service names of a run live here too: every actor and the learner
 //! derive them from the run's namespace.
 
 use prost::Message;
 use thiserror::Error;
+
+use crate::{ChunkError, RolloutChunk, pb};
+
+#[cfg(target_endian = "big")]
+compile_error!("the shared-memory layout copies arrays as little-endian bytes");
 
 /// Version of the frame layout; receivers refuse other versions.
 pub const SHM_FORMAT_VERSION: u16 = 1;
@@ -26,6 +40,9 @@ pub const MAGIC: [u8; 4] = *b"FZNV";
 
 /// Length of the frame header (bytes).
 pub const HEADER_BYTES: usize = 16;
+
+/// Length of a rollout body's field block (bytes).
+pub const ROLLOUT_FIELDS_BYTES: usize = 48;
 
 /// What a frame carries.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -65,6 +82,9 @@ pub enum FrameError {
     /// The body is not the protobuf message.
     #[error("frame body: {0}")]
     Decode(String),
+    /// The chunk decoded but is not a valid chunk.
+    #[error(transparent)]
+    Chunk(#[from] ChunkError),
 }
 
 impl FrameError {
@@ -72,6 +92,7 @@ impl FrameError {
     pub fn reason(&self) -> &'static str {
         match self {
             Self::Version(_) => "version",
+            Self::Chunk(e) => e.reason(),
             _ => "malformed",
         }
     }
@@ -84,12 +105,8 @@ pub fn frame_len(msg: &impl Message) -> usize {
 
 /// Writes the frame of `msg` into `out`, which must be exactly [`frame_len`] bytes.
 pub fn write_frame(kind: FrameKind, msg: &impl Message, out: &mut [u8]) {
-    let body = out.len() - HEADER_BYTES;
-    debug_assert_eq!(body, msg.encoded_len());
-    out[0..4].copy_from_slice(&MAGIC);
-    out[4..6].copy_from_slice(&SHM_FORMAT_VERSION.to_le_bytes());
-    out[6..8].copy_from_slice(&(kind as u16).to_le_bytes());
-    out[8..16].copy_from_slice(&(body as u64).to_le_bytes());
+    debug_assert_eq!(out.len() - HEADER_BYTES, msg.encoded_len());
+    write_header(kind, out);
     let mut buf = &mut out[HEADER_BYTES..];
     msg.encode(&mut buf)
         .expect("the buffer has exactly the encoded length");
@@ -102,8 +119,8 @@ pub fn encode_frame(kind: FrameKind, msg: &impl Message) -> Vec<u8> {
     out
 }
 
-/// Checks the header of `bytes` and decodes its body as a `M` of kind `kind`.
-pub fn decode_frame<M: Message + Default>(kind: FrameKind, bytes: &[u8]) -> Result<M, FrameError> {
+/// Checks the header of `bytes` (kind, version, length) and returns the body.
+fn body(kind: FrameKind, bytes: &[u8]) -> Result<&[u8], FrameError> {
     if bytes.len() < HEADER_BYTES {
         return Err(FrameError::Length {
             expected: HEADER_BYTES,
@@ -136,7 +153,191 @@ pub fn decode_frame<M: Message + Default>(kind: FrameKind, bytes: &[u8]) -> Resu
             got: bytes.len(),
         });
     }
-    M::decode(&bytes[HEADER_BYTES..]).map_err(|e| FrameError::Decode(e.to_string()))
+    Ok(&bytes[HEADER_BYTES..])
+}
+
+/// Checks the header of `bytes` and decodes its body as a `M` of kind `kind`.
+pub fn decode_frame<M: Message + Default>(kind: FrameKind, bytes: &[u8]) -> Result<M, FrameError> {
+    M::decode(body(kind, bytes)?).map_err(|e| FrameError::Decode(e.to_string()))
+}
+
+fn write_header(kind: FrameKind, out: &mut [u8]) {
+    let body = out.len() - HEADER_BYTES;
+    out[0..4].copy_from_slice(&MAGIC);
+    out[4..6].copy_from_slice(&SHM_FORMAT_VERSION.to_le_bytes());
+    out[6..8].copy_from_slice(&(kind as u16).to_le_bytes());
+    out[8..16].copy_from_slice(&(body as u64).to_le_bytes());
+}
+
+fn episodes_message(chunk: &RolloutChunk) -> pb::RolloutChunk {
+    pb::RolloutChunk {
+        episodes: chunk.episodes.iter().cloned().map(Into::into).collect(),
+        ..pb::RolloutChunk::default()
+    }
+}
+
+/// Length of the rollout frame of `chunk` (bytes).
+pub fn rollout_frame_len(chunk: &RolloutChunk) -> usize {
+    let f32s = chunk.observations.len()
+        + chunk.actions.len()
+        + chunk.log_probs.len()
+        + chunk.rewards.len()
+        + chunk.truncation_observations.len()
+        + chunk.last_observations.len();
+    HEADER_BYTES
+        + ROLLOUT_FIELDS_BYTES
+        + 4 * (f32s + chunk.truncation_index.len())
+        + chunk.terminated.len()
+        + chunk.truncated.len()
+        + episodes_message(chunk).encoded_len()
+}
+
+/// Writes the rollout frame of `chunk` into `out`, exactly [`rollout_frame_len`] bytes.
+pub fn write_rollout(chunk: &RolloutChunk, out: &mut [u8]) {
+    write_header(FrameKind::Rollout, out);
+    let episodes = episodes_message(chunk);
+    let mut at = HEADER_BYTES;
+    let mut put = |bytes: &[u8]| {
+        out[at..at + bytes.len()].copy_from_slice(bytes);
+        at += bytes.len();
+    };
+    for v in [chunk.format_version, chunk.actor_id] {
+        put(&v.to_le_bytes());
+    }
+    put(&chunk.sequence.to_le_bytes());
+    put(&chunk.policy_version.to_le_bytes());
+    for v in [
+        chunk.num_envs,
+        chunk.horizon,
+        chunk.obs_dim,
+        chunk.action_dim,
+        chunk.truncation_index.len() as u32,
+        episodes.encoded_len() as u32,
+    ] {
+        put(&v.to_le_bytes());
+    }
+    // Little-endian hosts only (x86-64, aarch64): the arrays are copied as they lie in memory.
+    for a in [
+        &chunk.observations,
+        &chunk.actions,
+        &chunk.log_probs,
+        &chunk.rewards,
+    ] {
+        put(bytemuck::cast_slice(a));
+    }
+    put(bytemuck::cast_slice(&chunk.truncation_index));
+    put(bytemuck::cast_slice(&chunk.truncation_observations));
+    put(bytemuck::cast_slice(&chunk.last_observations));
+    put(&chunk.terminated);
+    put(&chunk.truncated);
+    put(&episodes.encode_to_vec());
+}
+
+/// A cursor over a rollout body that refuses to read past its end.
+struct Reader<'a> {
+    bytes: &'a [u8],
+}
+
+impl<'a> Reader<'a> {
+    fn take(&mut self, n: usize) -> Result<&'a [u8], FrameError> {
+        if n > self.bytes.len() {
+            return Err(FrameError::Decode(format!(
+                "rollout body ends {} bytes early",
+                n - self.bytes.len()
+            )));
+        }
+        let (head, rest) = self.bytes.split_at(n);
+        self.bytes = rest;
+        Ok(head)
+    }
+
+    fn u32(&mut self) -> Result<u32, FrameError> {
+        Ok(u32::from_le_bytes(
+            self.take(4)?.try_into().expect("4 bytes"),
+        ))
+    }
+
+    fn u64(&mut self) -> Result<u64, FrameError> {
+        Ok(u64::from_le_bytes(
+            self.take(8)?.try_into().expect("8 bytes"),
+        ))
+    }
+
+    fn pod<T: bytemuck::Pod>(&mut self, count: usize) -> Result<Vec<T>, FrameError> {
+        let bytes = count
+            .checked_mul(std::mem::size_of::<T>())
+            .ok_or_else(|| FrameError::Decode("array length overflows".into()))?;
+        Ok(bytemuck::pod_collect_to_vec(self.take(bytes)?))
+    }
+}
+
+/// Checks and decodes a rollout frame (then validates the chunk as gRPC's path does).
+pub fn decode_rollout(bytes: &[u8]) -> Result<RolloutChunk, FrameError> {
+    let mut r = Reader {
+        bytes: body(FrameKind::Rollout, bytes)?,
+    };
+    let format_version = r.u32()?;
+    let actor_id = r.u32()?;
+    let sequence = r.u64()?;
+    let policy_version = r.u64()?;
+    let (num_envs, horizon, obs_dim, action_dim) = (r.u32()?, r.u32()?, r.u32()?, r.u32()?);
+    let (truncations, episode_bytes) = (r.u32()? as usize, r.u32()? as usize);
+    let too_big = || FrameError::Decode("rollout dimensions overflow".into());
+    let len = (num_envs as usize)
+        .checked_mul(horizon as usize)
+        .ok_or_else(too_big)?;
+    let dim = |d: u32| len.checked_mul(d as usize).ok_or_else(too_big);
+    let observations = r.pod(dim(obs_dim)?)?;
+    let actions = r.pod(dim(action_dim)?)?;
+    let log_probs = r.pod(len)?;
+    let rewards = r.pod(len)?;
+    let truncation_index = r.pod(truncations)?;
+    let truncation_observations = r.pod(
+        truncations
+            .checked_mul(obs_dim as usize)
+            .ok_or_else(too_big)?,
+    )?;
+    let last_observations = r.pod(
+        (num_envs as usize)
+            .checked_mul(obs_dim as usize)
+            .ok_or_else(too_big)?,
+    )?;
+    let terminated = r.take(len)?.to_vec();
+    let truncated = r.take(len)?.to_vec();
+    let episodes = pb::RolloutChunk::decode(r.take(episode_bytes)?)
+        .map_err(|e| FrameError::Decode(format!("episodes: {e}")))?;
+    if !r.bytes.is_empty() {
+        return Err(FrameError::Decode(format!(
+            "{} bytes after the rollout",
+            r.bytes.len()
+        )));
+    }
+    let chunk = RolloutChunk {
+        format_version,
+        actor_id,
+        sequence,
+        policy_version,
+        num_envs,
+        horizon,
+        obs_dim,
+        action_dim,
+        observations,
+        actions,
+        log_probs,
+        rewards,
+        terminated,
+        truncated,
+        truncation_index,
+        truncation_observations,
+        last_observations,
+        episodes: episodes
+            .episodes
+            .into_iter()
+            .map(TryInto::try_into)
+            .collect::<Result<_, _>>()?,
+    };
+    chunk.validate()?;
+    Ok(chunk)
 }
 
 /// The iceoryx2 service names of one run, all under `fuzzynav/<namespace>/`.
@@ -174,7 +375,75 @@ pub fn file_prefix(namespace: &str) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::pb;
+    use crate::{EpisodeOutcome, EpisodeReport};
+
+    fn rollout() -> RolloutChunk {
+        let (n, h, d) = (3usize, 2usize, 11usize);
+        RolloutChunk {
+            format_version: crate::FORMAT_VERSION,
+            actor_id: 4,
+            sequence: 9,
+            policy_version: 2,
+            num_envs: n as u32,
+            horizon: h as u32,
+            obs_dim: d as u32,
+            action_dim: 2,
+            observations: (0..n * h * d).map(|i| i as f32 * 0.5).collect(),
+            actions: (0..n * h * 2).map(|i| -(i as f32)).collect(),
+            log_probs: vec![-1.5; n * h],
+            rewards: (0..n * h).map(|i| i as f32).collect(),
+            terminated: vec![0, 1, 0, 0, 0, 0],
+            truncated: vec![0, 0, 0, 1, 0, 0],
+            truncation_index: vec![3],
+            truncation_observations: vec![7.0; d],
+            last_observations: vec![0.25; n * d],
+            episodes: vec![EpisodeReport {
+                env: 3,
+                outcome: EpisodeOutcome::Crashed,
+                crash_cause: Some("contact".into()),
+                episode_return: -4.0,
+                length: 17,
+                arrival_time: None,
+                distance_travelled: 1.25,
+            }],
+        }
+    }
+
+    #[test]
+    fn a_rollout_frame_round_trips_and_is_smaller_than_protobuf_floats_would_suggest() {
+        let chunk = rollout();
+        let mut out = vec![0; rollout_frame_len(&chunk)];
+        write_rollout(&chunk, &mut out);
+        assert_eq!(decode_rollout(&out).unwrap(), chunk);
+    }
+
+    #[test]
+    fn a_bad_rollout_frame_is_refused_with_its_reason() {
+        let chunk = rollout();
+        let mut out = vec![0; rollout_frame_len(&chunk)];
+        write_rollout(&chunk, &mut out);
+        // Cut short: the header's length disagrees.
+        let short = decode_rollout(&out[..out.len() - 3]).unwrap_err();
+        assert_eq!(short.reason(), "malformed");
+        // Claims more environments than the bytes hold.
+        let mut lying = out.clone();
+        lying[HEADER_BYTES + 24..HEADER_BYTES + 28].copy_from_slice(&1000u32.to_le_bytes());
+        assert!(matches!(decode_rollout(&lying), Err(FrameError::Decode(_))));
+        // Absurd dimensions overflow instead of allocating.
+        let mut huge = out.clone();
+        huge[HEADER_BYTES + 24..HEADER_BYTES + 32].copy_from_slice(&[0xFF; 8]);
+        assert!(decode_rollout(&huge).is_err());
+        // A NaN observation decodes but fails validation like a gRPC chunk would.
+        let mut nan = chunk.clone();
+        nan.observations[5] = f32::NAN;
+        let mut out = vec![0; rollout_frame_len(&nan)];
+        write_rollout(&nan, &mut out);
+        assert_eq!(decode_rollout(&out).unwrap_err().reason(), "non_finite");
+        // Another layout version.
+        let mut version = out.clone();
+        version[4] = 7;
+        assert_eq!(decode_rollout(&version).unwrap_err().reason(), "version");
+    }
 
     fn policy() -> pb::PolicyChunk {
         pb::PolicyChunk {
