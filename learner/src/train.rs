@@ -262,7 +262,7 @@ impl Trainer {
             s.config.steps = steps;
         }
         let (preset, device) = Self::check(&s.config)?;
-        let fresh = ActorCritic::new(&preset, STATE_DIM, ACTION_DIM, s.config.seed, &device);
+        let fresh = ActorCritic::zeroed(&preset, STATE_DIM, ACTION_DIM, &device);
         let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(ckpt.model))
             .map_err(|e| anyhow::anyhow!("checkpoint model.bpk: {e}"))?;
         let model = fresh

@@ -175,7 +175,7 @@ impl PolicyBlob {
     /// Builds the actor the blob describes and loads its weights.
     pub fn actor(&self, device: &Device) -> Result<Actor, PolicyError> {
         let h = &self.header;
-        let actor = Actor::new(&h.preset, h.obs_dim, h.action_dim, 0, device);
+        let actor = Actor::zeroed(&h.preset, h.obs_dim, h.action_dim, device);
         self.load_into(actor)
     }
 

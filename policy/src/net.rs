@@ -28,8 +28,33 @@ pub fn flat_parameters<M: Module>(module: &M) -> Vec<f32> {
     v.0
 }
 
-/// A linear layer `inputs → outputs` with orthogonal weights × `gain` and zero bias.
-fn linear(inputs: usize, outputs: usize, gain: f32, seed: u64, device: &Device) -> Linear {
+/// How a new network's weights start.
+#[derive(Clone, Copy, Debug)]
+enum Init {
+    /// Orthogonal × gain, seeded (a fresh network).
+    Orthogonal(u64),
+    /// Zeros: the shape only, for weights about to be loaded. A 2048-wide orthogonal matrix
+    /// takes seconds to draw (a QR decomposition); loading a policy must not pay for it.
+    Zeros,
+}
+
+impl Init {
+    fn offset(self, k: u64) -> Self {
+        match self {
+            Init::Orthogonal(seed) => Init::Orthogonal(seed.wrapping_add(k)),
+            Init::Zeros => Init::Zeros,
+        }
+    }
+}
+
+/// A linear layer `inputs → outputs` with orthogonal weights × `gain` (or zeros) and zero bias.
+fn linear(inputs: usize, outputs: usize, gain: f32, init: Init, device: &Device) -> Linear {
+    let Init::Orthogonal(seed) = init else {
+        return Linear {
+            weight: Param::from_tensor(Tensor::zeros([inputs, outputs], device)),
+            bias: Some(Param::from_tensor(Tensor::zeros([outputs], device))),
+        };
+    };
     // burn stores the weight as [inputs, outputs]; `orthogonal` gives [outputs, inputs].
     let w = orthogonal(outputs, inputs, gain, seed);
     let mut transposed = vec![0.0; w.len()];
@@ -54,7 +79,7 @@ pub struct Mlp {
 }
 
 impl Mlp {
-    fn new(inputs: usize, hidden: &[usize], seed: u64, device: &Device) -> Self {
+    fn new(inputs: usize, hidden: &[usize], init: Init, device: &Device) -> Self {
         let mut layers = Vec::with_capacity(hidden.len());
         let mut width = inputs;
         for (i, &h) in hidden.iter().enumerate() {
@@ -62,7 +87,7 @@ impl Mlp {
                 width,
                 h,
                 std::f32::consts::SQRT_2,
-                seed.wrapping_add(i as u64),
+                init.offset(i as u64),
                 device,
             ));
             width = h;
@@ -96,10 +121,25 @@ impl Actor {
         seed: u64,
         device: &Device,
     ) -> Self {
+        Self::build(preset, obs_dim, action_dim, Init::Orthogonal(seed), device)
+    }
+
+    /// An actor of `preset`'s shape with zero weights, to load weights into.
+    pub fn zeroed(preset: &Preset, obs_dim: usize, action_dim: usize, device: &Device) -> Self {
+        Self::build(preset, obs_dim, action_dim, Init::Zeros, device)
+    }
+
+    fn build(
+        preset: &Preset,
+        obs_dim: usize,
+        action_dim: usize,
+        init: Init,
+        device: &Device,
+    ) -> Self {
         let last = *preset.hidden.last().unwrap_or(&obs_dim);
         Self {
-            body: Mlp::new(obs_dim, &preset.hidden, seed, device),
-            mean: linear(last, action_dim, 0.01, seed.wrapping_add(1_000), device),
+            body: Mlp::new(obs_dim, &preset.hidden, init, device),
+            mean: linear(last, action_dim, 0.01, init.offset(1_000), device),
             log_std: Param::from_tensor(Tensor::zeros([action_dim], device)),
         }
     }
@@ -125,10 +165,14 @@ pub struct Critic {
 impl Critic {
     /// A freshly initialised critic for `preset`, seeded.
     pub fn new(preset: &Preset, obs_dim: usize, seed: u64, device: &Device) -> Self {
+        Self::build(preset, obs_dim, Init::Orthogonal(seed), device)
+    }
+
+    fn build(preset: &Preset, obs_dim: usize, init: Init, device: &Device) -> Self {
         let last = *preset.hidden.last().unwrap_or(&obs_dim);
         Self {
-            body: Mlp::new(obs_dim, &preset.hidden, seed.wrapping_add(2_000), device),
-            value: linear(last, 1, 1.0, seed.wrapping_add(3_000), device),
+            body: Mlp::new(obs_dim, &preset.hidden, init.offset(2_000), device),
+            value: linear(last, 1, 1.0, init.offset(3_000), device),
         }
     }
 
@@ -160,6 +204,14 @@ impl ActorCritic {
         Self {
             actor: Actor::new(preset, obs_dim, action_dim, seed, device),
             critic: Critic::new(preset, obs_dim, seed, device),
+        }
+    }
+
+    /// Both networks of `preset`'s shape with zero weights, to load a checkpoint into.
+    pub fn zeroed(preset: &Preset, obs_dim: usize, action_dim: usize, device: &Device) -> Self {
+        Self {
+            actor: Actor::zeroed(preset, obs_dim, action_dim, device),
+            critic: Critic::build(preset, obs_dim, Init::Zeros, device),
         }
     }
 
