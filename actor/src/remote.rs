@@ -372,14 +372,9 @@ async fn session(
         ),
         None => None,
     };
-    let mut client = LearnerClient::with_interceptor(channel, move |mut req: tonic::Request<()>| {
-        if let Some(b) = &bearer {
-            req.metadata_mut().insert("authorization", b.clone());
-        }
-        Ok(req)
-    })
-    .max_decoding_message_size(MAX_MESSAGE_BYTES)
-    .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    let mut client = LearnerClient::with_interceptor(channel, Bearer(bearer))
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES);
     let reg = client
         .register(pb::RegisterRequest {
             format_version: FORMAT_VERSION,
@@ -458,19 +453,30 @@ async fn session(
     }
 }
 
+/// Adds `authorization: Bearer <token>` to every call when there is a token.
+#[derive(Clone)]
+struct Bearer(Option<MetadataValue<tonic::metadata::Ascii>>);
+
+impl tonic::service::Interceptor for Bearer {
+    fn call(&mut self, mut req: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
+        if let Some(b) = &self.0 {
+            req.metadata_mut().insert("authorization", b.clone());
+        }
+        Ok(req)
+    }
+}
+
+type Client = LearnerClient<
+    tonic::service::interceptor::InterceptedService<tonic::transport::Channel, Bearer>,
+>;
+
 /// Reassembles `PolicyChunk` pieces into blobs and publishes each complete one.
-async fn subscribe<C>(
-    mut client: LearnerClient<C>,
+async fn subscribe(
+    mut client: Client,
     shared: &Shared,
     session: u64,
     actor_id: u32,
-) -> Result<(), SessionError>
-where
-    C: tonic::client::GrpcService<tonic::body::Body>,
-    C::Error: Into<tonic::codegen::StdError>,
-    C::ResponseBody: tonic::codegen::Body<Data = tonic::codegen::Bytes> + Send + 'static,
-    <C::ResponseBody as tonic::codegen::Body>::Error: Into<tonic::codegen::StdError> + Send,
-{
+) -> Result<(), SessionError> {
     let mut stream = client
         .subscribe_policy(pb::SubscribePolicyRequest {
             actor_id,
@@ -523,18 +529,12 @@ where
     Err(SessionError::Protocol("the policy stream ended".into()))
 }
 
-async fn upload<C>(
-    mut client: LearnerClient<C>,
+async fn upload(
+    mut client: Client,
     chunks: &mut mpsc::Receiver<pb::RolloutChunk>,
     actor_id: u32,
     counters: &RemoteCounters,
-) -> Result<(), SessionError>
-where
-    C: tonic::client::GrpcService<tonic::body::Body>,
-    C::Error: Into<tonic::codegen::StdError>,
-    C::ResponseBody: tonic::codegen::Body<Data = tonic::codegen::Bytes> + Send + 'static,
-    <C::ResponseBody as tonic::codegen::Body>::Error: Into<tonic::codegen::StdError> + Send,
-{
+) -> Result<(), SessionError> {
     let (tx, rx) = mpsc::channel(2);
     let mut acks = client
         .upload_rollouts(ReceiverStream::new(rx))

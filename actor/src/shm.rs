@@ -218,20 +218,28 @@ impl Services {
     }
 }
 
+/// Loans a `len`-byte sample, lets `write` fill it and sends it; returns `len`.
+fn publish_with(
+    publisher: &Publisher<Svc, [u8], ()>,
+    len: usize,
+    write: impl FnOnce(&mut [u8]),
+) -> Result<usize, ShmError> {
+    let sample = publisher
+        .loan_slice_uninit(len)
+        .map_err(|e| ShmError::from_debug("loan", e))?;
+    let mut sample = sample.write_from_fn(|_| 0u8);
+    write(sample.payload_mut());
+    sample.send().map_err(|e| ShmError::from_debug("send", e))?;
+    Ok(len)
+}
+
 /// Publishes `msg` as one frame of `kind`; returns the frame's length (bytes).
 pub fn publish(
     publisher: &Publisher<Svc, [u8], ()>,
     kind: FrameKind,
     msg: &impl prost::Message,
 ) -> Result<usize, ShmError> {
-    let len = frame_len(msg);
-    let sample = publisher
-        .loan_slice_uninit(len)
-        .map_err(|e| ShmError::from_debug("loan", e))?;
-    let mut sample = sample.write_from_fn(|_| 0u8);
-    write_frame(kind, msg, sample.payload_mut());
-    sample.send().map_err(|e| ShmError::from_debug("send", e))?;
-    Ok(len)
+    publish_with(publisher, frame_len(msg), |out| write_frame(kind, msg, out))
 }
 
 /// Publishes `chunk` in the rollout layout of [`proto::shm`], written straight into the
@@ -240,14 +248,9 @@ pub fn publish_rollout(
     publisher: &Publisher<Svc, [u8], ()>,
     chunk: &proto::RolloutChunk,
 ) -> Result<usize, ShmError> {
-    let len = rollout_frame_len(chunk);
-    let sample = publisher
-        .loan_slice_uninit(len)
-        .map_err(|e| ShmError::from_debug("loan", e))?;
-    let mut sample = sample.write_from_fn(|_| 0u8);
-    write_rollout(chunk, sample.payload_mut());
-    sample.send().map_err(|e| ShmError::from_debug("send", e))?;
-    Ok(len)
+    publish_with(publisher, rollout_frame_len(chunk), |out| {
+        write_rollout(chunk, out)
+    })
 }
 
 /// The actor's shared-memory ports of one learner session.
