@@ -101,6 +101,12 @@ pub fn run(
         cfg.transport != LocalTransport::Inproc,
         "in-process actors run with Trainer::run"
     );
+    anyhow::ensure!(
+        cfg.actors <= actor::shm::MAX_ACTORS,
+        "--actors {}: one learner takes at most {} local actors (give each more --envs-per-actor)",
+        cfg.actors,
+        actor::shm::MAX_ACTORS
+    );
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .thread_name("fuzzynav-learner-io")

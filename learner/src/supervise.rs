@@ -213,3 +213,63 @@ fn watch(
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sh(script: &'static str) -> Box<Launch> {
+        Box::new(move |_, _| LaunchSpec {
+            program: "/bin/sh".into(),
+            args: vec!["-c".into(), script.into()],
+            env: vec![],
+        })
+    }
+
+    #[test]
+    fn a_child_that_dies_is_restarted_with_growing_delays() {
+        let cleaned = Arc::new(AtomicU64::new(0));
+        let c = cleaned.clone();
+        let mut s = Supervisor::start(
+            1,
+            sh("exit 3"),
+            Arc::new(AtomicBool::new(false)),
+            move |_| {
+                c.fetch_add(1, Ordering::Relaxed);
+            },
+        )
+        .unwrap();
+        let start = Instant::now();
+        while s.restarts() < 2 {
+            assert!(start.elapsed() < Duration::from_secs(10), "no restarts");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        // 0.25 s, then 0.5 s: two restarts cannot happen faster than the backoff allows.
+        assert!(
+            start.elapsed() >= FIRST_BACKOFF * 3,
+            "{:?}",
+            start.elapsed()
+        );
+        assert!(cleaned.load(Ordering::Relaxed) >= 2);
+        s.stop();
+    }
+
+    #[test]
+    fn stop_ends_every_child_and_a_stopped_run_restarts_nothing() {
+        let run_stop = Arc::new(AtomicBool::new(false));
+        let mut s = Supervisor::start(2, sh("sleep 30"), run_stop.clone(), |_| {}).unwrap();
+        let pids: Vec<u32> = s.pids().into_iter().flatten().collect();
+        assert_eq!(pids.len(), 2);
+        run_stop.store(true, Ordering::Relaxed);
+        let t = Instant::now();
+        s.stop();
+        assert!(
+            t.elapsed() < STOP_GRACE,
+            "SIGTERM should end `sleep` at once"
+        );
+        for pid in pids {
+            assert!(!std::path::Path::new(&format!("/proc/{pid}")).exists());
+        }
+        assert_eq!(s.restarts(), 0);
+    }
+}
