@@ -26,9 +26,8 @@ use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event, publish_subscribe};
 use tracing::warn;
 
-use proto::pb;
 use proto::shm::{
-    FrameKind, ShmNames, decode_frame, file_prefix, frame_len, rollout_frame_len, write_frame,
+    ShmNames, decode_policy, file_prefix, policy_frame_len, rollout_frame_len, write_policy,
     write_rollout,
 };
 
@@ -233,13 +232,15 @@ fn publish_with(
     Ok(len)
 }
 
-/// Publishes `msg` as one frame of `kind`; returns the frame's length (bytes).
-pub fn publish(
+/// Publishes a policy frame (version and blob), written straight into the loaned sample.
+pub fn publish_policy(
     publisher: &Publisher<Svc, [u8], ()>,
-    kind: FrameKind,
-    msg: &impl prost::Message,
+    version: u64,
+    blob: &[u8],
 ) -> Result<usize, ShmError> {
-    publish_with(publisher, frame_len(msg), |out| write_frame(kind, msg, out))
+    publish_with(publisher, policy_frame_len(blob.len()), |out| {
+        write_policy(version, blob, out)
+    })
 }
 
 /// Publishes `chunk` in the rollout layout of [`proto::shm`], written straight into the
@@ -325,14 +326,13 @@ impl Ports {
             .receive()
             .map_err(|e| ShmError::from_debug("receive policy", e))?
         {
-            match decode_frame::<pb::PolicyChunk>(FrameKind::Policy, sample.payload()) {
-                Ok(p) if p.index == 0 && p.count == 1 && p.data.len() as u64 == p.total_bytes => {
+            match decode_policy(sample.payload()) {
+                Ok((version, blob)) => {
                     newest = Some(PolicyUpdate {
-                        version: p.version,
-                        blob: Arc::new(p.data),
+                        version,
+                        blob: Arc::new(blob),
                     })
                 }
-                Ok(p) => warn!(version = p.version, "ignoring a partial policy frame"),
                 Err(e) => warn!(error = %e, "ignoring a bad policy frame"),
             }
         }

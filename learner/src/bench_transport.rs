@@ -65,6 +65,8 @@ pub struct EndToEnd {
     pub transport: String,
     /// Local actor processes.
     pub actors: usize,
+    /// Environments per actor (16 in all).
+    pub envs_per_actor: usize,
     /// Environment steps trained on.
     pub env_steps: u64,
     /// Updates.
@@ -303,9 +305,11 @@ fn end_to_end(
     steps: u64,
     actor_command: (std::path::PathBuf, Vec<String>),
 ) -> anyhow::Result<EndToEnd> {
+    // The same 16 environments and batch whatever the actor count: only parallelism changes.
     let mut trainer = Trainer::new(TrainConfig {
         env: 4,
         actors,
+        envs_per_actor: (16 / actors).max(1),
         transport,
         episodes: None,
         steps: Some(steps),
@@ -326,6 +330,7 @@ fn end_to_end(
         }
         .into(),
         actors,
+        envs_per_actor: trainer.config().envs_per_actor,
         env_steps: summary.last.env_steps,
         updates: summary.last.version,
         env_steps_per_second: summary.last.steps_per_second,

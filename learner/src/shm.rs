@@ -18,9 +18,10 @@ use iceoryx2::prelude::AllocationStrategy;
 use tracing::{debug, warn};
 
 use actor::PolicyUpdate;
-use actor::shm::{POLICY_SAMPLES, Services, ShmError, Svc, cleanup_dead_nodes, node, publish};
-use proto::pb;
-use proto::shm::{FrameKind, ShmNames, decode_rollout};
+use actor::shm::{
+    POLICY_SAMPLES, Services, ShmError, Svc, cleanup_dead_nodes, node, publish_policy,
+};
+use proto::shm::{ShmNames, decode_rollout};
 
 use crate::grpc::Hub;
 
@@ -112,14 +113,7 @@ impl ShmHub {
         let Some(ports) = guard.as_ref() else {
             return Ok(());
         };
-        let msg = pb::PolicyChunk {
-            version: update.version,
-            index: 0,
-            count: 1,
-            total_bytes: update.blob.len() as u64,
-            data: update.blob.to_vec(),
-        };
-        publish(&ports.publisher, FrameKind::Policy, &msg)?;
+        publish_policy(&ports.publisher, update.version, &update.blob)?;
         ports
             .notifier
             .notify()

@@ -10,9 +10,8 @@
 //! | 6–7 | [`FrameKind`] |
 //! | 8–15 | body length (bytes) |
 //!
-//! A policy's body is the [`crate::pb::PolicyChunk`] gRPC carries, holding the whole blob. A
-//! rollout's body is laid out for copying, not parsing — shared memory exists to avoid
-//! serialisation — as a 48-byte little-endian field block followed by the arrays of
+//! Bodies are laid out for copying, not parsing — shared memory exists to avoid
+//! serialisation. A policy's body is its version (u64) and the encoded blob. A rollout's is a 48-byte little-endian field block followed by the arrays of
 //! [`RolloutChunk`] in this order, each packed:
 //!
 //! | field block (u32 unless noted) | arrays |
@@ -50,7 +49,7 @@ pub const ROLLOUT_FIELDS_BYTES: usize = 48;
 pub enum FrameKind {
     /// A [`crate::pb::RolloutChunk`].
     Rollout = 1,
-    /// A [`crate::pb::PolicyChunk`] with the whole blob (index 0 of 1).
+    /// A policy: its version (u64) and the encoded blob.
     Policy = 2,
 }
 
@@ -79,7 +78,7 @@ pub enum FrameError {
         /// The kind field found.
         got: u16,
     },
-    /// The body is not the protobuf message.
+    /// The body does not hold what its header says.
     #[error("frame body: {0}")]
     Decode(String),
     /// The chunk decoded but is not a valid chunk.
@@ -98,25 +97,26 @@ impl FrameError {
     }
 }
 
-/// Length of the frame of `msg` (bytes).
-pub fn frame_len(msg: &impl Message) -> usize {
-    HEADER_BYTES + msg.encoded_len()
+/// Length of the policy frame of a `blob_len`-byte blob (bytes).
+pub fn policy_frame_len(blob_len: usize) -> usize {
+    HEADER_BYTES + 8 + blob_len
 }
 
-/// Writes the frame of `msg` into `out`, which must be exactly [`frame_len`] bytes.
-pub fn write_frame(kind: FrameKind, msg: &impl Message, out: &mut [u8]) {
-    debug_assert_eq!(out.len() - HEADER_BYTES, msg.encoded_len());
-    write_header(kind, out);
-    let mut buf = &mut out[HEADER_BYTES..];
-    msg.encode(&mut buf)
-        .expect("the buffer has exactly the encoded length");
+/// Writes the policy frame (version, then the blob) into `out`, exactly
+/// [`policy_frame_len`] bytes.
+pub fn write_policy(version: u64, blob: &[u8], out: &mut [u8]) {
+    write_header(FrameKind::Policy, out);
+    out[HEADER_BYTES..HEADER_BYTES + 8].copy_from_slice(&version.to_le_bytes());
+    out[HEADER_BYTES + 8..].copy_from_slice(blob);
 }
 
-/// The frame of `msg` as a new buffer.
-pub fn encode_frame(kind: FrameKind, msg: &impl Message) -> Vec<u8> {
-    let mut out = vec![0; frame_len(msg)];
-    write_frame(kind, msg, &mut out);
-    out
+/// Checks a policy frame; returns the version and a copy of the blob.
+pub fn decode_policy(bytes: &[u8]) -> Result<(u64, Vec<u8>), FrameError> {
+    let mut r = Reader {
+        bytes: body(FrameKind::Policy, bytes)?,
+    };
+    let version = r.u64()?;
+    Ok((version, r.bytes.to_vec()))
 }
 
 /// Checks the header of `bytes` (kind, version, length) and returns the body.
@@ -154,11 +154,6 @@ fn body(kind: FrameKind, bytes: &[u8]) -> Result<&[u8], FrameError> {
         });
     }
     Ok(&bytes[HEADER_BYTES..])
-}
-
-/// Checks the header of `bytes` and decodes its body as a `M` of kind `kind`.
-pub fn decode_frame<M: Message + Default>(kind: FrameKind, bytes: &[u8]) -> Result<M, FrameError> {
-    M::decode(body(kind, bytes)?).map_err(|e| FrameError::Decode(e.to_string()))
 }
 
 fn write_header(kind: FrameKind, out: &mut [u8]) {
@@ -410,7 +405,7 @@ mod tests {
     }
 
     #[test]
-    fn a_rollout_frame_round_trips_and_is_smaller_than_protobuf_floats_would_suggest() {
+    fn a_rollout_frame_round_trips() {
         let chunk = rollout();
         let mut out = vec![0; rollout_frame_len(&chunk)];
         write_rollout(&chunk, &mut out);
@@ -445,49 +440,42 @@ mod tests {
         assert_eq!(decode_rollout(&version).unwrap_err().reason(), "version");
     }
 
-    fn policy() -> pb::PolicyChunk {
-        pb::PolicyChunk {
-            version: 7,
-            index: 0,
-            count: 1,
-            total_bytes: 3,
-            data: vec![1, 2, 3],
-        }
+    fn policy_frame() -> Vec<u8> {
+        let blob = [1u8, 2, 3, 4, 5];
+        let mut out = vec![0; policy_frame_len(blob.len())];
+        write_policy(7, &blob, &mut out);
+        out
     }
 
     #[test]
-    fn a_frame_round_trips() {
-        let bytes = encode_frame(FrameKind::Policy, &policy());
+    fn a_policy_frame_round_trips() {
+        let bytes = policy_frame();
         assert_eq!(&bytes[..4], b"FZNV");
-        let back: pb::PolicyChunk = decode_frame(FrameKind::Policy, &bytes).unwrap();
-        assert_eq!(back, policy());
+        assert_eq!(decode_policy(&bytes).unwrap(), (7, vec![1, 2, 3, 4, 5]));
     }
 
     #[test]
     fn bad_frames_name_the_problem() {
-        let good = encode_frame(FrameKind::Policy, &policy());
-        let short = decode_frame::<pb::PolicyChunk>(FrameKind::Policy, &good[..10]);
-        assert!(matches!(short, Err(FrameError::Length { .. })));
-        let truncated = decode_frame::<pb::PolicyChunk>(FrameKind::Policy, &good[..good.len() - 1]);
-        assert!(matches!(truncated, Err(FrameError::Length { .. })));
+        let good = policy_frame();
+        assert!(matches!(
+            decode_policy(&good[..10]),
+            Err(FrameError::Length { .. })
+        ));
+        assert!(matches!(
+            decode_policy(&good[..good.len() - 1]),
+            Err(FrameError::Length { .. })
+        ));
         let mut magic = good.clone();
         magic[0] = b'X';
-        assert!(matches!(
-            decode_frame::<pb::PolicyChunk>(FrameKind::Policy, &magic),
-            Err(FrameError::Magic(_))
-        ));
+        assert!(matches!(decode_policy(&magic), Err(FrameError::Magic(_))));
         let mut version = good.clone();
         version[4] = 9;
-        let err = decode_frame::<pb::PolicyChunk>(FrameKind::Policy, &version).unwrap_err();
+        let err = decode_policy(&version).unwrap_err();
         assert_eq!(err, FrameError::Version(9));
         assert_eq!(err.reason(), "version");
-        let kind = decode_frame::<pb::RolloutChunk>(FrameKind::Rollout, &good);
-        assert!(matches!(kind, Err(FrameError::Kind { got: 2, .. })));
-        let mut body = good.clone();
-        body[HEADER_BYTES] = 0xFF;
         assert!(matches!(
-            decode_frame::<pb::PolicyChunk>(FrameKind::Policy, &body),
-            Err(FrameError::Decode(_))
+            decode_rollout(&good),
+            Err(FrameError::Kind { got: 2, .. })
         ));
     }
 }
