@@ -217,7 +217,8 @@ impl Services {
     }
 }
 
-/// Loans a `len`-byte sample, lets `write` fill it and sends it; returns `len`.
+/// Loans a `len`-byte sample, lets `write` fill it and sends it; returns how many
+/// subscribers received it.
 fn publish_with(
     publisher: &Publisher<Svc, [u8], ()>,
     len: usize,
@@ -228,11 +229,11 @@ fn publish_with(
         .map_err(|e| ShmError::from_debug("loan", e))?;
     let mut sample = sample.write_from_fn(|_| 0u8);
     write(sample.payload_mut());
-    sample.send().map_err(|e| ShmError::from_debug("send", e))?;
-    Ok(len)
+    sample.send().map_err(|e| ShmError::from_debug("send", e))
 }
 
-/// Publishes a policy frame (version and blob), written straight into the loaned sample.
+/// Publishes a policy frame (version and blob), written straight into the loaned sample;
+/// returns how many subscribers received it (0 is fine: history keeps it for late joiners).
 pub fn publish_policy(
     publisher: &Publisher<Svc, [u8], ()>,
     version: u64,
@@ -244,14 +245,22 @@ pub fn publish_policy(
 }
 
 /// Publishes `chunk` in the rollout layout of [`proto::shm`], written straight into the
-/// loaned sample.
+/// loaned sample; an error when no learner received it.
 pub fn publish_rollout(
     publisher: &Publisher<Svc, [u8], ()>,
     chunk: &proto::RolloutChunk,
 ) -> Result<usize, ShmError> {
-    publish_with(publisher, rollout_frame_len(chunk), |out| {
+    let recipients = publish_with(publisher, rollout_frame_len(chunk), |out| {
         write_rollout(chunk, out)
-    })
+    })?;
+    if recipients == 0 {
+        // Without a connected learner the sample is gone: say so, so the caller retries.
+        return Err(ShmError::from_debug(
+            "send",
+            "no learner received the chunk",
+        ));
+    }
+    Ok(recipients)
 }
 
 /// The actor's shared-memory ports of one learner session.
@@ -407,6 +416,7 @@ impl ShmTransport {
 impl Transport for ShmTransport {
     fn send(&mut self, chunk: proto::RolloutChunk) -> Result<(), TransportError> {
         let mut chunk = chunk;
+        let mut failing_since: Option<Instant> = None;
         loop {
             let reg = self.open_ports(rollout_frame_len(&chunk))?;
             let ports = self.ports.as_ref().expect("ports are open");
@@ -418,22 +428,25 @@ impl Transport for ShmTransport {
                     .notify()
                     .map_err(|e| ShmError::from_debug("notify", e))
             });
-            match sent {
-                Ok(_) => {
-                    self.sent_session = session;
-                    return Ok(());
-                }
-                Err(e) => {
-                    // The learner stopped reading: drop this session's ports and wait for
-                    // the control session to tell whether it is back.
-                    warn!(error = %e, "publishing a rollout failed");
-                    self.ports = None;
-                    if self.stopped.load(Ordering::Relaxed) {
-                        return Err(TransportError::Disconnected);
-                    }
-                    std::thread::sleep(Duration::from_millis(200));
-                }
+            let Err(e) = sent else {
+                self.sent_session = session;
+                return Ok(());
+            };
+            if self.stopped.load(Ordering::Relaxed) {
+                return Err(TransportError::Disconnected);
             }
+            // iceoryx2 may count no receiver for a moment while it updates a connection;
+            // the chunk was not delivered, so send it again. Only a learner that stays away
+            // costs the ports: drop them and let the control session say when it is back.
+            let since = *failing_since.get_or_insert_with(Instant::now);
+            if since.elapsed() < Duration::from_secs(1) {
+                std::thread::sleep(Duration::from_micros(500));
+                continue;
+            }
+            warn!(error = %e, "publishing a rollout keeps failing; reopening shared memory");
+            self.ports = None;
+            failing_since = None;
+            std::thread::sleep(Duration::from_millis(200));
         }
     }
 

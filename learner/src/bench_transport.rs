@@ -237,9 +237,12 @@ fn rollouts(kind: &str, chunks: usize, n: usize, h: usize) -> anyhow::Result<Rol
     }
     let start = Instant::now();
     for i in 0..chunks {
-        bench
-            .recv(Duration::from_secs(30))
-            .with_context(|| format!("chunk {i} of {chunks} did not arrive over {kind}"))?;
+        bench.recv(Duration::from_secs(30)).with_context(|| {
+            format!(
+                "chunk {i} of {chunks} did not arrive over {kind} (refused by reason: {:?})",
+                bench.hub.rejected()
+            )
+        })?;
     }
     let seconds = start.elapsed().as_secs_f64();
     sender
