@@ -4,10 +4,11 @@
 //!
 //! Each update: gather chunks until the batch holds `actors × envs_per_actor × horizon`
 //! transitions, from whichever actors sent them (sorted by actor id and sequence, so a
-//! seeded synchronous run over in-process actors is deterministic), drop chunks older than `max_policy_lag` versions (counted), normalise
-//! observations with the very normaliser snapshot the actor used, scale rewards, bootstrap
-//! values with the learner's critic (V(final observation) on truncation, 0 on termination),
-//! GAE, PPO epochs, then publish the next policy blob (weights + normaliser).
+//! seeded synchronous run over in-process actors is deterministic), drop chunks older than
+//! `max_policy_lag` versions (counted), normalise observations with the very normaliser
+//! snapshot the actor used, scale rewards, bootstrap values with the learner's critic
+//! (V(final observation) on truncation, 0 on termination), GAE, PPO epochs, then publish the
+//! next policy blob (weights + normaliser).
 
 use burn::module::Module;
 use burn::store::ModuleRecord;
@@ -43,7 +44,8 @@ pub struct TrainConfig {
     /// Network preset: `paper`, `cpu` or comma-separated widths.
     pub preset: String,
     /// Local actors (threads or processes, see `transport`); the batch is
-    /// `max(actors, 1) × envs_per_actor × horizon` transitions from any actors.
+    /// `max(actors, 1) × envs_per_actor × horizon` transitions from any actors. Default 1:
+    /// on two cores more actors do not raise env-steps/s (docs/transports.md).
     pub actors: usize,
     /// How `learner train` runs its local actors: `shm` (processes over iceoryx2 shared
     /// memory), `grpc` (processes over loopback gRPC) or `inproc` (threads in the learner:
