@@ -10,7 +10,9 @@
 //! ```
 //!
 //! Every actor registers over gRPC (loopback for local ones), which hands out ids, the run
-//! config and the shared-memory namespace. The server binds where `grpc` says — loopback
+//! config and the shared-memory namespace. The same server answers policy queries
+//! (`fuzzynav.v1.Policy`, always the newest policy), gRPC health and reflection; the token
+//! guards the `Learner` service only. The server binds where `grpc` says — loopback
 //! unless told otherwise — and with a token refuses every call without it.
 
 use std::net::SocketAddr;
@@ -29,6 +31,7 @@ use proto::RolloutChunk;
 use sim_core::{ACTION_DIM, STATE_DIM};
 
 use crate::grpc::{ACTOR_SILENCE, Hub, LearnerService, token_interceptor};
+use crate::policy_service::{PolicyService, standard_services};
 use crate::shm::{ShmHub, fresh_namespace};
 use crate::supervise::{LaunchSpec, Supervisor};
 use crate::train::{LocalTransport, RunSummary, Source};
@@ -49,6 +52,7 @@ pub struct ClusterOptions {
 
 struct HubSource {
     hub: Arc<Hub>,
+    policy: PolicyService,
     shm: Option<ShmHub>,
     chunks: mpsc::Receiver<RolloutChunk>,
     runtime: tokio::runtime::Handle,
@@ -61,6 +65,7 @@ impl Source for HubSource {
         // chunk from the future.
         let version = update.version;
         self.hub.publish(update.clone());
+        self.policy.publish(update.clone());
         if let Some(shm) = &self.shm
             && let Err(e) = shm.publish(&update)
         {
@@ -135,6 +140,11 @@ pub fn run(
         .with_context(|| format!("binding the gRPC server to {}", opts.grpc))?;
     let addr = listener.local_addr()?;
     let (shutdown, shutdown_rx) = tokio::sync::oneshot::channel::<()>();
+    let policy = PolicyService::start(cfg.seed).context("starting the policy service")?;
+    let (health, reflection) = runtime.block_on(standard_services(&[
+        "fuzzynav.v1.Learner",
+        "fuzzynav.v1.Policy",
+    ]))?;
     let server = {
         let svc = InterceptedService::new(
             LearnerService::new(hub.clone()).into_server(),
@@ -143,6 +153,9 @@ pub fn run(
         runtime.spawn(
             tonic::transport::Server::builder()
                 .add_service(svc)
+                .add_service(policy.clone().into_server())
+                .add_service(health)
+                .add_service(reflection)
                 .serve_with_incoming_shutdown(
                     tokio_stream::wrappers::TcpListenerStream::new(listener),
                     async {
@@ -212,6 +225,7 @@ pub fn run(
         .context("starting local actors")?;
     let mut source = HubSource {
         hub,
+        policy,
         shm,
         chunks,
         runtime: runtime.handle().clone(),

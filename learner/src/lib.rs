@@ -24,6 +24,7 @@ pub mod cluster;
 pub mod gae;
 pub mod grpc;
 pub mod metrics;
+pub mod policy_service;
 pub mod ppo;
 pub mod report;
 pub mod reward_scale;

@@ -33,6 +33,8 @@ enum Command {
     Render(RenderArgs),
     /// Measure training throughput and where the time goes (simulation, inference, update).
     Bench(BenchArgs),
+    /// Serve a trained policy over gRPC (`fuzzynav.v1.Policy`, health, reflection).
+    Serve(ServeArgs),
     /// Run an actor process for a learner (what `learner train` starts; see also `actor`).
     #[command(hide = true)]
     Actor(actor::cli::ActorArgs),
@@ -69,6 +71,22 @@ struct BenchArgs {
     /// Print JSON.
     #[arg(long)]
     json: bool,
+}
+
+#[derive(Args)]
+struct ServeArgs {
+    /// A policy blob, or a run directory holding `policy.blob`.
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Where to listen (loopback unless told otherwise; port 0: any free port).
+    #[arg(long, value_name = "ADDR", default_value = "127.0.0.1:50052")]
+    grpc: std::net::SocketAddr,
+    /// Serve Prometheus metrics at ADDR/metrics.
+    #[arg(long, value_name = "ADDR")]
+    metrics: Option<std::net::SocketAddr>,
+    /// Seed of sampled actions (requests with `sample: true`).
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
 }
 
 #[derive(Args)]
@@ -559,6 +577,60 @@ fn bench(args: BenchArgs) -> Result<()> {
     Ok(())
 }
 
+fn serve(args: ServeArgs) -> Result<()> {
+    use learner::policy_service::{PolicyService, standard_services};
+    init_logging("info");
+    if let Some(addr) = args.metrics {
+        learner::metrics::install(addr).with_context(|| format!("serving metrics on {addr}"))?;
+    }
+    let blob = if args.checkpoint.is_dir() {
+        args.checkpoint.join("policy.blob")
+    } else {
+        args.checkpoint.clone()
+    };
+    let bytes = std::fs::read(&blob).with_context(|| format!("reading {}", blob.display()))?;
+    let version = LoadedPolicy::from_blob(&bytes, &Device::default())
+        .with_context(|| format!("loading {}", blob.display()))?
+        .version;
+    let svc = PolicyService::start(args.seed).context("starting the inference thread")?;
+    svc.publish(actor::PolicyUpdate {
+        version,
+        blob: Arc::new(bytes),
+    });
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    runtime.block_on(async move {
+        let listener = tokio::net::TcpListener::bind(args.grpc)
+            .await
+            .with_context(|| format!("binding {}", args.grpc))?;
+        let addr = listener.local_addr()?;
+        let (health, reflection) = standard_services(&["fuzzynav.v1.Policy"]).await?;
+        println!(
+            "serving policy v{version} from {} on {addr}",
+            blob.display()
+        );
+        std::io::stdout().flush()?;
+        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
+        tonic::transport::Server::builder()
+            .add_service(health)
+            .add_service(reflection)
+            .add_service(svc.into_server())
+            .serve_with_incoming_shutdown(
+                tokio_stream::wrappers::TcpListenerStream::new(listener),
+                async move {
+                    tokio::select! {
+                        _ = tokio::signal::ctrl_c() => {}
+                        _ = term.recv() => {}
+                    }
+                },
+            )
+            .await?;
+        Ok(())
+    })
+}
+
 fn bench_transport(args: BenchTransportArgs) -> Result<()> {
     init_logging("warn");
     let cfg = learner::bench_transport::TransportBenchConfig {
@@ -682,6 +754,7 @@ fn actor(args: actor::cli::ActorArgs) -> Result<()> {
 fn main() -> Result<()> {
     match Cli::parse().command {
         Command::Actor(a) => actor(a),
+        Command::Serve(a) => serve(a),
         Command::Train(a) => train(*a),
         Command::Report(a) => report(a),
         Command::Render(a) => render(a),

@@ -2,7 +2,8 @@
 //! gRPC actor train one policy; an actor killed with SIGKILL is restarted and the learner
 //! keeps training; nothing of the run is left in /dev/shm afterwards; gRPC and shared-memory
 //! actors started by hand find a learner that was killed and started again; an actor without the token is refused; and
-//! `/metrics` parses and carries every metric the docs list.
+//! `/metrics` parses and carries every metric the docs list; the training learner answers
+//! policy queries with its newest policy.
 
 use std::collections::BTreeMap;
 use std::io::{Read, Write};
@@ -267,6 +268,26 @@ fn shm_and_grpc_actors_train_one_policy_and_a_killed_actor_is_replaced() {
                 .all(|(k, v)| now.get(k).is_some_and(|n| *n >= v + 3.0))
         },
     );
+
+    // The training learner answers policy queries with its newest policy.
+    let version_now = value(&parse(&scrape(metrics).unwrap()), "fuzzynav_policy_version") as u64;
+    let answered = tokio::runtime::Runtime::new().unwrap().block_on(async {
+        let mut client =
+            proto::pb::policy_client::PolicyClient::connect(format!("http://127.0.0.1:{grpc}"))
+                .await
+                .unwrap();
+        client
+            .act(proto::pb::ActRequest {
+                state: vec![0.5; 11],
+                robot_id: None,
+                sample: false,
+            })
+            .await
+            .unwrap()
+            .into_inner()
+    });
+    assert_eq!(answered.action.len(), 2);
+    assert!(answered.policy_version >= version_now, "{answered:?}");
 
     // SIGKILL one shared-memory actor (mid-chunk: they are always collecting or sending).
     let kids = children(learner_pid);

@@ -1,0 +1,273 @@
+//! The gRPC `fuzzynav.v1.Policy` service: a thin adapter from `Act` / `ActBatch` onto one
+//! inference thread that batches whatever requests are waiting into one forward pass.
+//!
+//! Requests queue for the inference thread; it takes the first, then every request already
+//! waiting (up to [`MAX_BATCH_ROWS`] states), runs one forward pass and answers each. No
+//! request waits for a batch to fill: under light load a request is answered alone; under
+//! load, requests that arrive during one forward pass form the next batch. Actions are the
+//! Gaussian's mean unless a request asks for a sample. The policy is whatever was published
+//! last — the newest during training, a pinned checkpoint for `learner serve` — and each
+//! answer names its version.
+
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::{Receiver, SyncSender, TrySendError, sync_channel};
+use std::sync::{Arc, Mutex};
+
+use rand::SeedableRng;
+use rand_distr::{Distribution, StandardNormal};
+use tokio::sync::oneshot;
+use tonic::{Request, Response, Status};
+use tracing::warn;
+
+use actor::{LoadedPolicy, PolicyUpdate};
+use policy::Device;
+use proto::pb;
+use sim_core::{ACTION_DIM, STATE_DIM};
+
+/// Most states one forward pass takes (and one `ActBatch` may send).
+pub const MAX_BATCH_ROWS: usize = 4096;
+
+/// Requests that may wait for the inference thread; more are refused with
+/// `RESOURCE_EXHAUSTED` rather than queued without bound.
+pub const QUEUE: usize = 4096;
+
+type Reply = oneshot::Sender<Result<(Vec<f32>, u64), Status>>;
+
+struct Job {
+    states: Vec<f32>,
+    sample: bool,
+    reply: Reply,
+}
+
+/// Counters of the inference thread.
+#[derive(Debug, Default)]
+pub struct ServeStats {
+    /// Forward passes run.
+    pub batches: AtomicU64,
+    /// States answered.
+    pub rows: AtomicU64,
+    /// The largest batch so far (states).
+    pub max_rows: AtomicU64,
+}
+
+/// The service; clone it into a tonic server.
+#[derive(Clone)]
+pub struct PolicyService {
+    jobs: SyncSender<Job>,
+    newest: Arc<Mutex<Option<PolicyUpdate>>>,
+    stats: Arc<ServeStats>,
+}
+
+impl PolicyService {
+    /// Starts the inference thread; `seed` seeds sampled actions.
+    pub fn start(seed: u64) -> std::io::Result<Self> {
+        let (jobs, rx) = sync_channel(QUEUE);
+        let newest = Arc::new(Mutex::new(None));
+        let stats = Arc::new(ServeStats::default());
+        {
+            let (newest, stats) = (newest.clone(), stats.clone());
+            std::thread::Builder::new()
+                .name("fuzzynav-policy".into())
+                .spawn(move || infer(rx, &newest, &stats, seed))?;
+        }
+        Ok(Self {
+            jobs,
+            newest,
+            stats,
+        })
+    }
+
+    /// Serves `update` from the next batch on.
+    pub fn publish(&self, update: PolicyUpdate) {
+        *self.newest.lock().expect("policy slot") = Some(update);
+    }
+
+    /// The inference thread's counters.
+    pub fn stats(&self) -> &ServeStats {
+        &self.stats
+    }
+
+    /// The tonic server of this service.
+    pub fn into_server(self) -> pb::policy_server::PolicyServer<Self> {
+        pb::policy_server::PolicyServer::new(self)
+            .max_decoding_message_size(crate::grpc::MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(crate::grpc::MAX_MESSAGE_BYTES)
+    }
+
+    async fn run(&self, states: Vec<f32>, sample: bool) -> Result<(Vec<f32>, u64), Status> {
+        let (reply, answer) = oneshot::channel();
+        match self.jobs.try_send(Job {
+            states,
+            sample,
+            reply,
+        }) {
+            Ok(()) => {}
+            Err(TrySendError::Full(_)) => {
+                return Err(Status::resource_exhausted(
+                    "the policy server is saturated; retry with backoff",
+                ));
+            }
+            Err(TrySendError::Disconnected(_)) => {
+                return Err(Status::unavailable("the policy server has stopped"));
+            }
+        }
+        answer
+            .await
+            .map_err(|_| Status::internal("the inference thread dropped the request"))?
+    }
+}
+
+/// Checks `states` holds `rows` finite states of [`STATE_DIM`] values.
+fn check_states(states: &[f32], rows: usize) -> Result<(), Status> {
+    if states.len() != rows * STATE_DIM {
+        return Err(Status::invalid_argument(format!(
+            "{} values for {rows} state(s): each state is the {STATE_DIM}-value S(k)",
+            states.len()
+        )));
+    }
+    if let Some(i) = states.iter().position(|v| !v.is_finite()) {
+        return Err(Status::invalid_argument(format!(
+            "value {} of state {} is not finite",
+            i % STATE_DIM,
+            i / STATE_DIM
+        )));
+    }
+    Ok(())
+}
+
+#[tonic::async_trait]
+impl pb::policy_server::Policy for PolicyService {
+    async fn act(&self, req: Request<pb::ActRequest>) -> Result<Response<pb::ActResponse>, Status> {
+        let req = req.into_inner();
+        check_states(&req.state, 1)?;
+        metrics::counter!("fuzzynav_policy_requests_total", "method" => "act").increment(1);
+        let (action, policy_version) = self.run(req.state, req.sample).await?;
+        Ok(Response::new(pb::ActResponse {
+            action,
+            policy_version,
+            robot_id: req.robot_id,
+        }))
+    }
+
+    async fn act_batch(
+        &self,
+        req: Request<pb::ActBatchRequest>,
+    ) -> Result<Response<pb::ActBatchResponse>, Status> {
+        let req = req.into_inner();
+        let rows = req.count as usize;
+        if rows == 0 || rows > MAX_BATCH_ROWS {
+            return Err(Status::invalid_argument(format!(
+                "count {rows}: send 1–{MAX_BATCH_ROWS} states per ActBatch"
+            )));
+        }
+        check_states(&req.states, rows)?;
+        metrics::counter!("fuzzynav_policy_requests_total", "method" => "act_batch").increment(1);
+        let (actions, policy_version) = self.run(req.states, req.sample).await?;
+        Ok(Response::new(pb::ActBatchResponse {
+            actions,
+            policy_version,
+        }))
+    }
+}
+
+/// The inference thread: load the newest policy, batch waiting jobs, answer them.
+fn infer(jobs: Receiver<Job>, newest: &Mutex<Option<PolicyUpdate>>, stats: &ServeStats, seed: u64) {
+    let device = Device::default();
+    let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(seed);
+    let mut loaded: Option<LoadedPolicy> = None;
+    while let Ok(first) = jobs.recv() {
+        let mut batch = vec![first];
+        let mut rows = batch[0].states.len() / STATE_DIM;
+        while rows < MAX_BATCH_ROWS {
+            match jobs.try_recv() {
+                Ok(job) => {
+                    rows += job.states.len() / STATE_DIM;
+                    batch.push(job);
+                }
+                Err(_) => break,
+            }
+        }
+        if let Some(update) = newest.lock().expect("policy slot").take() {
+            match LoadedPolicy::from_blob(&update.blob, &device) {
+                Ok(p) => loaded = Some(p),
+                Err(e) => warn!(error = %e, version = update.version, "cannot load a policy"),
+            }
+        }
+        let Some(policy) = &loaded else {
+            for job in batch {
+                let _ = job
+                    .reply
+                    .send(Err(Status::unavailable("no policy has been loaded yet")));
+            }
+            continue;
+        };
+        let states: Vec<f32> = batch
+            .iter()
+            .flat_map(|j| j.states.iter().copied())
+            .collect();
+        let means = policy.means(&states, &device);
+        stats.batches.fetch_add(1, Ordering::Relaxed);
+        stats.rows.fetch_add(rows as u64, Ordering::Relaxed);
+        stats.max_rows.fetch_max(rows as u64, Ordering::Relaxed);
+        metrics::histogram!("fuzzynav_policy_batch_rows").record(rows as f64);
+        let std: Vec<f32> = policy.log_std().iter().map(|l| l.exp()).collect();
+        let mut at = 0;
+        for job in batch {
+            let n = job.states.len() / STATE_DIM * ACTION_DIM;
+            let mut actions = means[at..at + n].to_vec();
+            at += n;
+            if job.sample {
+                for (k, a) in actions.iter_mut().enumerate() {
+                    let eps: f32 = StandardNormal.sample(&mut rng);
+                    *a += std[k % ACTION_DIM] * eps;
+                }
+            }
+            let _ = job.reply.send(Ok((actions, policy.version)));
+        }
+    }
+}
+
+/// The standard gRPC services beside fuzzynav's own: health (`SERVING` for each name in
+/// `services` and for the server as a whole) and reflection over the `fuzzynav.v1`
+/// descriptor set, so grpcurl, grpc_health_probe and clients in other languages need no
+/// code from this project.
+pub async fn standard_services(
+    services: &[&str],
+) -> anyhow::Result<(
+    tonic_health::pb::health_server::HealthServer<impl tonic_health::pb::health_server::Health>,
+    tonic_reflection::server::v1::ServerReflectionServer<
+        impl tonic_reflection::server::v1::ServerReflection,
+    >,
+)> {
+    let (reporter, health) = tonic_health::server::health_reporter();
+    for name in services.iter().copied().chain([""]) {
+        reporter
+            .set_service_status(name, tonic_health::ServingStatus::Serving)
+            .await;
+    }
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
+        .build_v1()?;
+    Ok((health, reflection))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn states_of_the_wrong_length_or_not_finite_are_refused() {
+        assert!(check_states(&[0.0; 11], 1).is_ok());
+        assert!(check_states(&[0.0; 22], 2).is_ok());
+        let short = check_states(&[0.0; 10], 1).unwrap_err();
+        assert_eq!(short.code(), tonic::Code::InvalidArgument);
+        let mut nan = [0.0; 22];
+        nan[13] = f32::NAN;
+        let err = check_states(&nan, 2).unwrap_err();
+        assert!(
+            err.message().contains("value 2 of state 1"),
+            "{}",
+            err.message()
+        );
+    }
+}

@@ -1,0 +1,256 @@
+//! `learner serve` over a real socket: gRPC health says SERVING, reflection lists
+//! `fuzzynav.v1.Policy`, `Act` answers what the library computes for the same state, bad
+//! states get INVALID_ARGUMENT, and concurrent clients are answered in shared forward passes.
+
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::TcpStream;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use actor::LoadedPolicy;
+use learner::{TrainConfig, Trainer};
+use proto::pb;
+use proto::pb::policy_client::PolicyClient;
+use tokio_stream::StreamExt;
+use tonic::transport::Channel;
+
+const BIN: &str = env!("CARGO_BIN_EXE_learner");
+
+struct Proc(Child);
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// A policy blob with non-trivial weights and normaliser (a fresh orthogonal init).
+fn blob(dir: &std::path::Path) -> (std::path::PathBuf, Vec<u8>) {
+    let bytes = Trainer::new(TrainConfig::default()).unwrap().policy_blob();
+    let path = dir.join("policy.blob");
+    std::fs::write(&path, &bytes).unwrap();
+    (path, bytes)
+}
+
+/// Starts `learner serve` on a free port; returns it and its address.
+fn serve(blob: &std::path::Path, metrics: u16) -> (Proc, String) {
+    let mut child = Command::new(BIN)
+        .args(["serve", "--grpc", "127.0.0.1:0"])
+        .args(["--metrics", &format!("127.0.0.1:{metrics}")])
+        .arg("--checkpoint")
+        .arg(blob)
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let addr = line
+        .trim()
+        .rsplit(' ')
+        .next()
+        .unwrap_or_else(|| panic!("no address in {line:?}"))
+        .to_string();
+    (Proc(child), format!("http://{addr}"))
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+fn scrape(port: u16) -> String {
+    let mut s = TcpStream::connect(("127.0.0.1", port)).unwrap();
+    write!(
+        s,
+        "GET /metrics HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n"
+    )
+    .unwrap();
+    let mut body = String::new();
+    s.read_to_string(&mut body).unwrap();
+    body
+}
+
+fn metric(text: &str, name: &str) -> f64 {
+    text.lines()
+        .find_map(|l| l.strip_prefix(name)?.strip_prefix(' ')?.parse().ok())
+        .unwrap_or(0.0)
+}
+
+fn state(k: usize) -> Vec<f32> {
+    (0..11)
+        .map(|i| ((i + 3 * k) % 7) as f32 * 0.3 - 0.5)
+        .collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_policy_service_answers_like_the_library_and_batches_under_load() {
+    let dir = tempfile::tempdir().unwrap();
+    let (path, bytes) = blob(dir.path());
+    let metrics = free_port();
+    let (_server, addr) = serve(&path, metrics);
+    let channel = Channel::from_shared(addr).unwrap().connect().await.unwrap();
+
+    // Health and reflection: what standard tools ask first.
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel.clone());
+    let status = health
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: "fuzzynav.v1.Policy".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .status;
+    assert_eq!(
+        status,
+        tonic_health::pb::health_check_response::ServingStatus::Serving as i32
+    );
+    use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
+    use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
+    use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
+    let mut reflection = ServerReflectionClient::new(channel.clone());
+    let request = tonic_reflection::pb::v1::ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(MessageRequest::ListServices(String::new())),
+    };
+    let mut answers = reflection
+        .server_reflection_info(tokio_stream::iter([request]))
+        .await
+        .unwrap()
+        .into_inner();
+    let answer = answers.next().await.unwrap().unwrap();
+    let Some(MessageResponse::ListServicesResponse(list)) = answer.message_response else {
+        panic!("not a service list: {answer:?}");
+    };
+    let names: Vec<_> = list.service.iter().map(|s| s.name.as_str()).collect();
+    assert!(names.contains(&"fuzzynav.v1.Policy"), "{names:?}");
+
+    // Act = the library's mean action for the same raw state.
+    let library = LoadedPolicy::from_blob(&bytes, &policy::Device::default()).unwrap();
+    let mut client = PolicyClient::new(channel.clone());
+    for k in 0..5 {
+        let s = state(k);
+        let got = client
+            .act(pb::ActRequest {
+                state: s.clone(),
+                robot_id: Some(7),
+                sample: false,
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        let want = library.means(&s, &policy::Device::default());
+        assert_eq!(got.robot_id, Some(7));
+        assert_eq!(got.policy_version, library.version);
+        assert_eq!(got.action.len(), 2);
+        for (g, w) in got.action.iter().zip(&want) {
+            assert!((g - w).abs() < 1e-5, "{:?} vs {want:?}", got.action);
+        }
+    }
+    // A sampled action differs from the mean; a batch answers row by row.
+    let sampled = client
+        .act(pb::ActRequest {
+            state: state(0),
+            robot_id: None,
+            sample: true,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_ne!(
+        sampled.action,
+        library.means(&state(0), &policy::Device::default())
+    );
+    let batch: Vec<f32> = (0..3).flat_map(state).collect();
+    let got = client
+        .act_batch(pb::ActBatchRequest {
+            states: batch.clone(),
+            count: 3,
+            sample: false,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let want = library.means(&batch, &policy::Device::default());
+    assert_eq!(got.actions.len(), 6);
+    for (g, w) in got.actions.iter().zip(&want) {
+        assert!((g - w).abs() < 1e-5);
+    }
+
+    // Bad states: INVALID_ARGUMENT, and the server stays up.
+    let short = client
+        .act(pb::ActRequest {
+            state: vec![0.0; 10],
+            robot_id: None,
+            sample: false,
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(short.code(), tonic::Code::InvalidArgument);
+    let mut nan = state(1);
+    nan[4] = f32::NAN;
+    let bad = client
+        .act(pb::ActRequest {
+            state: nan,
+            robot_id: None,
+            sample: false,
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(bad.code(), tonic::Code::InvalidArgument);
+    let mismatch = client
+        .act_batch(pb::ActBatchRequest {
+            states: vec![0.0; 22],
+            count: 3,
+            sample: false,
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(mismatch.code(), tonic::Code::InvalidArgument);
+
+    // Load: 64 clients × 25 requests at once (bounded in count and time); the inference
+    // thread answers them in fewer forward passes than requests.
+    let before = scrape(metrics);
+    let (rows0, batches0) = (
+        metric(&before, "fuzzynav_policy_batch_rows_sum"),
+        metric(&before, "fuzzynav_policy_batch_rows_count"),
+    );
+    let start = Instant::now();
+    let mut tasks = Vec::new();
+    for c in 0..64 {
+        let mut client = PolicyClient::new(channel.clone());
+        tasks.push(tokio::spawn(async move {
+            for k in 0..25 {
+                client
+                    .act(pb::ActRequest {
+                        state: state(c + k),
+                        robot_id: Some(c as u32),
+                        sample: false,
+                    })
+                    .await
+                    .unwrap();
+            }
+        }));
+    }
+    for t in tasks {
+        tokio::time::timeout(Duration::from_secs(60), t)
+            .await
+            .expect("the load test took over 60 s")
+            .unwrap();
+    }
+    assert!(start.elapsed() < Duration::from_secs(60));
+    let after = scrape(metrics);
+    let rows = metric(&after, "fuzzynav_policy_batch_rows_sum") - rows0;
+    let batches = metric(&after, "fuzzynav_policy_batch_rows_count") - batches0;
+    assert_eq!(rows, 1600.0, "every request answered once");
+    assert!(
+        batches < rows,
+        "{batches} forward passes for {rows} requests: no batching"
+    );
+}
