@@ -191,8 +191,10 @@ impl Hub {
             }
         };
         let mut s = self.state.lock().expect("hub");
+        // An actor gets its previous id back only if that id is still its own here: after
+        // a learner restart the old ids mean nothing and may belong to other actors.
         let id = match req.previous_actor_id {
-            Some(id) if s.actors.contains_key(&id) => id,
+            Some(id) if s.actors.get(&id).is_some_and(|a| a.name == req.name) => id,
             _ => {
                 let id = s.next_id;
                 s.next_id += 1;

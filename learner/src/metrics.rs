@@ -137,6 +137,14 @@ pub fn describe() {
         "fuzzynav_episode_return",
         "Undiscounted training-reward return of finished episodes."
     );
+    describe_counter!(
+        "fuzzynav_policy_requests_total",
+        "Policy queries answered, by method (act, act_batch)."
+    );
+    describe_histogram!(
+        "fuzzynav_policy_batch_rows",
+        "States answered per inference forward pass of the policy service."
+    );
 }
 
 /// Per-environment windows of the last [`WINDOW`] outcomes.

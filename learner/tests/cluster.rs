@@ -385,10 +385,12 @@ fn actors_find_a_restarted_learner_and_a_wrong_token_is_refused() {
     wait_for(
         m2,
         limit,
-        "the actor to reconnect to the new learner",
+        "both actors to reconnect to the new learner, each under its own id",
         |e| {
             value(e, "fuzzynav_rollouts_received_total{transport=\"grpc\"}") >= 2.0
+                && value(e, "fuzzynav_rollouts_received_total{transport=\"shm\"}") >= 2.0
                 && value(e, "fuzzynav_actors_connected{transport=\"grpc\"}") == 1.0
+                && value(e, "fuzzynav_actors_connected{transport=\"shm\"}") == 1.0
         },
     );
 }
