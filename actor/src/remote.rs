@@ -4,7 +4,9 @@
 //! The session runs on its own tokio runtime so the actor loop stays synchronous. When any
 //! call fails — the learner died, the network dropped — the session is torn down and
 //! retried with exponential backoff and full jitter, re-registering under the previous
-//! actor id (a restarted learner hands out a new one). While it is down, sends wait: the
+//! actor id (a restarted learner hands out a new one). Heartbeats carry the learner's
+//! session from `Register`: the gRPC channel reconnects by itself, and without it a learner
+//! restarted on the same address would answer an old actor's heartbeat as if it were live. While it is down, sends wait: the
 //! actor stops stepping instead of simulating with a policy nobody will train on.
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -408,6 +410,7 @@ async fn session(
         });
     });
     let actor_id = reg.actor_id;
+    let learner_session = reg.learner_session;
     let policies = async {
         if !cfg.subscribe {
             return std::future::pending().await;
@@ -437,6 +440,7 @@ async fn session(
                 actor_id,
                 policy_version: version,
                 env_steps_per_second: rate,
+                learner_session,
             });
             match tokio::time::timeout(2 * HEARTBEAT_EVERY, call).await {
                 Ok(r) => {

@@ -81,6 +81,16 @@ pub struct Hub {
     max_policy_lag: u64,
     run_config_toml: String,
     shm_namespace: Mutex<String>,
+    session: u64,
+}
+
+/// A random non-zero `u64` from the OS-seeded keys of std's hasher.
+fn random_session() -> u64 {
+    use std::hash::{BuildHasher, Hasher};
+    std::collections::hash_map::RandomState::new()
+        .build_hasher()
+        .finish()
+        .max(1)
 }
 
 impl Hub {
@@ -106,8 +116,15 @@ impl Hub {
             max_policy_lag,
             run_config_toml,
             shm_namespace: Mutex::default(),
+            session: random_session(),
         };
         (Arc::new(hub), rx)
+    }
+
+    /// This learner's session (`RegisterResponse.learner_session`): random per hub, so a
+    /// learner restarted on the same address never takes an old actor's heartbeat as live.
+    pub fn session(&self) -> u64 {
+        self.session
     }
 
     /// Announces the shared-memory namespace to actors that register from now on.
@@ -224,6 +241,7 @@ impl Hub {
             } else {
                 String::new()
             },
+            learner_session: self.session,
         })
     }
 
@@ -434,6 +452,12 @@ impl Learner for LearnerService {
         req: Request<pb::HeartbeatRequest>,
     ) -> Result<Response<pb::HeartbeatResponse>, Status> {
         let req = req.into_inner();
+        if req.learner_session != self.hub.session {
+            return Err(Status::not_found(format!(
+                "actor {} registered with another learner; register again",
+                req.actor_id
+            )));
+        }
         let mut s = self.hub.state.lock().expect("hub");
         let actor = s.actors.get_mut(&req.actor_id).ok_or_else(|| {
             Status::not_found(format!("actor {} is not registered", req.actor_id))

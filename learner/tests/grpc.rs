@@ -1,6 +1,7 @@
 //! The gRPC `Learner` service over a real socket: register, subscribe to policies, upload
 //! rollouts, and every bad chunk refused with the right reason and counted; a call without
-//! the token is refused with UNAUTHENTICATED.
+//! the token is refused with UNAUTHENTICATED; a heartbeat from another learner's session is
+//! refused with NOT_FOUND.
 
 use std::sync::Arc;
 
@@ -228,14 +229,41 @@ async fn the_learner_service_registers_streams_policies_and_validates_chunks() {
     assert_eq!(hub.accepted(), 1);
 
     // Heartbeat reports the newest version.
-    let hb = client
-        .heartbeat(authed(pb::HeartbeatRequest {
-            actor_id: 4,
-            policy_version: 4,
-            env_steps_per_second: 1.0,
+    let beat = pb::HeartbeatRequest {
+        actor_id: 4,
+        policy_version: 4,
+        env_steps_per_second: 1.0,
+        learner_session: reg.learner_session,
+    };
+    let hb = client.heartbeat(authed(beat)).await.unwrap().into_inner();
+    assert_eq!(hb.policy_version, 4);
+
+    // A learner restarted on the same address hands the old id to someone else: the old
+    // holder's heartbeat (whose channel reconnects by itself) names the old learner's
+    // session, so it is refused rather than taken as the new holder's.
+    let (restarted, _trainer_end) = Hub::new(8, 4, (11, 2), 1, "env = 4\n".into());
+    assert_ne!(restarted.session(), hub.session());
+    let mut other = LearnerClient::connect(serve(restarted).await)
+        .await
+        .unwrap();
+    let newcomer = other
+        .register(authed(pb::RegisterRequest {
+            format_version: FORMAT_VERSION,
+            name: "newcomer".into(),
+            env: Some(env),
+            previous_actor_id: None,
+            transport: "grpc".into(),
         }))
         .await
         .unwrap()
         .into_inner();
-    assert_eq!(hb.policy_version, 4);
+    assert_eq!(newcomer.actor_id, beat.actor_id);
+    let err = other.heartbeat(authed(beat)).await.unwrap_err();
+    assert_eq!(err.code(), tonic::Code::NotFound, "{err}");
+    assert!(err.message().contains("another learner"), "{err}");
+    let ok = pb::HeartbeatRequest {
+        learner_session: newcomer.learner_session,
+        ..beat
+    };
+    assert!(other.heartbeat(authed(ok)).await.is_ok());
 }

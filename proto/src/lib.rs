@@ -18,7 +18,7 @@ pub mod wire;
 pub use wire::pb;
 
 /// Version of the message layout; receivers refuse other versions.
-pub const FORMAT_VERSION: u32 = 1;
+pub const FORMAT_VERSION: u32 = 2;
 
 /// How an episode ended.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -250,7 +250,7 @@ mod tests {
     #[test]
     fn malformed_chunks_are_refused_with_a_reason() {
         let mut c = chunk();
-        c.format_version = 2;
+        c.format_version = FORMAT_VERSION + 1;
         assert_eq!(c.validate().unwrap_err().reason(), "version");
         let mut c = chunk();
         c.rewards.pop();
