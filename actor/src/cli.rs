@@ -49,7 +49,9 @@ pub struct ActorArgs {
     /// Environment 1–4.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=4))]
     pub env: u32,
-    /// Seed of the environments and of action sampling.
+    /// Base seed of the environments and of action sampling, mixed with the actor id the
+    /// learner assigns: replicas started with the same command (`docker compose --scale`,
+    /// a Kubernetes Deployment) still simulate different episodes.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
     /// Steps per environment per chunk (H).
@@ -197,7 +199,7 @@ pub fn run(args: ActorArgs, stop: Arc<AtomicBool>) -> Result<()> {
         env,
         envs: args.envs as usize,
         horizon: args.horizon as usize,
-        seed: args.seed,
+        seed: sim_core::derive_seed(args.seed, u64::from(reg.actor_id)),
         synchronous: reg.max_policy_lag == 0,
     };
     let mut actor = match ActorLoop::new(

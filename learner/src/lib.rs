@@ -18,6 +18,7 @@
 #![warn(missing_docs)]
 
 pub mod bench;
+pub mod bench_policy;
 pub mod bench_transport;
 pub mod checkpoint;
 pub mod cluster;

@@ -41,6 +41,9 @@ enum Command {
     /// Measure the transports: rollout throughput over shm and gRPC, policy-broadcast
     /// latency, end-to-end env-steps/s with several actor processes.
     BenchTransport(BenchTransportArgs),
+    /// Measure policy queries on loopback: `Act` latency p50/p99 and throughput from one
+    /// client and from many at once, and `ActBatch` at several batch sizes.
+    BenchPolicy(BenchPolicyArgs),
     /// Print the results table of a study directory (see scripts/study) as Markdown.
     Summarize {
         /// The study directory: env<E>-seed<S>/eval.json and baseline-env<E>.json.
@@ -112,6 +115,25 @@ struct BenchTransportArgs {
     /// Env steps per end-to-end run.
     #[arg(long, default_value_t = 40_960)]
     steps: u64,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args)]
+struct BenchPolicyArgs {
+    /// Network presets to serve (comma-separated: `cpu`, `paper` or widths like `128,128`).
+    #[arg(long, default_value = "cpu,paper", value_delimiter = ',')]
+    presets: Vec<String>,
+    /// Calls timed per measurement.
+    #[arg(long, default_value_t = 2000, value_parser = clap::value_parser!(u64).range(10..))]
+    requests: u64,
+    /// Clients calling `Act` at once in the concurrent measurement.
+    #[arg(long, default_value_t = 32, value_parser = clap::value_parser!(u64).range(1..=1024))]
+    clients: u64,
+    /// States per `ActBatch` call (comma-separated; one measurement each).
+    #[arg(long, default_value = "64,1024", value_delimiter = ',', value_parser = clap::value_parser!(u64).range(1..=4096))]
+    batch_sizes: Vec<u64>,
     /// Print JSON.
     #[arg(long)]
     json: bool,
@@ -631,6 +653,39 @@ fn serve(args: ServeArgs) -> Result<()> {
     })
 }
 
+fn bench_policy(args: BenchPolicyArgs) -> Result<()> {
+    init_logging("warn");
+    let r = learner::bench_policy::run(&learner::bench_policy::PolicyBenchConfig {
+        presets: args.presets,
+        requests: args.requests as usize,
+        clients: args.clients as usize,
+        batch_sizes: args.batch_sizes.iter().map(|&b| b as usize).collect(),
+    })?;
+    if args.json {
+        println!("{}", serde_json::to_string(&r)?);
+        return Ok(());
+    }
+    println!(
+        "policy queries on loopback ({} runtime threads):",
+        r.runtime_threads
+    );
+    for q in &r.results {
+        println!(
+            "  {:<5} {:<14} {:>3} client(s) × {:>4} state(s): p50 {:>8.1} µs  p99 {:>8.1} µs  {:>8.0} calls/s  {:>9.0} states/s  {:.1} rows/pass",
+            q.preset,
+            q.mode,
+            q.clients,
+            q.states_per_call,
+            q.latency_seconds_p50 * 1e6,
+            q.latency_seconds_p99 * 1e6,
+            q.calls_per_second,
+            q.states_per_second,
+            q.mean_batch_rows
+        );
+    }
+    Ok(())
+}
+
 fn bench_transport(args: BenchTransportArgs) -> Result<()> {
     init_logging("warn");
     let cfg = learner::bench_transport::TransportBenchConfig {
@@ -760,6 +815,7 @@ fn main() -> Result<()> {
         Command::Render(a) => render(a),
         Command::Bench(a) => bench(a),
         Command::BenchTransport(a) => bench_transport(a),
+        Command::BenchPolicy(a) => bench_policy(a),
         Command::Summarize { dir } => {
             print!("{}", learner::report::study_table(&dir)?);
             Ok(())

@@ -1,0 +1,110 @@
+# A training cluster on one host: the learner (with one local actor over shared memory inside
+# its container), remote actors over gRPC that scale (`--scale actor=4`), Prometheus with the
+# alert rules and Grafana with the dashboard provisioned.
+#
+#   docker compose -f deploy/docker-compose.yml up --build --scale actor=4
+#   open http://127.0.0.1:3000   (dashboard "fuzzynav training"; anonymous viewer access)
+#
+# Actors in their own containers talk gRPC, not shared memory: a container stands for a host
+# here (the same files run actors on other machines), and iceoryx2 across containers would
+# need one IPC namespace, one PID namespace, a shared /tmp/iceoryx2 and one UID — coupling
+# that undoes what separate containers are for. gRPC on a bridge network carries far more
+# than actors produce (docs/transports.md: ≈ 1 800 chunks/s against ≈ 2.5 per actor).
+# Shared memory is used where it pays, between the learner and its local actor in one container.
+#
+# Every port is published on loopback only. Set FUZZYNAV_TOKEN before exposing anything.
+
+x-image: &image
+  image: fuzzynav:latest
+  build:
+    context: ..
+    dockerfile: deploy/Dockerfile
+
+services:
+  learner:
+    <<: *image
+    init: true
+    restart: unless-stopped
+    # A restarted container continues its run from the checkpoint in the volume.
+    entrypoint: ["/bin/sh", "-c"]
+    command:
+      - >-
+        if [ -f /data/run/checkpoint/learner.json ];
+        then exec learner train --resume /data/run --grpc 0.0.0.0:50051 --metrics 0.0.0.0:9464 --quiet;
+        else exec learner train --config /etc/fuzzynav/run.toml --run-dir /data/run --grpc 0.0.0.0:50051 --metrics 0.0.0.0:9464 --quiet;
+        fi
+    environment:
+      FUZZYNAV_TOKEN: ${FUZZYNAV_TOKEN:-fuzzynav-local}
+      RUST_LOG: info
+    # iceoryx2 keeps rollouts and policies in /dev/shm; Docker's default is 64 MB.
+    shm_size: 1gb
+    volumes:
+      - runs:/data
+    ports:
+      - "127.0.0.1:50051:50051"   # gRPC: actors, policy queries, health, reflection
+      - "127.0.0.1:9464:9464"     # Prometheus metrics
+    stop_grace_period: 30s        # SIGTERM: checkpoint, stop the local actor
+
+  actor:
+    <<: *image
+    init: true
+    restart: unless-stopped
+    entrypoint: ["actor"]
+    # Replicas share this command; each mixes its seed with the id the learner assigns.
+    command:
+      - --learner
+      - http://learner:50051
+      - --transport
+      - grpc
+      - --env
+      - "4"
+      - --envs
+      - "16"
+      - --horizon
+      - "128"
+      - --seed
+      - "11"
+      - --metrics
+      - 0.0.0.0:9465
+    environment:
+      FUZZYNAV_TOKEN: ${FUZZYNAV_TOKEN:-fuzzynav-local}
+      RUST_LOG: info
+    depends_on:
+      - learner
+
+  prometheus:
+    image: prom/prometheus:v2.53.2
+    restart: unless-stopped
+    command:
+      - --config.file=/etc/prometheus/prometheus.yml
+      - --storage.tsdb.path=/prometheus
+      - --storage.tsdb.retention.time=30d
+    volumes:
+      - ./prometheus:/etc/prometheus:ro
+      - prometheus:/prometheus
+    ports:
+      - "127.0.0.1:9090:9090"
+    depends_on:
+      - learner
+
+  grafana:
+    image: grafana/grafana-oss:11.2.2
+    restart: unless-stopped
+    environment:
+      GF_AUTH_ANONYMOUS_ENABLED: "true"
+      GF_AUTH_ANONYMOUS_ORG_ROLE: Viewer
+      GF_SECURITY_ADMIN_PASSWORD: ${GRAFANA_ADMIN_PASSWORD:-admin}
+      GF_DASHBOARDS_DEFAULT_HOME_DASHBOARD_PATH: /etc/grafana/dashboards/fuzzynav.json
+    volumes:
+      - ./grafana/provisioning:/etc/grafana/provisioning:ro
+      - ./grafana/dashboards:/etc/grafana/dashboards:ro
+      - grafana:/var/lib/grafana
+    ports:
+      - "127.0.0.1:3000:3000"
+    depends_on:
+      - prometheus
+
+volumes:
+  runs:
+  prometheus:
+  grafana:
