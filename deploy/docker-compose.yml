@@ -7,8 +7,8 @@
 #
 # Actors in their own containers talk gRPC, not shared memory: a container stands for a host
 # here (the same files run actors on other machines), and iceoryx2 across containers would
-# need one IPC namespace, one PID namespace, a shared /tmp/iceoryx2 and one UID — coupling
-# that undoes what separate containers are for. gRPC on a bridge network carries far more
+# need one IPC namespace, a shared /tmp/iceoryx2 and one UID — coupling that undoes what
+# separate containers are for. gRPC on a bridge network carries far more
 # than actors produce (docs/transports.md: ≈ 1 800 chunks/s against ≈ 2.5 per actor).
 # Shared memory is used where it pays, between the learner and its local actor in one container.
 #
