@@ -6,31 +6,14 @@
 //! policy queries with its newest policy.
 
 use std::collections::BTreeMap;
-use std::io::{Read, Write};
-use std::net::{SocketAddr, TcpListener, TcpStream};
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
+mod common;
+use common::{Proc, free_port, scrape};
+
 const BIN: &str = env!("CARGO_BIN_EXE_learner");
-
-fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
-/// Kills the process when dropped, so a failing test leaves nothing running.
-struct Proc(Child);
-
-impl Drop for Proc {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
 
 fn learner(dir: &Path, grpc: u16, metrics: u16, actors: usize, extra: &[&str]) -> Proc {
     let mut cmd = Command::new(BIN);
@@ -64,22 +47,6 @@ fn actor_cmd(grpc: u16, transport: &str, token: Option<&str>) -> Command {
         cmd.args(["--token", t]);
     }
     cmd
-}
-
-/// GET /metrics; None while the server is not up.
-fn scrape(port: u16) -> Option<String> {
-    let addr: SocketAddr = format!("127.0.0.1:{port}").parse().unwrap();
-    let mut s = TcpStream::connect_timeout(&addr, Duration::from_millis(500)).ok()?;
-    s.set_read_timeout(Some(Duration::from_secs(5))).ok()?;
-    write!(
-        s,
-        "GET /metrics HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n\r\n"
-    )
-    .ok()?;
-    let mut body = String::new();
-    s.read_to_string(&mut body).ok()?;
-    let (head, body) = body.split_once("\r\n\r\n")?;
-    head.starts_with("HTTP/1.1 200").then(|| body.to_string())
 }
 
 /// A parsed exposition: series (name with labels) → value, and the names with HELP text.

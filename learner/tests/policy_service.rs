@@ -2,9 +2,8 @@
 //! `fuzzynav.v1.Policy`, `Act` answers what the library computes for the same state, bad
 //! states get INVALID_ARGUMENT, and concurrent clients are answered in shared forward passes.
 
-use std::io::{BufRead, BufReader, Read, Write};
-use std::net::TcpStream;
-use std::process::{Child, Command, Stdio};
+use std::io::{BufRead, BufReader};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use actor::LoadedPolicy;
@@ -14,16 +13,10 @@ use proto::pb::policy_client::PolicyClient;
 use tokio_stream::StreamExt;
 use tonic::transport::Channel;
 
+mod common;
+use common::{Proc, free_port};
+
 const BIN: &str = env!("CARGO_BIN_EXE_learner");
-
-struct Proc(Child);
-
-impl Drop for Proc {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
 
 /// A policy blob with non-trivial weights and normaliser (a fresh orthogonal init).
 fn blob(dir: &std::path::Path) -> (std::path::PathBuf, Vec<u8>) {
@@ -55,26 +48,6 @@ fn serve(blob: &std::path::Path, metrics: u16) -> (Proc, String) {
         .unwrap_or_else(|| panic!("no address in {line:?}"))
         .to_string();
     (Proc(child), format!("http://{addr}"))
-}
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
-fn scrape(port: u16) -> String {
-    let mut s = TcpStream::connect(("127.0.0.1", port)).unwrap();
-    write!(
-        s,
-        "GET /metrics HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n"
-    )
-    .unwrap();
-    let mut body = String::new();
-    s.read_to_string(&mut body).unwrap();
-    body
 }
 
 fn metric(text: &str, name: &str) -> f64 {
@@ -216,7 +189,7 @@ async fn the_policy_service_answers_like_the_library_and_batches_under_load() {
 
     // Load: 64 clients × 25 requests at once (bounded in count and time); the inference
     // thread answers them in fewer forward passes than requests.
-    let before = scrape(metrics);
+    let before = common::scrape(metrics).expect("/metrics answers");
     let (rows0, batches0) = (
         metric(&before, "fuzzynav_policy_batch_rows_sum"),
         metric(&before, "fuzzynav_policy_batch_rows_count"),
@@ -245,7 +218,7 @@ async fn the_policy_service_answers_like_the_library_and_batches_under_load() {
             .unwrap();
     }
     assert!(start.elapsed() < Duration::from_secs(60));
-    let after = scrape(metrics);
+    let after = common::scrape(metrics).expect("/metrics answers");
     let rows = metric(&after, "fuzzynav_policy_batch_rows_sum") - rows0;
     let batches = metric(&after, "fuzzynav_policy_batch_rows_count") - batches0;
     assert_eq!(rows, 1600.0, "every request answered once");
