@@ -172,12 +172,9 @@ pub fn run(cfg: &PolicyBenchConfig) -> anyhow::Result<PolicyBenchReport> {
         let server = runtime.spawn(
             tonic::transport::Server::builder()
                 .add_service(service.clone().into_server())
-                .serve_with_incoming_shutdown(
-                    tokio_stream::wrappers::TcpListenerStream::new(listener),
-                    async {
-                        let _ = stopped.await;
-                    },
-                ),
+                .serve_with_incoming_shutdown(crate::grpc::incoming(listener), async {
+                    let _ = stopped.await;
+                }),
         );
         let mut modes = vec![
             ("act", 1usize, 1usize, cfg.requests),

@@ -154,7 +154,7 @@ impl Bench {
         runtime.spawn(
             tonic::transport::Server::builder()
                 .add_service(svc)
-                .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener)),
+                .serve_with_incoming(crate::grpc::incoming(listener)),
         );
         Ok(Self {
             runtime,

@@ -156,12 +156,9 @@ pub fn run(
                 .add_service(policy.clone().into_server())
                 .add_service(health)
                 .add_service(reflection)
-                .serve_with_incoming_shutdown(
-                    tokio_stream::wrappers::TcpListenerStream::new(listener),
-                    async {
-                        let _ = shutdown_rx.await;
-                    },
-                ),
+                .serve_with_incoming_shutdown(crate::grpc::incoming(listener), async {
+                    let _ = shutdown_rx.await;
+                }),
         )
     };
     {

@@ -84,6 +84,14 @@ pub struct Hub {
     session: u64,
 }
 
+/// The accepted connections of `listener`, with `TCP_NODELAY`: without it, a response that
+/// the server writes in several pieces (headers, data, trailers) waits for the client's
+/// delayed ACK — a 40 ms stall per `ActBatch` answer on loopback, measured by
+/// `learner bench-policy`.
+pub fn incoming(listener: tokio::net::TcpListener) -> tonic::transport::server::TcpIncoming {
+    tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true))
+}
+
 /// A random non-zero `u64` from the OS-seeded keys of std's hasher.
 fn random_session() -> u64 {
     use std::hash::{BuildHasher, Hasher};

@@ -639,15 +639,12 @@ fn serve(args: ServeArgs) -> Result<()> {
             .add_service(health)
             .add_service(reflection)
             .add_service(svc.into_server())
-            .serve_with_incoming_shutdown(
-                tokio_stream::wrappers::TcpListenerStream::new(listener),
-                async move {
-                    tokio::select! {
-                        _ = tokio::signal::ctrl_c() => {}
-                        _ = term.recv() => {}
-                    }
-                },
-            )
+            .serve_with_incoming_shutdown(learner::grpc::incoming(listener), async move {
+                tokio::select! {
+                    _ = tokio::signal::ctrl_c() => {}
+                    _ = term.recv() => {}
+                }
+            })
             .await?;
         Ok(())
     })

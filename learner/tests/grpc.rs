@@ -24,7 +24,7 @@ async fn serve(hub: Arc<Hub>) -> String {
                 svc,
                 token_interceptor(Some(TOKEN.into())),
             ))
-            .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener))
+            .serve_with_incoming(learner::grpc::incoming(listener))
             .await
             .unwrap();
     });
