@@ -228,6 +228,10 @@ pub fn run(
         runtime: runtime.handle().clone(),
     };
     let result = trainer.run_on(&mut source, &stop, on_update);
+    // Nobody takes chunks from here on: refuse them (`learner_stopped`) instead of leaving
+    // the shared-memory thread — which shutdown joins — blocked on a full queue, and the
+    // local actors blocked in their publishes while the supervisor asks them to stop.
+    source.chunks.close();
     supervisor.stop();
     if let Some(mut shm) = source.shm.take() {
         shm.shutdown();

@@ -333,3 +333,241 @@ fn a_real_prometheus_scrapes_a_learner_and_answers_every_dashboard_query() {
         }
     }
 }
+
+/// A YAML file (or `-`: stdin `input`) as JSON, read by PyYAML in the test tools' Python
+/// (kubernetes-validate depends on it). Multi-document files give an array.
+fn yaml(path: &str, input: Option<&str>) -> serde_json::Value {
+    let mut c = tool(
+        "python3",
+        "a Python with PyYAML (scripts/test's virtualenv)",
+    );
+    c.args([
+        "-c",
+        "import sys, json, yaml\n\
+         src = sys.stdin if sys.argv[1] == '-' else open(sys.argv[1])\n\
+         json.dump(list(yaml.safe_load_all(src)), sys.stdout)",
+        path,
+    ])
+    .stdin(Stdio::piped())
+    .stdout(Stdio::piped())
+    .stderr(Stdio::piped());
+    let mut child = c.spawn().unwrap();
+    {
+        let mut stdin = child.stdin.take().unwrap();
+        std::io::Write::write_all(&mut stdin, input.unwrap_or("").as_bytes()).unwrap();
+    }
+    let out = child.wait_with_output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+fn strings(v: &serde_json::Value) -> Vec<String> {
+    v.as_array()
+        .into_iter()
+        .flatten()
+        .map(|s| s.as_str().unwrap().to_string())
+        .collect()
+}
+
+/// Where the containers' names point when their commands run on this host.
+struct HostMap {
+    rewrites: Vec<(String, String)>,
+    path: std::ffi::OsString,
+}
+
+impl HostMap {
+    fn apply(&self, s: &str) -> String {
+        self.rewrites
+            .iter()
+            .fold(s.to_string(), |s, (from, to)| s.replace(from, to))
+    }
+
+    /// `program args…` as a process here, in `cwd`, with `env`.
+    fn command(&self, argv: &[String], env: &[(String, String)], cwd: &Path) -> Command {
+        let mut argv: Vec<String> = argv.iter().map(|a| self.apply(a)).collect();
+        // The image's `actor` is `actor::cli::run`, as `learner actor` is; a test of this
+        // package can only name this package's binary.
+        if argv[0] == "actor" {
+            argv.splice(0..1, [BIN.to_string(), "actor".to_string()]);
+        }
+        let mut c = Command::new(&argv[0]);
+        c.args(&argv[1..])
+            .current_dir(cwd)
+            .env("PATH", &self.path)
+            .env_remove("FUZZYNAV_TOKEN")
+            .envs(env.iter().map(|(k, v)| (k, v)))
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::null());
+        c
+    }
+}
+
+fn wait_for_metrics(port: u16, what: &str, done: impl Fn(&str) -> bool) -> String {
+    let start = Instant::now();
+    let mut last = String::new();
+    while start.elapsed() < Duration::from_secs(120) {
+        if let Some(text) = common::scrape(port) {
+            if done(&text) {
+                return text;
+            }
+            last = text;
+        }
+        std::thread::sleep(Duration::from_millis(300));
+    }
+    panic!("timed out waiting for {what}; last scrape:\n{last}");
+}
+
+fn metric(text: &str, series: &str) -> f64 {
+    text.lines()
+        .find_map(|l| l.strip_prefix(series)?.strip_prefix(' ')?.parse().ok())
+        .unwrap_or(0.0)
+}
+
+/// The commands the compose file and the Kubernetes manifests give the learner and the
+/// actors, run as processes on this host (no Docker engine here): container paths and
+/// service names are mapped onto a temporary directory and loopback ports, nothing else is
+/// changed. The learner trains the shipped run with its local shared-memory actor, two
+/// compose actor replicas and one Kubernetes actor join over gRPC with the token, and a
+/// learner restarted with the same command continues the run from its checkpoint.
+#[test]
+fn the_compose_and_kubernetes_commands_run_a_training_cluster() {
+    let (grpc, metrics) = (free_port(), free_port());
+    let data = tempfile::tempdir().unwrap();
+    let bin_dir = Path::new(BIN).parent().unwrap();
+    let mut path = std::ffi::OsString::from(bin_dir);
+    path.push(":/usr/bin:/bin");
+    let map = HostMap {
+        rewrites: vec![
+            ("0.0.0.0:50051".into(), format!("127.0.0.1:{grpc}")),
+            ("0.0.0.0:9464".into(), format!("127.0.0.1:{metrics}")),
+            (
+                "http://learner:50051".into(),
+                format!("http://127.0.0.1:{grpc}"),
+            ),
+            (
+                "http://fuzzynav-learner:50051".into(),
+                format!("http://127.0.0.1:{grpc}"),
+            ),
+            // Every actor replica's metrics would bind the same port: give none here.
+            ("0.0.0.0:9465".into(), "127.0.0.1:0".into()),
+            (
+                "/etc/fuzzynav/run.toml".into(),
+                deploy("run.toml").display().to_string(),
+            ),
+            ("/data".into(), data.path().display().to_string()),
+            ("$(POD_NAME)".into(), "fuzzynav-actor-0".into()),
+        ],
+        path,
+    };
+
+    let mut c = tool("docker-compose", "Debian's `docker-compose` package");
+    c.arg("-f").arg(deploy("docker-compose.yml")).arg("config");
+    let compose = yaml("-", Some(&check(c)))[0].clone();
+    let service = |name: &str| {
+        let s = &compose["services"][name];
+        let argv: Vec<String> = strings(&s["entrypoint"])
+            .into_iter()
+            .chain(strings(&s["command"]))
+            .collect();
+        let env: Vec<(String, String)> = s["environment"]
+            .as_object()
+            .unwrap()
+            .iter()
+            .filter(|(k, _)| *k != "RUST_LOG")
+            .map(|(k, v)| (k.clone(), v.as_str().unwrap().to_string()))
+            .collect();
+        (argv, env)
+    };
+    let (learner_argv, learner_env) = service("learner");
+    let (actor_argv, actor_env) = service("actor");
+    let token = learner_env
+        .iter()
+        .find(|(k, _)| k == "FUZZYNAV_TOKEN")
+        .expect("the compose learner sets a token")
+        .1
+        .clone();
+
+    let manifests = yaml(deploy("k8s/actor.yaml").to_str().unwrap(), None);
+    let container = &manifests[0]["spec"]["template"]["spec"]["containers"][0];
+    let k8s_actor: Vec<String> = strings(&container["command"])
+        .into_iter()
+        .chain(strings(&container["args"]))
+        .collect();
+    let manifests = yaml(deploy("k8s/learner.yaml").to_str().unwrap(), None);
+    let deployment = manifests
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|m| m["kind"] == "Deployment")
+        .unwrap();
+    let container = &deployment["spec"]["template"]["spec"]["containers"][0];
+    let k8s_learner: Vec<String> = strings(&container["command"])
+        .into_iter()
+        .chain(strings(&container["args"]))
+        .collect();
+    let token_env = vec![("FUZZYNAV_TOKEN".to_string(), token.clone())];
+
+    let mut learner = Proc(
+        map.command(&learner_argv, &learner_env, data.path())
+            .spawn()
+            .unwrap(),
+    );
+    let _actors: Vec<Proc> = (0..2)
+        .map(|_| {
+            Proc(
+                map.command(&actor_argv, &actor_env, data.path())
+                    .spawn()
+                    .unwrap(),
+            )
+        })
+        .chain(std::iter::once(Proc(
+            map.command(&k8s_actor, &token_env, data.path())
+                .spawn()
+                .unwrap(),
+        )))
+        .collect();
+    let text = wait_for_metrics(
+        metrics,
+        "three gRPC actors and the local one training",
+        |t| {
+            metric(t, "fuzzynav_actors_connected{transport=\"grpc\"}") == 3.0
+                && metric(t, "fuzzynav_actors_connected{transport=\"shm\"}") == 1.0
+                && metric(t, "fuzzynav_rollouts_received_total{transport=\"grpc\"}") >= 3.0
+                && metric(t, "fuzzynav_rollouts_received_total{transport=\"shm\"}") >= 1.0
+                && metric(t, "fuzzynav_policy_version") >= 3.0
+        },
+    );
+    assert_eq!(
+        metric(&text, "fuzzynav_rollouts_rejected_total{reason=\"shape\"}"),
+        0.0
+    );
+
+    // `docker compose stop` / a rescheduled pod: SIGTERM, then the Kubernetes learner's
+    // command on the same run directory takes the resume branch and continues the run.
+    // SAFETY: kill(2) on the learner process this test started.
+    assert_eq!(
+        unsafe { libc::kill(learner.0.id() as libc::pid_t, libc::SIGTERM) },
+        0
+    );
+    assert!(learner.0.wait().unwrap().success());
+    let stopped_at: u64 = serde_json::from_str::<serde_json::Value>(
+        &std::fs::read_to_string(data.path().join("run/checkpoint/learner.json")).unwrap(),
+    )
+    .unwrap()["version"]
+        .as_u64()
+        .expect("the checkpoint names its policy version");
+    assert!(stopped_at >= 3, "checkpoint at v{stopped_at}");
+    let _learner = Proc(
+        map.command(&k8s_learner, &token_env, data.path())
+            .spawn()
+            .unwrap(),
+    );
+    wait_for_metrics(metrics, "the restarted learner to continue the run", |t| {
+        metric(t, "fuzzynav_policy_version") >= (stopped_at + 2) as f64
+            && metric(t, "fuzzynav_actors_connected{transport=\"grpc\"}") == 3.0
+    });
+}

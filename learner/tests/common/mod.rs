@@ -5,15 +5,23 @@
 use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpListener, TcpStream};
 use std::process::Child;
+use std::sync::atomic::{AtomicU16, Ordering};
 use std::time::Duration;
 
-/// A loopback port nothing listens on right now.
+/// A loopback port nothing listens on right now, below the kernel's ephemeral range
+/// (32768–60999 by default): a port handed out by `bind(…:0)` can be taken again by any
+/// outgoing connection or port-0 listener — a scrape, an actor's gRPC channel — before the
+/// process it was meant for binds it. Ports here are handed out once per test process.
 pub fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
+    static NEXT: AtomicU16 = AtomicU16::new(0);
+    // Test binaries run one at a time, but a stale process of an earlier run may hold some.
+    let offset = (std::process::id() % 480) as u16 * 25;
+    loop {
+        let port = 20_000 + (offset + NEXT.fetch_add(1, Ordering::Relaxed)) % 12_000;
+        if TcpListener::bind(("127.0.0.1", port)).is_ok() {
+            return port;
+        }
+    }
 }
 
 /// Kills the process when dropped, so a failing test leaves nothing running.
