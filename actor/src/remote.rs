@@ -6,8 +6,9 @@
 //! retried with exponential backoff and full jitter, re-registering under the previous
 //! actor id (a restarted learner hands out a new one). Heartbeats carry the learner's
 //! session from `Register`: the gRPC channel reconnects by itself, and without it a learner
-//! restarted on the same address would answer an old actor's heartbeat as if it were live. While it is down, sends wait: the
-//! actor stops stepping instead of simulating with a policy nobody will train on.
+//! restarted on the same address would answer an old actor's heartbeat as if it were live.
+//! While it is down, sends wait: the actor stops stepping instead of simulating with a
+//! policy nobody will train on.
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};

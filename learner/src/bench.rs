@@ -165,6 +165,15 @@ pub fn throughput(
     })
 }
 
+/// The `q` quantile (0–1) of sorted `xs`, by nearest rank; 0 for none.
+pub fn quantile(xs: &[f64], q: f64) -> f64 {
+    if xs.is_empty() {
+        return 0.0;
+    }
+    let i = ((xs.len() as f64 * q).ceil() as usize).clamp(1, xs.len()) - 1;
+    xs[i]
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

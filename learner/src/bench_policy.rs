@@ -15,6 +15,7 @@ use proto::pb;
 use proto::pb::policy_client::PolicyClient;
 use sim_core::STATE_DIM;
 
+use crate::bench::quantile;
 use crate::policy_service::PolicyService;
 use crate::train::{TrainConfig, Trainer};
 
@@ -65,15 +66,6 @@ pub struct PolicyBenchReport {
     pub results: Vec<QueryLatency>,
 }
 
-/// The `q` quantile of sorted `xs` (nearest rank).
-fn quantile(xs: &[f64], q: f64) -> f64 {
-    if xs.is_empty() {
-        return 0.0;
-    }
-    let i = ((xs.len() as f64 * q).ceil() as usize).clamp(1, xs.len()) - 1;
-    xs[i]
-}
-
 /// A state S(k) within the simulator's ranges (four sector distances, pose and goal terms).
 fn state(i: usize) -> Vec<f32> {
     (0..STATE_DIM)
@@ -88,26 +80,26 @@ async fn timed_calls(
 ) -> anyhow::Result<Vec<f64>> {
     let mut latencies = Vec::with_capacity(calls);
     for i in 0..calls {
-        let t = Instant::now();
+        // The request is built before the clock starts: only the call is timed.
         if states_per_call == 1 {
-            client
-                .act(pb::ActRequest {
-                    state: state(i),
-                    robot_id: Some(i as u32),
-                    sample: false,
-                })
-                .await?;
+            let req = pb::ActRequest {
+                state: state(i),
+                robot_id: Some(i as u32),
+                sample: false,
+            };
+            let t = Instant::now();
+            client.act(req).await?;
+            latencies.push(t.elapsed().as_secs_f64());
         } else {
-            let states = (0..states_per_call).flat_map(|k| state(i + k)).collect();
-            client
-                .act_batch(pb::ActBatchRequest {
-                    states,
-                    count: states_per_call as u32,
-                    sample: false,
-                })
-                .await?;
+            let req = pb::ActBatchRequest {
+                states: (0..states_per_call).flat_map(|k| state(i + k)).collect(),
+                count: states_per_call as u32,
+                sample: false,
+            };
+            let t = Instant::now();
+            client.act_batch(req).await?;
+            latencies.push(t.elapsed().as_secs_f64());
         }
-        latencies.push(t.elapsed().as_secs_f64());
     }
     Ok(latencies)
 }

@@ -204,7 +204,7 @@ impl Bench {
 
 fn median(xs: &mut [f64]) -> f64 {
     xs.sort_by(f64::total_cmp);
-    xs[xs.len() / 2]
+    crate::bench::quantile(xs, 0.5)
 }
 
 /// Sends `chunks` chunks of N × H through `kind` and times their arrival in the queue.
