@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 use std::time::Instant;
 
-use policy::{Actor, Device, ObsNormalizer, PolicyBlob, PolicyError, gaussian};
+use policy::{Actor, Device, Encoding, ObsNormalizer, PolicyBlob, PolicyError, gaussian};
 use proto::{EpisodeOutcome, EpisodeReport, FORMAT_VERSION, RolloutChunk};
 use sim_core::{
     ACTION_DIM, ConfigError, EnvKind, Outcome, RewardModel, STATE_DIM, StepBatch, VecEnv,
@@ -36,11 +36,14 @@ pub struct ActorConfig {
     pub synchronous: bool,
 }
 
-/// A policy ready for inference: actor network on a non-autodiff device and its normaliser.
+/// A policy ready for inference: actor network on a non-autodiff device, its input encoding
+/// and its normaliser.
 pub struct LoadedPolicy {
     /// The network.
     pub actor: Actor,
-    /// Its observation normaliser.
+    /// The features it reads, computed from the state.
+    pub encoding: Encoding,
+    /// The normaliser of those features.
     pub normalizer: ObsNormalizer,
     /// Its version.
     pub version: u64,
@@ -51,6 +54,13 @@ impl LoadedPolicy {
     /// Decodes and loads an encoded blob onto `device`.
     pub fn from_blob(bytes: &[u8], device: &Device) -> Result<Self, PolicyError> {
         let blob = PolicyBlob::decode(bytes)?;
+        if blob.header.obs_dim != STATE_DIM || blob.header.action_dim != ACTION_DIM {
+            return Err(PolicyError::Shape(format!(
+                "the policy reads {} values and acts in {}; fuzzynav's state has {STATE_DIM} \
+                 and its action {ACTION_DIM}",
+                blob.header.obs_dim, blob.header.action_dim
+            )));
+        }
         let actor = blob.actor(device)?;
         let log_std = actor
             .log_std()
@@ -59,18 +69,21 @@ impl LoadedPolicy {
             .map_err(|e| PolicyError::Record(format!("{e:?}")))?;
         Ok(Self {
             actor,
+            encoding: blob.header.encoding,
             normalizer: blob.header.normalizer,
             version: blob.header.version,
             log_std,
         })
     }
 
-    /// Action means for raw observations [n, 11] (normalised here), [n, 2].
+    /// Action means for raw states [n, 11] (encoded and normalised here), [n, 2].
     pub fn means(&self, raw: &[f32], device: &Device) -> Vec<f32> {
         let n = raw.len() / STATE_DIM;
-        let mut norm = vec![0.0; raw.len()];
-        self.normalizer.normalize(raw, &mut norm);
-        let obs = Tensor::<2>::from_data(TensorData::new(norm, [n, STATE_DIM]), device);
+        let features = self.encoding.encode(raw, STATE_DIM);
+        let mut norm = vec![0.0; features.len()];
+        self.normalizer.normalize(&features, &mut norm);
+        let width = self.encoding.width(STATE_DIM);
+        let obs = Tensor::<2>::from_data(TensorData::new(norm, [n, width]), device);
         self.actor
             .forward(obs)
             .into_data()

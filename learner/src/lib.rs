@@ -3,7 +3,8 @@
 //! PPO as SPEC §10 describes it ([`ppo`], [`gae`], [`reward_scale`]), batch assembly from
 //! many actors with a staleness bound, training runs that write a run directory
 //! ([`train`]), exact checkpoints ([`checkpoint`]), the paper's training figures
-//! ([`report`]), the throughput benchmark ([`bench`]), and the distributed side: the gRPC
+//! ([`report`]), hyperparameter sweeps over seeds ([`sweep`]), the throughput benchmark
+//! ([`bench`]), and the distributed side: the gRPC
 //! `Learner` service ([`grpc`]), iceoryx2 shared memory ([`shm`]), supervised actor
 //! processes ([`supervise`]) tied together by [`cluster`], with Prometheus metrics
 //! ([`metrics`]). The `learner` binary's `train` spawns and supervises actors and shows
@@ -31,6 +32,7 @@ pub mod report;
 pub mod reward_scale;
 pub mod shm;
 pub mod supervise;
+pub mod sweep;
 pub mod train;
 
 pub use checkpoint::{CHECKPOINT_VERSION, Checkpoint, CheckpointError, LearnerState};

@@ -44,11 +44,30 @@ enum Command {
     /// Measure policy queries on loopback: `Act` latency p50/p99 and throughput from one
     /// client and from many at once, and `ActBatch` at several batch sizes.
     BenchPolicy(BenchPolicyArgs),
+    /// Run a hyperparameter sweep: every trial of a sweep file (grid × random draws ×
+    /// variants × seeds) trained and tested as parallel processes; finished trials are
+    /// skipped when restarted. Writes results.csv/.json, summary.md and curves.png.
+    Sweep(SweepArgs),
     /// Print the results table of a study directory (see scripts/study) as Markdown.
     Summarize {
         /// The study directory: env<E>-seed<S>/eval.json and baseline-env<E>.json.
         dir: PathBuf,
     },
+}
+
+#[derive(Args)]
+struct SweepArgs {
+    /// The sweep file (TOML; see docs/learner.md).
+    file: PathBuf,
+    /// Output directory (default: runs/sweeps/<file stem>).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Trials at once (default: the file's `jobs`, else the machine's cores).
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..=256))]
+    jobs: Option<u64>,
+    /// List the trials and check their configs; run nothing.
+    #[arg(long)]
+    plan: bool,
 }
 
 #[derive(Args)]
@@ -193,6 +212,10 @@ struct TrainArgs {
     /// Network preset: `cpu`, `paper` or widths like `128,128`.
     #[arg(long)]
     preset: Option<String>,
+    /// The network's input features: `egocentric` (the state plus the goal in the robot's
+    /// frame) or `raw` (the 11 values alone).
+    #[arg(long)]
+    encoding: Option<policy::Encoding>,
     /// Local actors (processes, or threads with --transport inproc).
     #[arg(long)]
     actors: Option<usize>,
@@ -298,6 +321,7 @@ fn resolve(args: &TrainArgs) -> Result<TrainConfig> {
     }
     set!(
         preset,
+        encoding,
         actors,
         envs_per_actor,
         horizon,
@@ -325,6 +349,7 @@ fn start(args: &TrainArgs) -> Result<(Trainer, PathBuf)> {
             ("--alpha", args.alpha.is_some()),
             ("--fuzzy", args.fuzzy.is_some()),
             ("--preset", args.preset.is_some()),
+            ("--encoding", args.encoding.is_some()),
             ("--actors", args.actors.is_some()),
             ("--transport", args.transport.is_some()),
             ("--max-policy-lag", args.max_policy_lag.is_some()),
@@ -803,8 +828,55 @@ fn actor(args: actor::cli::ActorArgs) -> Result<()> {
     actor::cli::run(args, stop)
 }
 
+fn sweep(args: SweepArgs) -> Result<()> {
+    use learner::sweep::{self, RunOptions, SweepFile};
+    let file = SweepFile::load(&args.file)?;
+    let trials = file.trials()?;
+    if args.plan {
+        for t in &trials {
+            println!("{}  {}, seed {}", t.id, t.setting, t.seed);
+        }
+        println!("{} trials", trials.len());
+        return Ok(());
+    }
+    let out = args.out.unwrap_or_else(|| {
+        let stem = args
+            .file
+            .file_stem()
+            .map_or("sweep".into(), |s| s.to_string_lossy());
+        PathBuf::from("runs/sweeps").join(stem.as_ref())
+    });
+    let opts = RunOptions {
+        out: out.clone(),
+        jobs: args.jobs.map(|j| j as usize),
+        learner: std::env::current_exe().context("locating the learner executable")?,
+    };
+    eprintln!(
+        "sweep {}: {} trials into {}",
+        args.file.display(),
+        trials.len(),
+        out.display()
+    );
+    let results = sweep::run(&file, &opts, |r, done, total| {
+        eprintln!(
+            "[{done}/{total}] Env {} · {}, seed {}: arrived {} crashed {} of {} ({:.0} s)",
+            r.env, r.setting, r.seed, r.test.arrived, r.test.crashed, r.test.episodes, r.seconds
+        );
+    })?;
+    print!("{}", sweep::markdown(&sweep::summarize(&results)));
+    println!(
+        "\n{} trials: {}",
+        results.len(),
+        ["results.csv", "results.json", "summary.md", "curves.png"]
+            .map(|f| out.join(f).display().to_string())
+            .join(", ")
+    );
+    Ok(())
+}
+
 fn main() -> Result<()> {
     match Cli::parse().command {
+        Command::Sweep(a) => sweep(a),
         Command::Actor(a) => actor(a),
         Command::Serve(a) => serve(a),
         Command::Train(a) => train(*a),

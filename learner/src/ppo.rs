@@ -25,6 +25,9 @@ pub struct PpoConfig {
     pub gae_lambda: f32,
     /// Adam learning rate: 1e-4 (paper).
     pub learning_rate: f64,
+    /// Anneal the learning rate linearly to 0 over the run's budget (episodes or steps,
+    /// whichever is nearer its end), as CleanRL does: false.
+    pub anneal_lr: bool,
     /// Adam ε: 1e-5.
     pub adam_eps: f32,
     /// Epochs over each batch: 10.
@@ -54,6 +57,7 @@ impl Default for PpoConfig {
             gamma: 0.99,
             gae_lambda: 0.95,
             learning_rate: 1e-4,
+            anneal_lr: false,
             adam_eps: 1e-5,
             epochs: 10,
             minibatches: 32,

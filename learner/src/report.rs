@@ -133,9 +133,14 @@ impl Curves {
     }
 }
 
-type Series<'a> = (&'a str, &'a [f64], RGBColor, u32);
+pub(crate) type Series<'a> = (&'a str, &'a [f64], RGBColor, u32);
 
-fn line_plot(path: &Path, title: &str, y_desc: &str, series: &[Series]) -> Result<(), ReportError> {
+pub(crate) fn line_plot(
+    path: &Path,
+    title: &str,
+    y_desc: &str,
+    series: &[Series],
+) -> Result<(), ReportError> {
     let err = |e: String| ReportError::Plot {
         path: path.to_path_buf(),
         reason: e,

@@ -21,7 +21,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use actor::{ActorConfig, ActorLoop, ActorResume, LearnerEnd, PolicyUpdate, in_process};
-use policy::{ActorCritic, Device, ObsNormalizer, PolicyBlob, PolicyHeader, Preset};
+use policy::{ActorCritic, Device, Encoding, ObsNormalizer, PolicyBlob, PolicyHeader, Preset};
 use proto::{EpisodeOutcome, EpisodeReport, RolloutChunk};
 use sim_core::{ACTION_DIM, EnvKind, Outcome, RewardModel, STATE_DIM, SimConfig, Table3, table3};
 
@@ -43,6 +43,12 @@ pub struct TrainConfig {
     pub steps: Option<u64>,
     /// Network preset: `paper`, `cpu` or comma-separated widths.
     pub preset: String,
+    /// The network's input features, computed from the 11-value state: `egocentric` (the
+    /// state plus the bearing error's sin and cos and the goal in the robot's frame) or
+    /// `raw` (the state alone). Part of the policy: its blob names it. See docs/learner.md.
+    pub encoding: Encoding,
+    /// The actor's log-std at the start, in action units: 0 (σ = 1, CleanRL's start).
+    pub init_log_std: f32,
     /// Local actors (threads or processes, see `transport`); the batch is
     /// `max(actors, 1) × envs_per_actor × horizon` transitions from any actors. Default 1:
     /// on two cores more actors do not raise env-steps/s (docs/transports.md).
@@ -75,6 +81,8 @@ impl Default for TrainConfig {
             episodes: Some(1000),
             steps: None,
             preset: "cpu".into(),
+            encoding: Encoding::Egocentric,
+            init_log_std: 0.0,
             actors: 1,
             transport: LocalTransport::Shm,
             envs_per_actor: 16,
@@ -225,8 +233,10 @@ impl Trainer {
     /// A fresh learner for `cfg`.
     pub fn new(cfg: TrainConfig) -> anyhow::Result<Self> {
         let (preset, device) = Self::check(&cfg)?;
-        let model = ActorCritic::new(&preset, STATE_DIM, ACTION_DIM, cfg.seed, &device);
-        let normalizer = ObsNormalizer::new(STATE_DIM);
+        let width = cfg.encoding.width(STATE_DIM);
+        let mut model = ActorCritic::new(&preset, width, ACTION_DIM, cfg.seed, &device);
+        model.actor = model.actor.with_log_std(cfg.init_log_std);
+        let normalizer = ObsNormalizer::new(width);
         let mut snapshots = BTreeMap::new();
         snapshots.insert(0, normalizer.clone());
         Ok(Self {
@@ -263,8 +273,15 @@ impl Trainer {
             s.config.episodes = episodes;
             s.config.steps = steps;
         }
+        // A checkpoint from before encodings existed names none in its config; its policy
+        // blob says what the network reads.
+        s.config.encoding = PolicyBlob::decode(&ckpt.policy)
+            .map_err(|e| anyhow::anyhow!("checkpoint policy.blob: {e}"))?
+            .header
+            .encoding;
         let (preset, device) = Self::check(&s.config)?;
-        let fresh = ActorCritic::zeroed(&preset, STATE_DIM, ACTION_DIM, &device);
+        let width = s.config.encoding.width(STATE_DIM);
+        let fresh = ActorCritic::zeroed(&preset, width, ACTION_DIM, &device);
         let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(ckpt.model))
             .map_err(|e| anyhow::anyhow!("checkpoint model.bpk: {e}"))?;
         let model = fresh
@@ -378,6 +395,12 @@ impl Trainer {
             cfg.ppo.epochs >= 1 && cfg.ppo.minibatches >= 1,
             "ppo.epochs and ppo.minibatches must be at least 1"
         );
+        anyhow::ensure!(
+            cfg.init_log_std.is_finite() && (-5.0..=2.0).contains(&cfg.init_log_std),
+            "init_log_std must be in [-5, 2] (σ from 0.007 to 7.4 action units), not {}",
+            cfg.init_log_std
+        );
+        cfg.encoding.check(STATE_DIM)?;
         cfg.sim.world.validate()?;
         Ok((preset, Device::default().autodiff()))
     }
@@ -387,6 +410,7 @@ impl Trainer {
         let actor = self.model.as_ref().expect("model").actor.valid();
         let header = PolicyHeader {
             preset: self.preset.clone(),
+            encoding: self.cfg.encoding,
             obs_dim: STATE_DIM,
             action_dim: ACTION_DIM,
             version: self.version,
@@ -400,6 +424,33 @@ impl Trainer {
     /// Episodes finished so far, in order.
     pub fn episodes(&self) -> &[EpisodeReport] {
         &self.episodes
+    }
+
+    /// How much of the budget is spent, in [0, 1]: the larger of the episode and step
+    /// fractions.
+    fn budget_spent(&self) -> f64 {
+        let episodes = self
+            .cfg
+            .episodes
+            .filter(|&e| e > 0)
+            .map_or(0.0, |e| self.outcomes.len() as f64 / e as f64);
+        let steps = self
+            .cfg
+            .steps
+            .filter(|&s| s > 0)
+            .map_or(0.0, |s| self.env_steps as f64 / s as f64);
+        episodes.max(steps).clamp(0.0, 1.0)
+    }
+
+    /// The update's PPO settings: the configured ones, with the learning rate annealed
+    /// when asked.
+    fn ppo_now(&self) -> PpoConfig {
+        let mut ppo = self.cfg.ppo.clone();
+        if ppo.anneal_lr {
+            // Never exactly 0: the last update of a run still moves.
+            ppo.learning_rate *= (1.0 - self.budget_spent()).max(0.01);
+        }
+        ppo
     }
 
     fn done(&self) -> bool {
@@ -461,8 +512,10 @@ impl Trainer {
     fn assemble(&mut self, chunks: &mut [RolloutChunk]) -> (Batch, f64) {
         let critic = self.model.as_ref().expect("model").critic.valid();
         let inference = self.device.clone().inner();
+        let encoding = self.cfg.encoding;
+        let width = encoding.width(STATE_DIM);
         let mut batch = Batch {
-            obs_dim: STATE_DIM,
+            obs_dim: width,
             action_dim: ACTION_DIM,
             ..Batch::default()
         };
@@ -476,16 +529,17 @@ impl Trainer {
                 .get(&chunk.policy_version)
                 .expect("accepted chunks have a snapshot")
                 .clone();
-            let mut inputs: Vec<f32> =
+            let mut states: Vec<f32> =
                 Vec::with_capacity((len + n + chunk.truncation_index.len()) * STATE_DIM);
-            inputs.extend_from_slice(&chunk.observations);
-            inputs.extend_from_slice(&chunk.last_observations);
-            inputs.extend_from_slice(&chunk.truncation_observations);
-            let mut normalized = vec![0.0; inputs.len()];
-            norm.normalize(&inputs, &mut normalized);
-            let rows = normalized.len() / STATE_DIM;
+            states.extend_from_slice(&chunk.observations);
+            states.extend_from_slice(&chunk.last_observations);
+            states.extend_from_slice(&chunk.truncation_observations);
+            let features = encoding.encode(&states, STATE_DIM);
+            let mut normalized = vec![0.0; features.len()];
+            norm.normalize(&features, &mut normalized);
+            let rows = normalized.len() / width;
             let x = Tensor::<2>::from_data(
-                TensorData::new(normalized.clone(), [rows, STATE_DIM]),
+                TensorData::new(normalized.clone(), [rows, width]),
                 &inference,
             );
             let v: Vec<f32> = critic
@@ -529,7 +583,7 @@ impl Trainer {
             let returns: Vec<f32> = adv.iter().zip(values).map(|(a, v)| a + v).collect();
             batch
                 .observations
-                .extend_from_slice(&normalized[..len * STATE_DIM]);
+                .extend_from_slice(&normalized[..len * width]);
             batch.actions.extend_from_slice(&chunk.actions);
             batch.log_probs.extend_from_slice(&chunk.log_probs);
             batch.advantages.extend_from_slice(&adv);
@@ -537,7 +591,7 @@ impl Trainer {
             batch.values.extend_from_slice(values);
             all_values.extend_from_slice(values);
             all_returns.extend_from_slice(&returns);
-            self.normalizer.stats.update(&chunk.observations);
+            self.normalizer.stats.update(&features[..len * width]);
             self.env_steps += len as u64;
             for e in chunk.episodes.drain(..) {
                 self.outcomes.push(outcome(e.outcome));
@@ -580,11 +634,12 @@ impl Trainer {
         let (batch, explained_variance) = self.assemble(chunks);
         let t1 = Instant::now();
         let model = self.model.take().expect("model");
+        let ppo = self.ppo_now();
         let (model, stats) = ppo::update(
             model,
             &mut self.optim,
             &batch,
-            &self.cfg.ppo,
+            &ppo,
             &mut self.rng,
             &self.device,
         );

@@ -7,7 +7,7 @@
 //! | 8 | magic `FZNPOLCY` |
 //! | 4 | format version ([`BLOB_FORMAT_VERSION`]) |
 //! | 4 | header length H |
-//! | H | header, JSON ([`PolicyHeader`]: preset, dimensions, policy version, normaliser) |
+//! | H | header, JSON ([`PolicyHeader`]: preset, input encoding, dimensions, policy version, normaliser) |
 //! | 8 | weights length W |
 //! | W | actor weights, a burnpack record |
 //! | 4 | CRC-32 of everything above |
@@ -22,6 +22,7 @@ use burn::tensor::Bytes;
 use serde::{Deserialize, Serialize};
 
 use crate::Device;
+use crate::encoding::Encoding;
 use crate::error::PolicyError;
 use crate::net::Actor;
 use crate::normalizer::ObsNormalizer;
@@ -38,14 +39,26 @@ const MAX_HEADER: usize = 1 << 20;
 pub struct PolicyHeader {
     /// Network preset.
     pub preset: Preset,
-    /// Observation length (11 for fuzzynav's state).
+    /// How the network's input features are computed from the state; absent in blobs
+    /// written before encodings existed, which are `raw`.
+    #[serde(default)]
+    pub encoding: Encoding,
+    /// State length (11 for fuzzynav's state S(k)); the network reads
+    /// [`PolicyHeader::input_dim`] features computed from it.
     pub obs_dim: usize,
     /// Action length (2).
     pub action_dim: usize,
     /// Policy version: the learner's update counter.
     pub version: u64,
-    /// The observation normaliser the weights were trained with.
+    /// The normaliser of the encoded features the weights were trained with.
     pub normalizer: ObsNormalizer,
+}
+
+impl PolicyHeader {
+    /// The network's input width: the encoded features of one state.
+    pub fn input_dim(&self) -> usize {
+        self.encoding.width(self.obs_dim)
+    }
 }
 
 /// A decoded blob: header plus the burnpack bytes of the actor.
@@ -157,13 +170,15 @@ impl PolicyBlob {
         if h.obs_dim == 0 || h.action_dim == 0 || h.preset.hidden.is_empty() {
             return Err(PolicyError::Shape("empty dimensions in the header".into()));
         }
-        if h.normalizer.stats.dim() != h.obs_dim
-            || h.normalizer.stats.var.len() != h.obs_dim
+        h.encoding.check(h.obs_dim)?;
+        if h.normalizer.stats.dim() != h.input_dim()
+            || h.normalizer.stats.var.len() != h.input_dim()
             || !h.normalizer.is_valid()
         {
             return Err(PolicyError::Shape(format!(
-                "normaliser does not fit {} observations or is not finite",
-                h.obs_dim
+                "normaliser does not fit the {} features of the `{}` encoding or is not finite",
+                h.input_dim(),
+                h.encoding
             )));
         }
         Ok(Self {
@@ -175,7 +190,7 @@ impl PolicyBlob {
     /// Builds the actor the blob describes and loads its weights.
     pub fn actor(&self, device: &Device) -> Result<Actor, PolicyError> {
         let h = &self.header;
-        let actor = Actor::zeroed(&h.preset, h.obs_dim, h.action_dim, device);
+        let actor = Actor::zeroed(&h.preset, h.input_dim(), h.action_dim, device);
         self.load_into(actor)
     }
 
@@ -201,6 +216,7 @@ mod tests {
             .update(&(0..110).map(|i| i as f32 * 0.01).collect::<Vec<_>>());
         PolicyHeader {
             preset,
+            encoding: Encoding::Raw,
             obs_dim: 11,
             action_dim: 2,
             version,
@@ -286,5 +302,59 @@ mod tests {
         let mut lying = blob.clone();
         lying.header.preset = "128".parse().unwrap();
         assert!(lying.actor(&dev).is_err());
+    }
+
+    /// A blob whose header JSON is `header`, framed and checksummed as `encode` does.
+    fn frame(header: &serde_json::Value, weights: &[u8]) -> Vec<u8> {
+        let header = serde_json::to_vec(header).unwrap();
+        let mut out = MAGIC.to_vec();
+        out.extend_from_slice(&BLOB_FORMAT_VERSION.to_le_bytes());
+        out.extend_from_slice(&(header.len() as u32).to_le_bytes());
+        out.extend_from_slice(&header);
+        out.extend_from_slice(&(weights.len() as u64).to_le_bytes());
+        out.extend_from_slice(weights);
+        let crc = crc32fast::hash(&out);
+        out.extend_from_slice(&crc.to_le_bytes());
+        out
+    }
+
+    #[test]
+    fn a_blob_from_before_encodings_loads_as_raw() {
+        let dev = Device::default();
+        let actor = Actor::new(&Preset::cpu(), 11, 2, 3, &dev);
+        let blob = PolicyBlob::new(&actor, header(Preset::cpu(), 4)).unwrap();
+        let mut json = serde_json::to_value(&blob.header).unwrap();
+        json.as_object_mut().unwrap().remove("encoding");
+        let old = PolicyBlob::decode(&frame(&json, &blob.weights)).unwrap();
+        assert_eq!(old.header.encoding, Encoding::Raw);
+        assert_eq!(means(&old.actor(&dev).unwrap(), &dev), means(&actor, &dev));
+    }
+
+    #[test]
+    fn an_egocentric_blob_reads_its_features_and_refuses_a_state_sized_normaliser() {
+        let dev = Device::default();
+        let width = Encoding::Egocentric.width(11);
+        let actor = Actor::new(&Preset::cpu(), width, 2, 5, &dev);
+        let mut h = header(Preset::cpu(), 2);
+        h.encoding = Encoding::Egocentric;
+        h.normalizer = ObsNormalizer::new(width);
+        let blob = PolicyBlob::new(&actor, h.clone()).unwrap();
+        let back = PolicyBlob::decode(&blob.encode()).unwrap();
+        assert_eq!(back.header.input_dim(), 15);
+        let obs = Tensor::<2>::from_data(TensorData::new(vec![0.25f32; 30], [2, 15]), &dev);
+        let want: Vec<f32> = actor.forward(obs.clone()).into_data().try_to_vec().unwrap();
+        let got: Vec<f32> = back
+            .actor(&dev)
+            .unwrap()
+            .forward(obs)
+            .into_data()
+            .try_to_vec()
+            .unwrap();
+        assert_eq!(got, want);
+        // The normaliser of the raw state does not fit the encoded features.
+        h.normalizer = ObsNormalizer::new(11);
+        let bad = PolicyBlob::new(&actor, h).unwrap().encode();
+        let err = PolicyBlob::decode(&bad).unwrap_err().to_string();
+        assert!(err.contains("egocentric"), "{err}");
     }
 }

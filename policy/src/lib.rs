@@ -1,8 +1,9 @@
 //! # policy — fuzzynav's agent
 //!
 //! The actor and critic networks (separate ReLU MLPs, burn modules), the Gaussian policy
-//! with a state-independent log-std, orthogonal initialisation, the running observation
-//! normaliser, and the **policy blob**: actor weights + normaliser + version + preset in one
+//! with a state-independent log-std, orthogonal initialisation, the input encoding (the
+//! features the network computes from the state), the running observation normaliser, and
+//! the **policy blob**: actor weights + encoding + normaliser + version + preset in one
 //! versioned, checksummed byte string that an actor, a server or a checkpoint can load.
 //!
 //! Following CleanRL's agent, the networks answer two questions: the value of states
@@ -17,6 +18,7 @@
 #![warn(missing_docs)]
 
 pub mod blob;
+pub mod encoding;
 pub mod error;
 pub mod gaussian;
 pub mod init;
@@ -25,6 +27,7 @@ pub mod normalizer;
 pub mod preset;
 
 pub use blob::{BLOB_FORMAT_VERSION, PolicyBlob, PolicyHeader};
+pub use encoding::Encoding;
 pub use error::PolicyError;
 pub use net::{Actor, ActorCritic, Critic, Mlp, flat_parameters};
 pub use normalizer::{ObsNormalizer, RunningMeanStd};

@@ -1,6 +1,6 @@
 //! The actor and critic: separate ReLU MLPs (SPEC §10), orthogonally initialised with
 //! CleanRL's gains (√2 hidden, 0.01 actor head, 1.0 critic head), and a state-independent
-//! log-std starting at 0.
+//! log-std starting at 0 unless told otherwise ([`Actor::with_log_std`]).
 
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::nn::Linear;
@@ -152,6 +152,15 @@ impl Actor {
     /// The state-independent log standard deviation [action_dim].
     pub fn log_std(&self) -> Tensor<1> {
         self.log_std.val()
+    }
+
+    /// The same actor with every log-std set to `log_std` (a fresh actor starts at 0: σ = 1
+    /// in action units).
+    pub fn with_log_std(mut self, log_std: f32) -> Self {
+        let old = self.log_std.val();
+        let full = Tensor::full(old.dims(), log_std, &old.device());
+        self.log_std = Param::from_tensor(full);
+        self
     }
 }
 
