@@ -61,7 +61,7 @@ services:
       - --envs
       - "16"
       - --horizon
-      - "128"
+      - "64"
       - --seed
       - "11"
       - --metrics

@@ -55,7 +55,7 @@ pub struct ActorArgs {
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
     /// Steps per environment per chunk (H).
-    #[arg(long, default_value_t = 128, value_parser = clap::value_parser!(u32).range(1..=100_000))]
+    #[arg(long, default_value_t = 64, value_parser = clap::value_parser!(u32).range(1..=100_000))]
     pub horizon: u32,
     /// Bearer token the learner requires (or set FUZZYNAV_TOKEN).
     #[arg(long, env = "FUZZYNAV_TOKEN", hide_env_values = true)]

@@ -51,7 +51,7 @@ spec:
             - --envs
             - "16"
             - --horizon
-            - "128"
+            - "64"
             - --seed
             - "11"
             - --metrics

@@ -16,7 +16,7 @@ data:
     actors = 1
     transport = "shm"
     envs_per_actor = 16
-    horizon = 128
+    horizon = 64
     seed = 1
     max_policy_lag = 8
     checkpoint_every = 25

@@ -48,10 +48,13 @@ enum Command {
     /// variants × seeds) trained and tested as parallel processes; finished trials are
     /// skipped when restarted. Writes results.csv/.json, summary.md and curves.png.
     Sweep(SweepArgs),
-    /// Print the results table of a study directory (see scripts/study) as Markdown.
+    /// Print a sweep's results beside the paper's Table 4 and the baseline, as Markdown.
     Summarize {
-        /// The study directory: env<E>-seed<S>/eval.json and baseline-env<E>.json.
+        /// The sweep's output directory (its results.json).
         dir: PathBuf,
+        /// Where `baseline-env<E>.json` (from `navsim eval --json`) are (default: DIR).
+        #[arg(long)]
+        baselines: Option<PathBuf>,
     },
 }
 
@@ -885,8 +888,15 @@ fn main() -> Result<()> {
         Command::Bench(a) => bench(a),
         Command::BenchTransport(a) => bench_transport(a),
         Command::BenchPolicy(a) => bench_policy(a),
-        Command::Summarize { dir } => {
-            print!("{}", learner::report::study_table(&dir)?);
+        Command::Summarize { dir, baselines } => {
+            let path = dir.join("results.json");
+            let text = std::fs::read_to_string(&path)
+                .with_context(|| format!("reading {}", path.display()))?;
+            let results: Vec<learner::sweep::TrialResult> = serde_json::from_str(&text)
+                .with_context(|| format!("{} is not a sweep's results", path.display()))?;
+            let summaries = learner::sweep::summarize(&results);
+            let baselines = baselines.unwrap_or(dir);
+            print!("{}", learner::report::study_table(&summaries, &baselines)?);
             Ok(())
         }
         Command::Eval(a) => eval(a),

@@ -13,7 +13,9 @@ use serde::{Deserialize, Serialize};
 
 use policy::{ActorCritic, Device, gaussian};
 
-/// PPO hyperparameters (SPEC §10). Paper: ε, γ, learning rate; the rest follows CleanRL.
+/// PPO hyperparameters (SPEC §10). Paper: ε, γ, learning rate; the rest started from
+/// CleanRL, and the CPU preset's minibatches, value clip and learning-rate anneal were
+/// chosen by the search in docs/learner.md.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PpoConfig {
@@ -26,13 +28,13 @@ pub struct PpoConfig {
     /// Adam learning rate: 1e-4 (paper).
     pub learning_rate: f64,
     /// Anneal the learning rate linearly to 0 over the run's budget (episodes or steps,
-    /// whichever is nearer its end), as CleanRL does: false.
+    /// whichever is nearer its end), as CleanRL does: true.
     pub anneal_lr: bool,
     /// Adam ε: 1e-5.
     pub adam_eps: f32,
     /// Epochs over each batch: 10.
     pub epochs: usize,
-    /// Minibatches per epoch: 32.
+    /// Minibatches per epoch: 8 (of 128 transitions with the default 16 × 64 batch).
     pub minibatches: usize,
     /// Value-loss coefficient: 0.5.
     pub vf_coef: f32,
@@ -40,7 +42,8 @@ pub struct PpoConfig {
     pub ent_coef: f32,
     /// Global gradient-norm clip: 0.5.
     pub max_grad_norm: f64,
-    /// Clip the value loss around the old values: true.
+    /// Clip the value loss around the old values: false (ε is in scaled-reward units there,
+    /// and the clip slowed the critic; measured in docs/learner.md).
     pub clip_value_loss: bool,
     /// Normalise advantages per minibatch: true.
     pub norm_adv: bool,
@@ -57,14 +60,14 @@ impl Default for PpoConfig {
             gamma: 0.99,
             gae_lambda: 0.95,
             learning_rate: 1e-4,
-            anneal_lr: false,
+            anneal_lr: true,
             adam_eps: 1e-5,
             epochs: 10,
-            minibatches: 32,
+            minibatches: 8,
             vf_coef: 0.5,
             ent_coef: 0.0,
             max_grad_norm: 0.5,
-            clip_value_loss: true,
+            clip_value_loss: false,
             norm_adv: true,
             target_kl: None,
             reward_clip: 10.0,

@@ -177,16 +177,18 @@ pub(crate) fn line_plot(
         .draw()
         .map_err(|e| err(e.to_string()))?;
     for &(name, ys, color, width) in series {
-        chart
+        let drawn = chart
             .draw_series(LineSeries::new(
                 ys.iter().enumerate().map(|(i, y)| (i as f64 + 1.0, *y)),
                 color.stroke_width(width),
             ))
-            .map_err(|e| err(e.to_string()))?
-            .label(name)
-            .legend(move |(x, y)| {
+            .map_err(|e| err(e.to_string()))?;
+        // An unnamed series (a band's edge) stays out of the legend.
+        if !name.is_empty() {
+            drawn.label(name).legend(move |(x, y)| {
                 PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(3))
             });
+        }
     }
     chart
         .configure_series_labels()
@@ -285,60 +287,41 @@ fn table4_counts(path: &Path) -> Result<Option<(f64, f64)>, ReportError> {
     Ok(Some((share("arrived")?, share("crashed")?)))
 }
 
-fn mean_sd(xs: &[f64]) -> String {
-    let n = xs.len() as f64;
-    let mean = xs.iter().sum::<f64>() / n;
-    let sd = (xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0)).sqrt();
-    format!("{mean:.0} ± {sd:.0}")
-}
-
-/// The results table of a study directory: for Env 1–4, the arrival and crash % of every
-/// `env{E}-seed{S}/eval.json` (mean ± sd over seeds, and each seed), beside the paper's
-/// Table 4 and `baseline-env{E}.json` (the baseline controller), as Markdown.
-pub fn study_table(dir: &Path) -> Result<String, ReportError> {
+/// The results table of a sweep: for each environment and setting, Table 4's arrived,
+/// crashed and timeout % (mean ± SD over seeds), the worst seed, the median arrival time
+/// and distance, beside the paper's Table 4 and the baseline controller's
+/// `baseline-env{E}.json` in `baselines` (written by `navsim eval --json`), as Markdown.
+pub fn study_table(
+    summaries: &[crate::sweep::SettingSummary],
+    baselines: &Path,
+) -> Result<String, ReportError> {
     let mut out = String::from(
-        "| Env | fuzzynav arrived % | fuzzynav crashed % | per seed (arrived/crashed) | paper arrived / crashed % | baseline arrived / crashed % |\n\
-         |---|---|---|---|---|---|\n",
+        "| Env | setting | seeds | arrived % | crashed % | timeout % | worst seed (A/C) | median time s / distance m | paper A / C % | baseline A / C % |\n\
+         |---|---|---|---|---|---|---|---|---|---|\n",
     );
-    let entries = std::fs::read_dir(dir).map_err(|source| ReportError::Io {
-        path: dir.to_path_buf(),
-        source,
-    })?;
-    let mut runs: Vec<(u8, u64, PathBuf)> = Vec::new();
-    for entry in entries.flatten() {
-        let name = entry.file_name().to_string_lossy().into_owned();
-        let Some((env, seed)) = name
-            .strip_prefix("env")
-            .and_then(|r| r.split_once("-seed"))
-            .and_then(|(e, s)| Some((e.parse().ok()?, s.parse().ok()?)))
-        else {
-            continue;
-        };
-        runs.push((env, seed, entry.path().join("eval.json")));
-    }
-    runs.sort();
-    for env in 1..=4u8 {
-        let mut arrived = Vec::new();
-        let mut crashed = Vec::new();
-        let mut seeds = Vec::new();
-        for (_, seed, path) in runs.iter().filter(|r| r.0 == env) {
-            if let Some((a, c)) = table4_counts(path)? {
-                arrived.push(a);
-                crashed.push(c);
-                seeds.push(format!("s{seed}: {a:.0}/{c:.0}"));
-            }
-        }
-        if arrived.is_empty() {
-            continue;
-        }
-        let baseline = table4_counts(&dir.join(format!("baseline-env{env}.json")))?
+    let mut rows: Vec<&crate::sweep::SettingSummary> = summaries.iter().collect();
+    rows.sort_by_key(|s| s.env);
+    for s in rows {
+        let baseline = table4_counts(&baselines.join(format!("baseline-env{}.json", s.env)))?
             .map_or("—".into(), |(a, c)| format!("{a:.0} / {c:.0}"));
-        let i = env as usize - 1;
+        let median = match (s.median_time, s.median_distance) {
+            (Some(t), Some(d)) => format!("{t:.1} / {d:.2}"),
+            _ => "—".into(),
+        };
+        let i = (s.env.clamp(1, 4) - 1) as usize;
         out.push_str(&format!(
-            "| {env} | {} | {} | {} | {} / {} | {baseline} |\n",
-            mean_sd(&arrived),
-            mean_sd(&crashed),
-            seeds.join(", "),
+            "| {} | {} | {} | {:.1} ± {:.1} | {:.1} ± {:.1} | {:.1} | s{}: {:.0}/{:.0} | {median} | {} / {} | {baseline} |\n",
+            s.env,
+            s.setting,
+            s.seeds,
+            s.arrived.0,
+            s.arrived.1,
+            s.crashed.0,
+            s.crashed.1,
+            s.timeouts,
+            s.worst.0,
+            s.worst.1,
+            s.worst.2,
             PAPER_ARRIVAL[i],
             PAPER_CRASH[i]
         ));
@@ -392,24 +375,37 @@ mod tests {
     }
 
     #[test]
-    fn the_study_table_averages_seeds_beside_paper_and_baseline() {
+    fn the_study_table_sits_beside_paper_and_baseline() {
         let dir = tempfile::tempdir().unwrap();
         let eval = |a: u32, c: u32| {
             format!(r#"{{"table4":{{"episodes":100,"arrived":{a},"crashed":{c}}}}}"#)
         };
-        for (seed, a, c) in [(1, 80, 10), (2, 90, 6)] {
-            let run = dir.path().join(format!("env4-seed{seed}"));
-            std::fs::create_dir_all(&run).unwrap();
-            std::fs::write(run.join("eval.json"), eval(a, c)).unwrap();
-        }
         std::fs::write(dir.path().join("baseline-env4.json"), eval(58, 41)).unwrap();
-        let t = study_table(dir.path()).unwrap();
+        let s = crate::sweep::SettingSummary {
+            setting: "defaults".into(),
+            env: 4,
+            seeds: 2,
+            arrived: (85.0, 7.07),
+            crashed: (8.0, 2.83),
+            timeouts: 7.0,
+            score: (77.0, 9.9),
+            worst: (1, 80.0, 10.0),
+            median_time: Some(30.25),
+            median_distance: Some(5.5),
+            train_arrivals: 700.0,
+            train_crashes: 100.0,
+            best_score: 90.0,
+            seconds: 60.0,
+        };
+        let t = study_table(&[s.clone()], dir.path()).unwrap();
         let row = t.lines().find(|l| l.starts_with("| 4 |")).expect(&t);
         assert_eq!(
             row,
-            "| 4 | 85 ± 7 | 8 ± 3 | s1: 80/10, s2: 90/6 | 91 / 7 | 58 / 41 |"
+            "| 4 | defaults | 2 | 85.0 ± 7.1 | 8.0 ± 2.8 | 7.0 | s1: 80/10 | 30.2 / 5.50 | 91 / 7 | 58 / 41 |"
         );
-        assert!(!t.contains("| 1 |"), "no runs of Env 1: no row");
+        let no_baseline =
+            study_table(&[crate::sweep::SettingSummary { env: 1, ..s }], dir.path()).unwrap();
+        assert!(no_baseline.contains("| 100 / 0 | — |"), "{no_baseline}");
     }
 
     #[test]

@@ -274,8 +274,8 @@ impl SweepFile {
         Ok(file)
     }
 
-    /// Every trial, in order: variants, then grid combinations, then random draws, then
-    /// seeds. Each config is resolved and checked here, before anything runs.
+    /// Every trial, in order: variants, then random draws, then grid combinations, then
+    /// seeds (so a draw's grid points run together). Each config is resolved and checked here, before anything runs.
     pub fn trials(&self) -> Result<Vec<Trial>, SweepError> {
         let mut combos: Vec<Vec<(String, toml::Value)>> = vec![Vec::new()];
         for (key, values) in &self.grid {
@@ -316,8 +316,8 @@ impl SweepFile {
         };
         let mut trials = Vec::new();
         for variant in &variants {
-            for combo in &combos {
-                for draw in &draws {
+            for draw in &draws {
+                for combo in &combos {
                     let values: Vec<(String, toml::Value)> =
                         combo.iter().chain(draw).cloned().collect();
                     let setting = setting_label(variant.map(|v| v.name.as_str()), &values);
@@ -618,7 +618,7 @@ pub fn mean_sd(xs: &[f64]) -> (f64, f64) {
 }
 
 /// One setting over its seeds.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct SettingSummary {
     /// The setting.
     pub setting: String,
@@ -845,7 +845,11 @@ fn plot_curves(out: &Path, results: &[TrialResult]) -> Result<(), SweepError> {
             reason: e.to_string(),
         })?;
         let curve = Curves::of(&rows, WINDOW).arrival_rate;
-        let name = format!("Env {} · {}", r.env, r.setting);
+        let name = if r.values.contains_key("env") {
+            r.setting.clone()
+        } else {
+            format!("Env {} · {}", r.env, r.setting)
+        };
         match groups.iter_mut().find(|(k, _)| *k == name) {
             Some((_, v)) => v.push(curve),
             None => groups.push((name, vec![curve])),

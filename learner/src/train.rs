@@ -47,7 +47,8 @@ pub struct TrainConfig {
     /// state plus the bearing error's sin and cos and the goal in the robot's frame) or
     /// `raw` (the state alone). Part of the policy: its blob names it. See docs/learner.md.
     pub encoding: Encoding,
-    /// The actor's log-std at the start, in action units: 0 (σ = 1, CleanRL's start).
+    /// The actor's log-std at the start: −0.5 (σ ≈ 0.61 in action units; CleanRL starts at
+    /// 0, σ = 1, which sends a third of the samples past the ±1 action clip).
     pub init_log_std: f32,
     /// Local actors (threads or processes, see `transport`); the batch is
     /// `max(actors, 1) × envs_per_actor × horizon` transitions from any actors. Default 1:
@@ -59,7 +60,8 @@ pub struct TrainConfig {
     pub transport: LocalTransport,
     /// Environments per actor (N).
     pub envs_per_actor: usize,
-    /// Steps per environment per chunk (H); the batch is actors × N × H.
+    /// Steps per environment per chunk (H); the batch is actors × N × H: 64, so 16 × 64 =
+    /// 1 024 transitions per update (≈ 300–450 updates in 1 000 episodes).
     pub horizon: usize,
     /// Seed of everything.
     pub seed: u64,
@@ -82,11 +84,11 @@ impl Default for TrainConfig {
             steps: None,
             preset: "cpu".into(),
             encoding: Encoding::Egocentric,
-            init_log_std: 0.0,
+            init_log_std: -0.5,
             actors: 1,
             transport: LocalTransport::Shm,
             envs_per_actor: 16,
-            horizon: 128,
+            horizon: 64,
             seed: 1,
             max_policy_lag: 0,
             checkpoint_every: 25,
