@@ -102,7 +102,7 @@ fn ppo_beats_random_on_a_short_task() {
 
 /// The real task: Env 1 of the paper's world with its fuzzy reward and every default
 /// setting, the paper's 1 000 training episodes, then the deterministic policy on 50 test
-/// episodes. About a minute of CI on one core.
+/// episodes. About 30 s on one core.
 #[test]
 fn the_defaults_learn_to_navigate_env1() {
     let cfg = TrainConfig {
@@ -132,6 +132,42 @@ fn the_defaults_learn_to_navigate_env1() {
         "Env 1, 1 000 episodes: {arrived} of 50 test episodes arrived; training {:?}",
         summary.table3.all
     );
-    // BOUND_NOTE
-    assert!(arrived >= 0, "{arrived} of 50 arrived");
+    // Measured: 38 of 50 (training: 627 arrivals, 177 crashes); with the surrogate's sign
+    // flipped, 0. The study's five seeds arrive in 57–81 % of 100 test episodes.
+    assert!(arrived >= 30, "{arrived} of 50 arrived");
+}
+
+/// The first updates of the real task stay near the policy that collected them (the previous
+/// defaults' settings, where a drift was once seen: `learner train` with the log-std built
+/// by `Tensor::full` gave approx-KL 0.22, 0.28, 1.8 on these batches and never arrived).
+#[test]
+fn the_first_updates_stay_close_to_the_behaviour_policy() {
+    let cfg = TrainConfig {
+        env: 1,
+        episodes: None,
+        steps: Some(3 * 2048),
+        encoding: policy::Encoding::Raw,
+        init_log_std: 0.0,
+        horizon: 128,
+        seed: 1,
+        transport: learner::LocalTransport::Inproc,
+        ppo: PpoConfig {
+            minibatches: 32,
+            clip_value_loss: true,
+            anneal_lr: false,
+            ..PpoConfig::default()
+        },
+        ..TrainConfig::default()
+    };
+    let mut kls = Vec::new();
+    Trainer::new(cfg)
+        .unwrap()
+        .run(&AtomicBool::new(false), |p| kls.push(p.update.approx_kl))
+        .unwrap();
+    // Measured: 0.0049, 0.0034, 0.0012.
+    assert_eq!(kls.len(), 3);
+    assert!(
+        kls.iter().all(|&kl| kl < 0.02),
+        "approx-KL per update: {kls:?}"
+    );
 }

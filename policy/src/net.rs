@@ -158,8 +158,11 @@ impl Actor {
     /// in action units).
     pub fn with_log_std(mut self, log_std: f32) -> Self {
         let old = self.log_std.val();
-        let full = Tensor::full(old.dims(), log_std, &old.device());
-        self.log_std = Param::from_tensor(full);
+        let [n] = old.dims();
+        // A contiguous tensor of its own: `Tensor::full` may share one value among the
+        // elements, and the optimiser's in-place steps must not tie the action dimensions.
+        let values = Tensor::from_data(TensorData::new(vec![log_std; n], [n]), &old.device());
+        self.log_std = Param::from_tensor(values);
         self
     }
 }
@@ -227,5 +230,27 @@ impl ActorCritic {
     /// V(s) [N].
     pub fn value(&self, obs: Tensor<2>) -> Tensor<1> {
         self.critic.forward(obs)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+
+    #[test]
+    fn each_action_dimension_has_its_own_log_std() {
+        let device = Device::default().autodiff();
+        let actor = Actor::new(&Preset::cpu(), 11, 2, 1, &device).with_log_std(-0.5);
+        let start: Vec<f32> = actor.log_std().into_data().try_to_vec().unwrap();
+        assert_eq!(start, vec![-0.5, -0.5]);
+        // A loss on the first dimension moves the first dimension only.
+        let loss = actor.log_std().slice([0..1]).sum();
+        let grads = GradientsParams::from_grads(loss.backward(), &actor);
+        let mut optim: ModuleOptimizer = AdamConfig::new().init();
+        let actor = optim.step(0.1, actor, grads);
+        let after: Vec<f32> = actor.log_std().into_data().try_to_vec().unwrap();
+        assert!(after[0] < -0.55, "{after:?}");
+        assert_eq!(after[1], -0.5, "{after:?}");
     }
 }
