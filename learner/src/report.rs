@@ -304,24 +304,11 @@ pub fn study_table(
     for s in rows {
         let baseline = table4_counts(&baselines.join(format!("baseline-env{}.json", s.env)))?
             .map_or("—".into(), |(a, c)| format!("{a:.0} / {c:.0}"));
-        let median = match (s.median_time, s.median_distance) {
-            (Some(t), Some(d)) => format!("{t:.1} / {d:.2}"),
-            _ => "—".into(),
-        };
         let i = (s.env.clamp(1, 4) - 1) as usize;
         out.push_str(&format!(
-            "| {} | {} | {} | {:.1} ± {:.1} | {:.1} ± {:.1} | {:.1} | s{}: {:.0}/{:.0} | {median} | {} / {} | {baseline} |\n",
+            "| {} | {} | {} / {} | {baseline} |\n",
             s.env,
-            s.setting,
-            s.seeds,
-            s.arrived.0,
-            s.arrived.1,
-            s.crashed.0,
-            s.crashed.1,
-            s.timeouts,
-            s.worst.0,
-            s.worst.1,
-            s.worst.2,
+            s.test_cells(),
             PAPER_ARRIVAL[i],
             PAPER_CRASH[i]
         ));

@@ -650,6 +650,30 @@ pub struct SettingSummary {
     pub seconds: f64,
 }
 
+impl SettingSummary {
+    /// The Markdown cells `setting | seeds | arrived | crashed | timeout | worst seed |
+    /// median time / distance` (%, s, m).
+    pub fn test_cells(&self) -> String {
+        let median = match (self.median_time, self.median_distance) {
+            (Some(t), Some(d)) => format!("{t:.1} / {d:.2}"),
+            _ => "—".into(),
+        };
+        format!(
+            "{} | {} | {:.1} ± {:.1} | {:.1} ± {:.1} | {:.1} | s{}: {:.0}/{:.0} | {median}",
+            self.setting,
+            self.seeds,
+            self.arrived.0,
+            self.arrived.1,
+            self.crashed.0,
+            self.crashed.1,
+            self.timeouts,
+            self.worst.0,
+            self.worst.1,
+            self.worst.2
+        )
+    }
+}
+
 /// Groups results by setting and environment (in first-seen order).
 pub fn summarize(results: &[TrialResult]) -> Vec<SettingSummary> {
     let mut groups: Vec<((String, u8), Vec<&TrialResult>)> = Vec::new();
@@ -719,23 +743,10 @@ pub fn markdown(summaries: &[SettingSummary]) -> String {
             "\n### Env {env}\n\n| rank | setting | seeds | arrived % | crashed % | timeout % | worst seed (A/C) | median time s / distance m | train A / C (of all) | S_Best | min/trial |\n|---|---|---|---|---|---|---|---|---|---|---|\n"
         ));
         for (i, s) in rows.iter().enumerate() {
-            let median = match (s.median_time, s.median_distance) {
-                (Some(t), Some(d)) => format!("{t:.1} / {d:.2}"),
-                _ => "–".into(),
-            };
             out.push_str(&format!(
-                "| {} | {} | {} | {:.1} ± {:.1} | {:.1} ± {:.1} | {:.1} | s{}: {:.0}/{:.0} | {median} | {:.0} / {:.0} | {:.0} | {:.1} |\n",
+                "| {} | {} | {:.0} / {:.0} | {:.0} | {:.1} |\n",
                 i + 1,
-                s.setting,
-                s.seeds,
-                s.arrived.0,
-                s.arrived.1,
-                s.crashed.0,
-                s.crashed.1,
-                s.timeouts,
-                s.worst.0,
-                s.worst.1,
-                s.worst.2,
+                s.test_cells(),
                 s.train_arrivals,
                 s.train_crashes,
                 s.best_score,
@@ -817,9 +828,20 @@ const PALETTE: [RGBColor; 8] = [
     RGBColor(23, 190, 207),
 ];
 
+/// A curve's mean over runs with its ±1 SD edges, one value per episode.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Band {
+    /// Mean over runs.
+    pub mean: Vec<f64>,
+    /// Mean − SD.
+    pub lo: Vec<f64>,
+    /// Mean + SD.
+    pub hi: Vec<f64>,
+}
+
 /// Mean and ±1 SD over runs of each episode's arrival rate (last 100 episodes, %), up to
 /// the shortest run.
-pub fn arrival_band(curves: &[Vec<f64>]) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+pub fn arrival_band(curves: &[Vec<f64>]) -> Band {
     let n = curves.iter().map(Vec::len).min().unwrap_or(0);
     let mut mean = Vec::with_capacity(n);
     let (mut lo, mut hi) = (Vec::with_capacity(n), Vec::with_capacity(n));
@@ -829,7 +851,7 @@ pub fn arrival_band(curves: &[Vec<f64>]) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
         lo.push(m - sd);
         hi.push(m + sd);
     }
-    (mean, lo, hi)
+    Band { mean, lo, hi }
 }
 
 fn plot_curves(out: &Path, results: &[TrialResult]) -> Result<(), SweepError> {
@@ -855,20 +877,19 @@ fn plot_curves(out: &Path, results: &[TrialResult]) -> Result<(), SweepError> {
             None => groups.push((name, vec![curve])),
         }
     }
-    let bands: Vec<(String, Vec<f64>, Vec<f64>, Vec<f64>)> = groups
+    let bands: Vec<(String, Band)> = groups
         .into_iter()
         .map(|(name, curves)| {
-            let seeds = curves.len();
-            let (m, lo, hi) = arrival_band(&curves);
-            (format!("{name} ({seeds} seeds)"), m, lo, hi)
+            let label = format!("{name} ({} seeds)", curves.len());
+            (label, arrival_band(&curves))
         })
         .collect();
     let mut series = Vec::new();
-    for (i, (name, m, lo, hi)) in bands.iter().enumerate() {
+    for (i, (name, band)) in bands.iter().enumerate() {
         let color = PALETTE[i % PALETTE.len()];
-        series.push((name.as_str(), m.as_slice(), color, 3));
-        series.push(("", lo.as_slice(), color, 1));
-        series.push(("", hi.as_slice(), color, 1));
+        series.push((name.as_str(), band.mean.as_slice(), color, 3));
+        series.push(("", band.lo.as_slice(), color, 1));
+        series.push(("", band.hi.as_slice(), color, 1));
     }
     let path = out.join("curves.png");
     sim_core::render::register_font();
@@ -1016,8 +1037,8 @@ init_log_std = [0.0, -0.5, -1.0]
         assert!(md.contains("| 1 | s | 3 | 95.0 ± 5.0 |"), "{md}");
         let rows = csv(&[result(1, 90, 5)]);
         assert_eq!(rows.lines().count(), 2);
-        let (m, lo, hi) = arrival_band(&[vec![10.0, 20.0], vec![30.0, 40.0, 50.0]]);
-        assert_eq!(m, vec![20.0, 30.0]);
-        assert!(lo[0] < 20.0 && hi[0] > 20.0);
+        let band = arrival_band(&[vec![10.0, 20.0], vec![30.0, 40.0, 50.0]]);
+        assert_eq!(band.mean, vec![20.0, 30.0]);
+        assert!(band.lo[0] < 20.0 && band.hi[0] > 20.0);
     }
 }
