@@ -193,9 +193,11 @@ mod tests {
         };
         let r = throughput(&cfg, 2, true).unwrap();
         assert_eq!(r.batch, 16);
+        // Both networks read the encoded state: 15 features by default.
+        let inputs = cfg.encoding.width(11);
         assert_eq!(
             r.parameters,
-            (11 * 8 + 8) + (8 * 2 + 2) + 2 + (11 * 8 + 8) + (8 + 1)
+            (inputs * 8 + 8) + (8 * 2 + 2) + 2 + (inputs * 8 + 8) + (8 + 1)
         );
         let s = &r.share;
         let sum = s.simulation + s.inference + s.assemble + s.update + s.broadcast;

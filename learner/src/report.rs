@@ -384,7 +384,7 @@ mod tests {
             best_score: 90.0,
             seconds: 60.0,
         };
-        let t = study_table(&[s.clone()], dir.path()).unwrap();
+        let t = study_table(std::slice::from_ref(&s), dir.path()).unwrap();
         let row = t.lines().find(|l| l.starts_with("| 4 |")).expect(&t);
         assert_eq!(
             row,

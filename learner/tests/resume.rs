@@ -58,30 +58,72 @@ fn a_seeded_run_is_deterministic() {
     assert!(weights(&a) != weights(&c), "the seed must matter");
 }
 
-#[test]
-fn resume_from_a_checkpoint_equals_the_uninterrupted_run() {
-    let total = 7 * UPDATE;
-    let mut whole = Trainer::new(config(total)).unwrap();
+/// Trains `cfg` to the end in one go, and again stopped (Ctrl-C's flag) after 3 updates,
+/// checkpointed and resumed with `budget` (None: the same); returns both trainers.
+fn whole_and_resumed(
+    cfg: TrainConfig,
+    first_budget: u64,
+    budget: Option<u64>,
+) -> (Trainer, Trainer) {
+    let mut whole = Trainer::new(TrainConfig {
+        steps: Some(budget.unwrap_or(first_budget)),
+        ..cfg.clone()
+    })
+    .unwrap();
     run(&mut whole);
 
     let dir = tempfile::tempdir().unwrap();
     let ckpt = dir.path().join("checkpoint");
-    let mut first = Trainer::new(config(3 * UPDATE)).unwrap();
+    let mut first = Trainer::new(TrainConfig {
+        steps: Some(first_budget),
+        ..cfg
+    })
+    .unwrap();
     first.checkpoint_to(&ckpt);
-    run(&mut first);
+    let stop = AtomicBool::new(false);
+    first
+        .run(&stop, |p| {
+            if p.version == 3 {
+                stop.store(true, std::sync::atomic::Ordering::Relaxed);
+            }
+        })
+        .unwrap();
     let saved = Checkpoint::load(&ckpt).unwrap();
     assert_eq!(saved.state.version, 3);
     assert!(saved.state.exact);
     assert_eq!(saved.state.actors.len(), 2);
 
-    let mut second = Trainer::resume(saved, None, Some(total)).unwrap();
+    let mut second = Trainer::resume(saved, None, budget).unwrap();
     run(&mut second);
+    (whole, second)
+}
 
+#[test]
+fn resume_from_a_checkpoint_equals_the_uninterrupted_run() {
+    // The defaults anneal the learning rate over the budget: stopped and resumed with the
+    // same budget, the schedule and so the run are the uninterrupted one's.
+    let cfg = config(7 * UPDATE);
+    assert!(cfg.ppo.anneal_lr);
+    let (whole, second) = whole_and_resumed(cfg, 7 * UPDATE, None);
+    assert_resumed_equals_whole(&whole, &second);
+}
+
+#[test]
+fn a_longer_budget_on_resume_continues_exactly_with_a_constant_learning_rate() {
+    // A new budget changes an annealed schedule from that point on, by design; with a
+    // constant rate the resumed run is the longer run.
+    let mut cfg = config(3 * UPDATE);
+    cfg.ppo.anneal_lr = false;
+    let (whole, second) = whole_and_resumed(cfg, 3 * UPDATE, Some(7 * UPDATE));
+    assert_resumed_equals_whole(&whole, &second);
+}
+
+fn assert_resumed_equals_whole(whole: &Trainer, second: &Trainer) {
     assert_eq!(second.checkpoint().unwrap().state.version, 7);
     assert_eq!(whole.episodes(), second.episodes());
     assert!(!whole.episodes().is_empty());
     assert!(
-        weights(&whole) == weights(&second),
+        weights(whole) == weights(second),
         "resumed weights differ from the uninterrupted run"
     );
     let (a, b) = (whole.checkpoint().unwrap(), second.checkpoint().unwrap());

@@ -245,7 +245,7 @@ mod tests {
         let start: Vec<f32> = actor.log_std().into_data().try_to_vec().unwrap();
         assert_eq!(start, vec![-0.5, -0.5]);
         // A loss on the first dimension moves the first dimension only.
-        let loss = actor.log_std().slice([0..1]).sum();
+        let loss = actor.log_std().narrow(0, 0, 1).sum();
         let grads = GradientsParams::from_grads(loss.backward(), &actor);
         let mut optim: ModuleOptimizer = AdamConfig::new().init();
         let actor = optim.step(0.1, actor, grads);
