@@ -889,11 +889,7 @@ fn main() -> Result<()> {
         Command::BenchTransport(a) => bench_transport(a),
         Command::BenchPolicy(a) => bench_policy(a),
         Command::Summarize { dir, baselines } => {
-            let path = dir.join("results.json");
-            let text = std::fs::read_to_string(&path)
-                .with_context(|| format!("reading {}", path.display()))?;
-            let results: Vec<learner::sweep::TrialResult> = serde_json::from_str(&text)
-                .with_context(|| format!("{} is not a sweep's results", path.display()))?;
+            let results = learner::sweep::load_results(&dir)?;
             let summaries = learner::sweep::summarize(&results);
             let baselines = baselines.unwrap_or(dir);
             print!("{}", learner::report::study_table(&summaries, &baselines)?);

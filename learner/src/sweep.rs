@@ -299,7 +299,6 @@ impl SweepFile {
                     .map(|_| {
                         r.choices
                             .iter()
-                            .filter(|(k, _)| k.as_str() != "samples" && k.as_str() != "seed")
                             .map(|(k, v)| {
                                 let a = v.as_array().expect("checked in load");
                                 (k.clone(), a[rng.random_range(0..a.len())].clone())
@@ -482,6 +481,11 @@ pub fn run(
         .collect::<Result<Vec<TrialResult>, _>>()?;
     write_results(&opts.out, &results)?;
     Ok(results)
+}
+
+/// A finished sweep's `results.json` in `out`.
+pub fn load_results(out: &Path) -> Result<Vec<TrialResult>, SweepError> {
+    read_json(&out.join("results.json"))
 }
 
 fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, SweepError> {

@@ -159,8 +159,8 @@ impl Actor {
     pub fn with_log_std(mut self, log_std: f32) -> Self {
         let old = self.log_std.val();
         let [n] = old.dims();
-        // A contiguous tensor of its own: `Tensor::full` may share one value among the
-        // elements, and the optimiser's in-place steps must not tie the action dimensions.
+        // From data, not `Tensor::full`: with a `full` log-std, `learner train` drifted from
+        // its actors' policy (approx-KL 0.22 on the first batch instead of 0.005).
         let values = Tensor::from_data(TensorData::new(vec![log_std; n], [n]), &old.device());
         self.log_std = Param::from_tensor(values);
         self
