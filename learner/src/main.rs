@@ -55,6 +55,11 @@ enum Command {
         /// Where `baseline-env<E>.json` (from `navsim eval --json`) are (default: DIR).
         #[arg(long)]
         baselines: Option<PathBuf>,
+        /// Also draw up to three of each setting's unsolved test layouts (no seed's policy
+        /// and not the baseline arrives), driven by its first seed's policy and by the
+        /// baseline, into this directory.
+        #[arg(long, value_name = "DIR")]
+        draw: Option<PathBuf>,
     },
 }
 
@@ -184,6 +189,10 @@ struct RenderArgs {
     /// Which test episode to draw: episode I of `learner eval` with the same seed.
     #[arg(long, default_value_t = 0)]
     episode: u64,
+    /// Drive the episode with the baseline controller instead of the policy (on the run's
+    /// world), to compare the two on one layout.
+    #[arg(long)]
+    baseline: bool,
     /// Output path without extension (writes .png and .svg).
     #[arg(long, default_value = "episode")]
     out: PathBuf,
@@ -784,30 +793,83 @@ fn report(args: ReportArgs) -> Result<()> {
 }
 
 fn render(args: RenderArgs) -> Result<()> {
+    let (png, svg) = draw_test_episode(
+        &args.checkpoint,
+        args.env,
+        args.seed,
+        args.episode,
+        args.baseline,
+        &args.out,
+    )?;
+    println!("{}\n{}", png.display(), svg.display());
+    Ok(())
+}
+
+/// Draws test episode `episode` of `learner eval --seed seed` in `env`, driven by the
+/// policy of `checkpoint` or by the baseline controller on that run's world.
+fn draw_test_episode(
+    checkpoint: &Path,
+    env: u8,
+    seed: u64,
+    episode: u64,
+    baseline: bool,
+    out: &Path,
+) -> Result<(PathBuf, PathBuf)> {
     use rand::SeedableRng;
     use sim_core::render::{FigureGeometry, render_episode};
-    let (policy, sim, mut world) = policy_world(&args.checkpoint, args.env, 1)?;
+    let (policy, sim, mut world) = policy_world(checkpoint, env, 1)?;
     let device = Device::default();
     world.reset(&mut rand_pcg::Pcg64Mcg::seed_from_u64(
-        sim_core::derive_seed(args.seed, args.episode),
+        sim_core::derive_seed(seed, episode),
     ))?;
+    let controller = sim_core::Baseline::default();
     let trace = sim_core::Trace::record(&mut world, |s| {
+        if baseline {
+            return Some(controller.act(s));
+        }
         let m = policy.means(s, &device);
         Some([m[0], m[1]])
     });
     let geometry = FigureGeometry::of(&sim.world);
+    let driver = if baseline {
+        "baseline controller".to_string()
+    } else {
+        format!("policy v{}", policy.version)
+    };
     let title = format!(
-        "Env {} — policy v{}, test episode {} (seed {}): {} after {} steps",
-        args.env,
-        policy.version,
-        args.episode,
-        args.seed,
+        "Env {env} — {driver}, test episode {episode} (seed {seed}): {} after {} steps",
         trace.outcome().as_str(),
         trace.steps.len()
     );
-    let (png, svg) = render_episode(&trace, &geometry, &title, &args.out)?;
-    println!("{}\n{}", png.display(), svg.display());
-    Ok(())
+    Ok(render_episode(&trace, &geometry, &title, out)?)
+}
+
+/// Draws up to three unsolved layouts of each setting and environment into `dir`, each by
+/// the setting's first-seed policy and by the baseline; returns the Markdown lines.
+fn draw_unsolved(
+    sweep: &Path,
+    unsolved: &[learner::report::Unsolved],
+    dir: &Path,
+) -> Result<String> {
+    let mut out = String::new();
+    for u in unsolved {
+        let Some(seed) = u.test_seed else { continue };
+        let slug: String = u
+            .setting
+            .chars()
+            .map(|c| if c.is_ascii_alphanumeric() { c } else { '-' })
+            .collect();
+        let run = sweep.join("trials").join(&u.trial).join("run");
+        for &episode in u.episodes.iter().take(3) {
+            for (baseline, who) in [(false, "policy"), (true, "baseline")] {
+                let stem = dir.join(format!("env{}-{slug}-test{episode}-{who}", u.env));
+                let (png, _) =
+                    draw_test_episode(&run, u.env, seed, episode as u64, baseline, &stem)?;
+                out.push_str(&format!("- {}\n", png.display()));
+            }
+        }
+    }
+    Ok(out)
 }
 
 /// Logs to stderr, filtered by `RUST_LOG` (default `default`).
@@ -888,11 +950,23 @@ fn main() -> Result<()> {
         Command::Bench(a) => bench(a),
         Command::BenchTransport(a) => bench_transport(a),
         Command::BenchPolicy(a) => bench_policy(a),
-        Command::Summarize { dir, baselines } => {
+        Command::Summarize {
+            dir,
+            baselines,
+            draw,
+        } => {
             let results = learner::sweep::load_results(&dir)?;
             let summaries = learner::sweep::summarize(&results);
-            let baselines = baselines.unwrap_or(dir);
+            let baselines = baselines.unwrap_or_else(|| dir.clone());
             print!("{}", learner::report::study_table(&summaries, &baselines)?);
+            let unsolved = learner::report::unsolved(&results, &baselines)?;
+            if !unsolved.is_empty() {
+                println!("\nTest layouts that no seed's policy and not the baseline arrive in:\n");
+                print!("{}", learner::report::unsolved_markdown(&unsolved));
+            }
+            if let Some(draw) = draw {
+                print!("{}", draw_unsolved(&dir, &unsolved, &draw)?);
+            }
             Ok(())
         }
         Command::Eval(a) => eval(a),

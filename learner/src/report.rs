@@ -259,6 +259,28 @@ pub const PAPER_ARRIVAL: [u32; 4] = [100, 100, 100, 91];
 pub const PAPER_CRASH: [u32; 4] = [0, 0, 0, 7];
 
 fn table4_counts(path: &Path) -> Result<Option<(f64, f64)>, ReportError> {
+    let Some(v) = read_eval(path)? else {
+        return Ok(None);
+    };
+    let parse = |reason: String| ReportError::Parse {
+        path: path.to_path_buf(),
+        line: 1,
+        reason,
+    };
+    let t = &v["table4"];
+    let share = |key: &str| {
+        let count = t[key].as_f64();
+        let n = t["episodes"].as_f64().filter(|n| *n > 0.0);
+        match (count, n) {
+            (Some(c), Some(n)) => Ok(100.0 * c / n),
+            _ => Err(parse(format!("no table4.{key} / table4.episodes"))),
+        }
+    };
+    Ok(Some((share("arrived")?, share("crashed")?)))
+}
+
+/// The JSON of an `eval --json` file; None when there is no such file.
+fn read_eval(path: &Path) -> Result<Option<serde_json::Value>, ReportError> {
     let text = match std::fs::read_to_string(path) {
         Ok(t) => t,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
@@ -274,17 +296,90 @@ fn table4_counts(path: &Path) -> Result<Option<(f64, f64)>, ReportError> {
         line: 1,
         reason,
     };
-    let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| parse(e.to_string()))?;
-    let t = &v["table4"];
-    let share = |key: &str| {
-        let count = t[key].as_f64();
-        let n = t["episodes"].as_f64().filter(|n| *n > 0.0);
-        match (count, n) {
-            (Some(c), Some(n)) => Ok(100.0 * c / n),
-            _ => Err(parse(format!("no table4.{key} / table4.episodes"))),
+    serde_json::from_str(&text)
+        .map(Some)
+        .map_err(|e| parse(e.to_string()))
+}
+
+/// Test layouts of one setting in one environment that no seed's policy and not the
+/// baseline controller arrives in.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Unsolved {
+    /// The setting.
+    pub setting: String,
+    /// Environment 1–4.
+    pub env: u8,
+    /// Test episodes (indices of `learner eval` with the sweep's test seed).
+    pub episodes: Vec<usize>,
+    /// The trial of the setting's first seed, whose policy draws them.
+    pub trial: String,
+    /// The test episodes' seed, where the results record it.
+    pub test_seed: Option<u64>,
+}
+
+/// For each setting and environment whose trials and baseline (`baseline-env{E}.json` in
+/// `baselines`) carry their test episodes' outcomes: the test layouts that none of them
+/// arrives in. Settings without a baseline file, or with results written before outcomes
+/// were recorded, are left out.
+pub fn unsolved(
+    results: &[crate::sweep::TrialResult],
+    baselines: &Path,
+) -> Result<Vec<Unsolved>, ReportError> {
+    let mut groups: std::collections::BTreeMap<(u8, &str), Vec<&crate::sweep::TrialResult>> =
+        Default::default();
+    for r in results {
+        groups.entry((r.env, &r.setting)).or_default().push(r);
+    }
+    let mut out = Vec::new();
+    for ((env, setting), mut trials) in groups {
+        let path = baselines.join(format!("baseline-env{env}.json"));
+        let Some(v) = read_eval(&path)? else { continue };
+        let Some(baseline) = v["table4"]["outcomes"].as_str().filter(|o| !o.is_empty()) else {
+            continue;
+        };
+        trials.sort_by_key(|t| t.seed);
+        let n = baseline.len();
+        if trials.iter().any(|t| t.test.outcomes.len() != n) {
+            continue;
         }
-    };
-    Ok(Some((share("arrived")?, share("crashed")?)))
+        let arrived = |o: &str, i: usize| o.as_bytes()[i] == b'A';
+        let episodes = (0..n)
+            .filter(|&i| {
+                !arrived(baseline, i) && !trials.iter().any(|t| arrived(&t.test.outcomes, i))
+            })
+            .collect();
+        out.push(Unsolved {
+            setting: setting.to_string(),
+            env,
+            episodes,
+            trial: trials[0].id.clone(),
+            test_seed: trials[0].test_seed,
+        });
+    }
+    Ok(out)
+}
+
+/// The unsolved layouts as Markdown lines, one per setting and environment.
+pub fn unsolved_markdown(unsolved: &[Unsolved]) -> String {
+    let mut out = String::new();
+    for u in unsolved {
+        let list = if u.episodes.is_empty() {
+            "none".to_string()
+        } else {
+            u.episodes
+                .iter()
+                .map(usize::to_string)
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
+        out.push_str(&format!(
+            "- Env {}, {}: {} of the test layouts ({list})\n",
+            u.env,
+            u.setting,
+            u.episodes.len()
+        ));
+    }
+    out
 }
 
 /// The results table of a sweep: for each environment and setting, Table 4's arrived,
@@ -359,6 +454,56 @@ mod tests {
         std::fs::write(&p, "episode,outcome\n").unwrap();
         let err = read_episodes(&p).unwrap_err().to_string();
         assert!(err.contains("`return`"), "{err}");
+    }
+
+    #[test]
+    fn unsolved_layouts_are_those_no_seed_and_not_the_baseline_arrive_in() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(
+            dir.path().join("baseline-env2.json"),
+            r#"{"table4":{"episodes":5,"arrived":2,"crashed":2,"outcomes":"ACCTA"}}"#,
+        )
+        .unwrap();
+        let trial = |seed: u64, env: u8, outcomes: &str| crate::sweep::TrialResult {
+            id: format!("t{seed}"),
+            setting: "defaults".into(),
+            variant: None,
+            values: Default::default(),
+            seed,
+            env,
+            test: sim_core::Table4 {
+                outcomes: outcomes.into(),
+                ..sim_core::table4(&[])
+            },
+            test_seed: Some(7),
+            table3: sim_core::table3(&[], 100),
+            env_steps: 0,
+            seconds: 1.0,
+        };
+        let results = [
+            trial(2, 2, "TAATC"),
+            trial(1, 2, "TTCTA"),
+            // No baseline for Env 3: left out.
+            trial(1, 3, "TTTTT"),
+        ];
+        let u = unsolved(&results, dir.path()).unwrap();
+        assert_eq!(
+            u,
+            [Unsolved {
+                setting: "defaults".into(),
+                env: 2,
+                episodes: vec![3],
+                trial: "t1".into(),
+                test_seed: Some(7),
+            }]
+        );
+        assert_eq!(
+            unsolved_markdown(&u),
+            "- Env 2, defaults: 1 of the test layouts (3)\n"
+        );
+        // A result with another number of test episodes is not compared.
+        let short = [trial(1, 2, "TT")];
+        assert!(unsolved(&short, dir.path()).unwrap().is_empty());
     }
 
     #[test]

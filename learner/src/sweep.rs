@@ -212,6 +212,9 @@ pub struct TrialResult {
     pub env: u8,
     /// Table 4 of the trained policy on the test episodes.
     pub test: Table4,
+    /// The seed of the test episodes (absent in results written before it was recorded).
+    #[serde(default)]
+    pub test_seed: Option<u64>,
     /// Table 3 of the training run.
     pub table3: Table3,
     /// Environment steps trained.
@@ -600,6 +603,7 @@ fn run_trial(
         seed: trial.seed,
         env: trial.config.env,
         test: eval.table4,
+        test_seed: Some(s.test_seed),
         table3: summary.table3,
         env_steps: summary.last.env_steps,
         seconds: summary.seconds + tested.elapsed().as_secs_f64(),
@@ -1028,7 +1032,9 @@ init_log_std = [0.0, -0.5, -1.0]
                 score: arrived as i64 - crashed as i64,
                 arrival_time: None,
                 distance: None,
+                outcomes: String::new(),
             },
+            test_seed: None,
             table3: sim_core::table3(&[], 100),
             env_steps: 0,
             seconds: 60.0,

@@ -55,7 +55,9 @@ pub use episode::{Trace, TraceStep, evaluate};
 pub use error::{ConfigError, LayoutError};
 pub use fuzzy::{FuzzyError, FuzzySpec, MamdaniEngine};
 pub use geometry::{Pose, Vec2, wrap_angle};
-pub use reward::{FuzzyReward, Progress, RewardConfig, RewardKind, RewardModel, ZeroPolicy};
+pub use reward::{
+    FuzzyReward, MinChanges, Progress, RewardConfig, RewardKind, RewardModel, ZeroPolicy,
+};
 pub use robot::Velocity;
 pub use scenario::Scenario;
 pub use stats::{Counts, MeanSd, MinMaxMedian, Table3, Table4, table3, table4};

@@ -74,6 +74,20 @@ pub struct ZeroPolicies {
     pub dtheta: ZeroPolicy,
 }
 
+/// Per-input minimal change (SPEC §8): a change whose magnitude is below it counts as no
+/// change and is switched by the input's [`ZeroPolicy`]. 0 (the default) keeps only an
+/// exact zero as no change.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MinChanges {
+    /// For de, in m per step.
+    pub de: f64,
+    /// For dγ, in γ's unit (dimensionless) per step.
+    pub dgamma: f64,
+    /// For dθ, in rad per step.
+    pub dtheta: f64,
+}
+
 /// The switch in front of the Mamdani engine, the `[reward]` table of a fuzzy TOML.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -84,6 +98,8 @@ pub struct SwitchSpec {
     pub scale: f64,
     /// Which side a change of exactly 0 falls on, per input.
     pub zero: ZeroPolicies,
+    /// Changes smaller than these count as no change, per input: 0.
+    pub min_change: MinChanges,
 }
 
 impl Default for SwitchSpec {
@@ -92,6 +108,27 @@ impl Default for SwitchSpec {
             magnitude: 99.0,
             scale: 1.0,
             zero: ZeroPolicies::default(),
+            min_change: MinChanges::default(),
+        }
+    }
+}
+
+/// How one input is switched: its zero policy and its minimal change (as f32, the unit of
+/// the changes).
+#[derive(Clone, Copy, Debug)]
+struct InputSwitch {
+    zero: ZeroPolicy,
+    min_change: f32,
+}
+
+impl InputSwitch {
+    /// True when `change` switches to +magnitude (Bad).
+    #[inline]
+    fn is_bad(self, change: f32) -> bool {
+        if change == 0.0 || change.abs() < self.min_change {
+            self.zero == ZeroPolicy::Bad
+        } else {
+            change > 0.0
         }
     }
 }
@@ -101,6 +138,8 @@ impl Default for SwitchSpec {
 pub struct FuzzyReward {
     engine: MamdaniEngine,
     switch: SwitchSpec,
+    /// The switch of de, dγ, dθ.
+    inputs: [InputSwitch; 3],
     /// Engine input index of de, dγ, dθ.
     order: [usize; 3],
     /// Crisp outputs × scale, indexed by (de bad) | (dγ bad) << 1 | (dθ bad) << 2.
@@ -138,6 +177,21 @@ impl FuzzyReward {
         if !switch.scale.is_finite() {
             return Err(FuzzyError::Invalid("[reward] scale must be finite".into()));
         }
+        let mc = &switch.min_change;
+        for (name, v) in FUZZY_INPUTS.iter().zip([mc.de, mc.dgamma, mc.dtheta]) {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(FuzzyError::Invalid(format!(
+                    "[reward] min_change.{name} must be a finite number ≥ 0, got {v}"
+                )));
+            }
+        }
+        let z = &switch.zero;
+        let inputs = [(z.de, mc.de), (z.dgamma, mc.dgamma), (z.dtheta, mc.dtheta)].map(
+            |(zero, min_change)| InputSwitch {
+                zero,
+                min_change: min_change as f32,
+            },
+        );
         let names: Vec<&str> = engine.input_names().collect();
         if names.len() != 3 {
             return Err(FuzzyError::Invalid(format!(
@@ -155,6 +209,7 @@ impl FuzzyReward {
         let mut reward = Self {
             engine,
             switch,
+            inputs,
             order,
             table: [0.0; 8],
         };
@@ -208,20 +263,14 @@ impl FuzzyReward {
         Ok(self.engine.evaluate(&self.corner_inputs(idx))? * self.switch.scale)
     }
 
-    /// True when `change` switches to +magnitude (Bad).
-    #[inline]
-    fn is_bad(change: f32, zero: ZeroPolicy) -> bool {
-        change > 0.0 || (change == 0.0 && zero == ZeroPolicy::Bad)
-    }
-
     /// switch() of Eq. 12 for each input: +magnitude for a worsening, −magnitude for an
-    /// improvement, the input's zero policy for no change. Order: de, dγ, dθ.
+    /// improvement, the input's zero policy for no change (a change below the input's
+    /// `min_change`). Order: de, dγ, dθ.
     pub fn switched(&self, changes: [f32; 3]) -> [f64; 3] {
-        let z = &self.switch.zero;
         let m = self.switch.magnitude;
         let mut out = [0.0; 3];
-        for ((o, c), zp) in out.iter_mut().zip(changes).zip([z.de, z.dgamma, z.dtheta]) {
-            *o = if Self::is_bad(c, zp) { m } else { -m };
+        for ((o, c), input) in out.iter_mut().zip(changes).zip(self.inputs) {
+            *o = if input.is_bad(c) { m } else { -m };
         }
         out
     }
@@ -230,10 +279,10 @@ impl FuzzyReward {
     /// |θ(k)| − |θ(k−1)| rad), from the table.
     #[inline]
     pub fn reward(&self, changes: [f32; 3]) -> f32 {
-        let z = &self.switch.zero;
-        let idx = Self::is_bad(changes[0], z.de) as usize
-            | (Self::is_bad(changes[1], z.dgamma) as usize) << 1
-            | (Self::is_bad(changes[2], z.dtheta) as usize) << 2;
+        let [de, dgamma, dtheta] = self.inputs;
+        let idx = de.is_bad(changes[0]) as usize
+            | (dgamma.is_bad(changes[1]) as usize) << 1
+            | (dtheta.is_bad(changes[2]) as usize) << 2;
         self.table[idx]
     }
 
@@ -396,6 +445,45 @@ mod tests {
         assert!((strict.reward([0.0; 3]) + 0.5).abs() < 1e-6);
         assert_eq!(paper.switched([0.0, 0.3, -0.2]), [-99.0, 99.0, -99.0]);
         assert_eq!(strict.switched([0.0, 0.0, 0.0]), [99.0, -99.0, 99.0]);
+    }
+
+    #[test]
+    fn a_change_below_min_change_is_no_change() {
+        let spec = STRICT_FUZZY_TOML.replace(
+            "zero = {",
+            "min_change = { de = 0.005, dtheta = 0.01 }\nzero = {",
+        );
+        let f = FuzzyReward::from_toml(&spec).unwrap();
+        // Creeping 1 mm closer with the heading 5 mrad better: both below their minimum,
+        // so both count as no change, which `strict` switches to Bad.
+        assert_eq!(f.switched([-0.001, 0.0, -0.005]), [99.0, -99.0, 99.0]);
+        // Above the minimum the sign decides, as without it.
+        assert_eq!(f.switched([-0.02, 0.0, -0.02]), [-99.0, -99.0, -99.0]);
+        assert_eq!(f.switched([0.02, 0.1, 0.02]), [99.0, 99.0, 99.0]);
+        // dγ has no minimum: any closing is Bad.
+        assert_eq!(f.switched([-0.02, 1e-6, -0.02]), [-99.0, 99.0, -99.0]);
+        for c in [
+            [-0.001, 0.0, -0.005],
+            [-0.02, 1e-6, -0.02],
+            [0.004, -0.2, 0.009],
+        ] {
+            assert_eq!(f.reward(c), f.reward_direct(c).unwrap() as f32, "{c:?}");
+        }
+        // Under the literal zero policy a creep below the minimum stays Good.
+        let paper = FuzzyReward::from_toml(
+            &PAPER_FUZZY_TOML.replace("zero = {", "min_change = { de = 0.005 }\nzero = {"),
+        )
+        .unwrap();
+        assert_eq!(paper.switched([0.001, 0.0, 0.0]), [-99.0, -99.0, -99.0]);
+        for bad in ["-0.001", "nan", "inf"] {
+            let e = FuzzyReward::from_toml(&STRICT_FUZZY_TOML.replace(
+                "zero = {",
+                &format!("min_change = {{ de = {bad} }}\nzero = {{"),
+            ))
+            .unwrap_err()
+            .to_string();
+            assert!(e.contains("min_change.de"), "{bad}: {e}");
+        }
     }
 
     #[test]

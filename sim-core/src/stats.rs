@@ -176,6 +176,11 @@ pub struct Table4 {
     pub arrival_time: Option<MinMaxMedian>,
     /// Distance travelled (m) over arrived episodes.
     pub distance: Option<MinMaxMedian>,
+    /// Every test episode's outcome in order, one letter each (`A` arrived, `C` crashed,
+    /// `T` timeout; one per robot, episode-major), so that two tests of the same layouts
+    /// can be compared episode by episode. Empty in results written before it existed.
+    #[serde(default)]
+    pub outcomes: String,
 }
 
 impl std::fmt::Display for Table4 {
@@ -226,6 +231,7 @@ pub fn table4(episodes: &[EpisodeSummary]) -> Table4 {
         score: c.score,
         arrival_time: MinMaxMedian::of(&times),
         distance: MinMaxMedian::of(&dists),
+        outcomes: outcomes.iter().map(|o| o.letter()).collect(),
     }
 }
 
@@ -320,6 +326,7 @@ mod tests {
             (t.episodes, t.crashed, t.arrived, t.timeouts, t.score),
             (6, 1, 4, 1, 3)
         );
+        assert_eq!(t.outcomes, "ACATAA");
         let at = t.arrival_time.unwrap();
         assert!(
             (at.min - 12.8).abs() < 1e-4

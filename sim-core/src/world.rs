@@ -103,6 +103,16 @@ pub enum Outcome {
 }
 
 impl Outcome {
+    /// One letter: `A` arrived, `C` crashed, `T` timeout, `R` running.
+    pub fn letter(self) -> char {
+        match self {
+            Outcome::Running => 'R',
+            Outcome::Arrived => 'A',
+            Outcome::Crashed => 'C',
+            Outcome::Timeout => 'T',
+        }
+    }
+
     /// The lowercase name used in JSON and metrics.
     pub fn as_str(self) -> &'static str {
         match self {
