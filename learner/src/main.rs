@@ -60,6 +60,9 @@ enum Command {
         /// baseline, into this directory.
         #[arg(long, value_name = "DIR")]
         draw: Option<PathBuf>,
+        /// Print Table 3 (the training runs' counts) beside the paper's instead of Table 4.
+        #[arg(long, conflicts_with = "draw")]
+        table3: bool,
     },
 }
 
@@ -954,8 +957,20 @@ fn main() -> Result<()> {
             dir,
             baselines,
             draw,
+            table3,
         } => {
             let results = learner::sweep::load_results(&dir)?;
+            if table3 {
+                let mut configs = std::collections::BTreeMap::new();
+                for r in &results {
+                    configs.insert(r.id.clone(), learner::sweep::trial_config(&dir, &r.id)?);
+                }
+                let reward_of = |r: &learner::sweep::TrialResult| {
+                    configs.get(&r.id).map(|c| c.sim.reward.clone())
+                };
+                print!("{}", learner::report::table3_markdown(&results, reward_of));
+                return Ok(());
+            }
             let summaries = learner::sweep::summarize(&results);
             let baselines = baselines.unwrap_or_else(|| dir.clone());
             print!("{}", learner::report::study_table(&summaries, &baselines)?);

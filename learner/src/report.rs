@@ -258,6 +258,134 @@ pub const PAPER_ARRIVAL: [u32; 4] = [100, 100, 100, 91];
 /// The paper's Table 4 crash % per environment (only Env 4 reports crashes).
 pub const PAPER_CRASH: [u32; 4] = [0, 0, 0, 7];
 
+/// One row of the paper's Table 3: a reward in one environment, trained for 1 000 episodes.
+/// Counts are [C, A, S] (crashes, arrivals, A − C) as the paper prints them.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PaperTable3Row {
+    /// Environment 1–4.
+    pub env: u8,
+    /// The classic reward's (α1, α2, α3); None for the fuzzy reward.
+    pub alpha: Option<[f32; 3]>,
+    /// Over all 1 000 training episodes.
+    pub all: [i32; 3],
+    /// Over the last 100.
+    pub last: [i32; 3],
+    /// The best 100-episode window.
+    pub best: [i32; 3],
+}
+
+/// The paper's Table 3 (its Env-2 fuzzy row prints S = 644 for A − C = 664; kept as printed).
+#[rustfmt::skip]
+pub const PAPER_TABLE3: [PaperTable3Row; 32] = [
+    PaperTable3Row { env: 1, alpha: Some([6.0, 20.0, 15.0]), all: [249, 614, 365], last: [13, 73, 60], best: [7, 93, 86] },
+    PaperTable3Row { env: 1, alpha: Some([10.0, 20.0, 15.0]), all: [253, 672, 419], last: [17, 75, 58], best: [2, 94, 92] },
+    PaperTable3Row { env: 1, alpha: Some([8.0, 15.0, 15.0]), all: [244, 591, 347], last: [2, 88, 86], best: [2, 94, 92] },
+    PaperTable3Row { env: 1, alpha: Some([8.0, 25.0, 15.0]), all: [327, 406, 79], last: [10, 81, 71], best: [7, 88, 81] },
+    PaperTable3Row { env: 1, alpha: Some([8.0, 20.0, 12.0]), all: [183, 682, 499], last: [10, 89, 79], best: [7, 92, 85] },
+    PaperTable3Row { env: 1, alpha: Some([8.0, 20.0, 18.0]), all: [198, 717, 519], last: [11, 89, 78], best: [2, 94, 92] },
+    PaperTable3Row { env: 1, alpha: Some([8.0, 20.0, 15.0]), all: [214, 658, 444], last: [14, 80, 66], best: [5, 92, 87] },
+    PaperTable3Row { env: 1, alpha: None, all: [110, 748, 638], last: [1, 99, 98], best: [0, 100, 100] },
+    PaperTable3Row { env: 2, alpha: Some([6.0, 20.0, 15.0]), all: [466, 378, -88], last: [37, 48, 11], best: [29, 61, 32] },
+    PaperTable3Row { env: 2, alpha: Some([10.0, 20.0, 15.0]), all: [440, 384, -56], last: [33, 58, 25], best: [18, 79, 61] },
+    PaperTable3Row { env: 2, alpha: Some([8.0, 15.0, 15.0]), all: [462, 411, -51], last: [16, 80, 64], best: [16, 80, 64] },
+    PaperTable3Row { env: 2, alpha: Some([8.0, 25.0, 15.0]), all: [500, 354, -146], last: [44, 53, 9], best: [44, 54, 10] },
+    PaperTable3Row { env: 2, alpha: Some([8.0, 20.0, 12.0]), all: [395, 467, 72], last: [30, 54, 24], best: [20, 78, 58] },
+    PaperTable3Row { env: 2, alpha: Some([8.0, 20.0, 18.0]), all: [478, 430, -48], last: [30, 67, 37], best: [24, 75, 51] },
+    PaperTable3Row { env: 2, alpha: Some([8.0, 20.0, 15.0]), all: [278, 604, 326], last: [30, 62, 32], best: [10, 87, 77] },
+    PaperTable3Row { env: 2, alpha: None, all: [109, 773, 644], last: [3, 96, 93], best: [0, 100, 100] },
+    PaperTable3Row { env: 3, alpha: Some([6.0, 20.0, 15.0]), all: [243, 667, 424], last: [13, 82, 69], best: [4, 91, 87] },
+    PaperTable3Row { env: 3, alpha: Some([10.0, 20.0, 15.0]), all: [222, 651, 429], last: [10, 83, 73], best: [9, 89, 80] },
+    PaperTable3Row { env: 3, alpha: Some([8.0, 15.0, 15.0]), all: [445, 399, -46], last: [16, 77, 61], best: [16, 78, 62] },
+    PaperTable3Row { env: 3, alpha: Some([8.0, 25.0, 15.0]), all: [737, 246, -491], last: [8, 87, 79], best: [8, 88, 80] },
+    PaperTable3Row { env: 3, alpha: Some([8.0, 20.0, 12.0]), all: [288, 584, 296], last: [24, 64, 40], best: [11, 87, 76] },
+    PaperTable3Row { env: 3, alpha: Some([8.0, 20.0, 18.0]), all: [435, 488, 53], last: [43, 54, 11], best: [25, 73, 48] },
+    PaperTable3Row { env: 3, alpha: Some([8.0, 20.0, 15.0]), all: [273, 581, 308], last: [10, 86, 76], best: [9, 88, 79] },
+    PaperTable3Row { env: 3, alpha: None, all: [112, 849, 737], last: [2, 98, 96], best: [0, 100, 100] },
+    PaperTable3Row { env: 4, alpha: Some([6.0, 20.0, 15.0]), all: [522, 386, -136], last: [38, 59, 21], best: [29, 67, 38] },
+    PaperTable3Row { env: 4, alpha: Some([10.0, 20.0, 15.0]), all: [494, 419, -75], last: [42, 54, 12], best: [31, 63, 32] },
+    PaperTable3Row { env: 4, alpha: Some([8.0, 15.0, 15.0]), all: [576, 348, -228], last: [49, 46, -3], best: [36, 63, 27] },
+    PaperTable3Row { env: 4, alpha: Some([8.0, 25.0, 15.0]), all: [444, 484, 40], last: [38, 59, 21], best: [22, 73, 51] },
+    PaperTable3Row { env: 4, alpha: Some([8.0, 20.0, 12.0]), all: [481, 432, -49], last: [42, 56, 14], best: [25, 69, 44] },
+    PaperTable3Row { env: 4, alpha: Some([8.0, 20.0, 18.0]), all: [514, 407, -107], last: [33, 66, 33], best: [21, 70, 49] },
+    PaperTable3Row { env: 4, alpha: Some([8.0, 20.0, 15.0]), all: [470, 444, -26], last: [51, 40, -11], best: [15, 79, 64] },
+    PaperTable3Row { env: 4, alpha: None, all: [299, 598, 299], last: [14, 83, 69], best: [15, 84, 69] },
+];
+
+/// The paper's Table 3 row for `reward` in `env`: the fuzzy row for any fuzzy spec, the
+/// classic row with the same α; None for α sets the paper did not train.
+pub fn paper_table3(env: u8, reward: &sim_core::RewardConfig) -> Option<&'static PaperTable3Row> {
+    let alpha = match reward.kind {
+        sim_core::RewardKind::Fuzzy => None,
+        sim_core::RewardKind::Classic => Some(reward.alpha),
+    };
+    PAPER_TABLE3
+        .iter()
+        .find(|r| r.env == env && r.alpha == alpha)
+}
+
+/// Table 3 of a sweep beside the paper's: for each environment and setting, C, A and S over
+/// all training episodes (mean ± SD over seeds), over the last 100 and in the best
+/// 100-episode window (means), and the paper's row for the same reward, found through
+/// `reward_of` (a trial's reward config; None leaves the paper's cells empty), as Markdown.
+pub fn table3_markdown(
+    results: &[crate::sweep::TrialResult],
+    reward_of: impl Fn(&crate::sweep::TrialResult) -> Option<sim_core::RewardConfig>,
+) -> String {
+    let mut groups: std::collections::BTreeMap<(u8, &str), Vec<&crate::sweep::TrialResult>> =
+        Default::default();
+    for r in results {
+        groups.entry((r.env, &r.setting)).or_default().push(r);
+    }
+    let mut out = String::from(
+        "| Env | setting | seeds | C ALL | A ALL | S ALL | C / A / S L100 | S Best | paper C / A / S ALL | paper C / A / S L100 | paper S Best |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|\n",
+    );
+    for ((env, setting), trials) in groups {
+        let col = |f: &dyn Fn(&sim_core::Table3) -> u32| {
+            crate::sweep::mean_sd(
+                &trials
+                    .iter()
+                    .map(|t| f64::from(f(&t.table3)))
+                    .collect::<Vec<_>>(),
+            )
+        };
+        let pm = |(m, sd): (f64, f64)| format!("{m:.0} ± {sd:.0}");
+        let score = crate::sweep::mean_sd(
+            &trials
+                .iter()
+                .map(|t| t.table3.all.score as f64)
+                .collect::<Vec<_>>(),
+        );
+        let last = |f: &dyn Fn(&sim_core::Counts) -> f64| {
+            crate::sweep::mean_sd(&trials.iter().map(|t| f(&t.table3.last)).collect::<Vec<_>>()).0
+        };
+        let best = crate::sweep::mean_sd(
+            &trials
+                .iter()
+                .map(|t| t.table3.best.score as f64)
+                .collect::<Vec<_>>(),
+        )
+        .0;
+        let paper = reward_of(trials[0]).and_then(|r| paper_table3(env, &r));
+        let triple = |c: [i32; 3]| format!("{} / {} / {}", c[0], c[1], c[2]);
+        let (p_all, p_last, p_best) = paper
+            .map_or(("—".into(), "—".into(), "—".into()), |p| {
+                (triple(p.all), triple(p.last), p.best[2].to_string())
+            });
+        out.push_str(&format!(
+            "| {env} | {setting} | {} | {} | {} | {} | {:.0} / {:.0} / {:.0} | {best:.0} | {p_all} | {p_last} | {p_best} |\n",
+            trials.len(),
+            pm(col(&|t| t.all.crashes)),
+            pm(col(&|t| t.all.arrivals)),
+            pm(score),
+            last(&|c| f64::from(c.crashes)),
+            last(&|c| f64::from(c.arrivals)),
+            last(&|c| c.score as f64),
+        ));
+    }
+    out
+}
+
 fn table4_counts(path: &Path) -> Result<Option<(f64, f64)>, ReportError> {
     let Some(v) = read_eval(path)? else {
         return Ok(None);
@@ -504,6 +632,69 @@ mod tests {
         // A result with another number of test episodes is not compared.
         let short = [trial(1, 2, "TT")];
         assert!(unsolved(&short, dir.path()).unwrap().is_empty());
+    }
+
+    #[test]
+    fn table3_sits_beside_the_papers_row_for_the_same_reward() {
+        let classic = sim_core::RewardConfig {
+            kind: sim_core::RewardKind::Classic,
+            alpha: [8.0, 25.0, 15.0],
+            ..Default::default()
+        };
+        let row = paper_table3(3, &classic).unwrap();
+        assert_eq!(
+            (row.all, row.last, row.best),
+            ([737, 246, -491], [8, 87, 79], [8, 88, 80])
+        );
+        let fuzzy = sim_core::RewardConfig::default();
+        assert_eq!(paper_table3(1, &fuzzy).unwrap().all, [110, 748, 638]);
+        let untrained = sim_core::RewardConfig {
+            alpha: [1.0, 2.0, 3.0],
+            ..classic.clone()
+        };
+        assert!(paper_table3(1, &untrained).is_none());
+        // Every printed row's S is A − C but the one the paper misprints.
+        for r in PAPER_TABLE3 {
+            for c in [r.all, r.last, r.best] {
+                assert!(
+                    c[2] == c[1] - c[0] || (r.env, r.alpha) == (2, None),
+                    "{r:?}"
+                );
+            }
+        }
+
+        let outcomes = |arrivals: usize, crashes: usize| {
+            let mut o = vec![sim_core::Outcome::Timeout; 200];
+            o[..arrivals].fill(sim_core::Outcome::Arrived);
+            o[arrivals..arrivals + crashes].fill(sim_core::Outcome::Crashed);
+            o
+        };
+        let trial = |seed: u64, arrivals, crashes| crate::sweep::TrialResult {
+            id: format!("t{seed}"),
+            setting: "classic".into(),
+            variant: None,
+            values: Default::default(),
+            seed,
+            env: 3,
+            test: sim_core::table4(&[]),
+            test_seed: None,
+            table3: sim_core::table3(&outcomes(arrivals, crashes), 100),
+            env_steps: 0,
+            seconds: 1.0,
+        };
+        let md = table3_markdown(&[trial(1, 100, 20), trial(2, 120, 40)], |_| {
+            Some(classic.clone())
+        });
+        let line = md.lines().nth(2).unwrap();
+        assert_eq!(
+            line,
+            "| 3 | classic | 2 | 30 ± 14 | 110 ± 14 | 80 ± 0 | 30 / 10 / -20 | 100 | 737 / 246 / -491 | 8 / 87 / 79 | 80 |"
+        );
+        let without = table3_markdown(&[trial(1, 100, 20)], |_| None);
+        assert!(
+            without.lines().nth(2).unwrap().ends_with("| — | — | — |"),
+            "{without}"
+        );
     }
 
     #[test]

@@ -491,6 +491,16 @@ pub fn load_results(out: &Path) -> Result<Vec<TrialResult>, SweepError> {
     read_json(&out.join("results.json"))
 }
 
+/// The resolved config of trial `id` of the sweep in `out` (its `trial.json`).
+pub fn trial_config(out: &Path, id: &str) -> Result<TrainConfig, SweepError> {
+    #[derive(Deserialize)]
+    struct Written {
+        config: TrainConfig,
+    }
+    let written: Written = read_json(&out.join("trials").join(id).join("trial.json"))?;
+    Ok(written.config)
+}
+
 fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, SweepError> {
     let text = std::fs::read_to_string(path).map_err(io(path))?;
     serde_json::from_str(&text).map_err(|e| SweepError::Output {

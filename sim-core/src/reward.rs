@@ -11,6 +11,9 @@ use crate::world::Outcome;
 pub const PAPER_FUZZY_TOML: &str = include_str!("../../configs/fuzzy/paper.toml");
 /// The strict variant: no progress counts as Bad for de and dθ (`configs/fuzzy/strict.toml`).
 pub const STRICT_FUZZY_TOML: &str = include_str!("../../configs/fuzzy/strict.toml");
+/// The default: `strict` with a minimal change for de of 2.5 mm per step, so that creeping
+/// is no progress either (`configs/fuzzy/progress.toml`).
+pub const PROGRESS_FUZZY_TOML: &str = include_str!("../../configs/fuzzy/progress.toml");
 
 /// Which reward the learner trains on.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -35,7 +38,8 @@ pub struct RewardConfig {
     pub crash: f32,
     /// Classic coefficients (α1 per m, α2, α3 per rad): (8, 20, 15).
     pub alpha: [f32; 3],
-    /// Fuzzy spec: `paper` or `strict` (embedded) or a path to a TOML file.
+    /// Fuzzy spec: `progress` (the default), `paper` (the literal reading) or `strict`
+    /// (embedded), or a path to a TOML file.
     pub fuzzy: String,
 }
 
@@ -46,7 +50,7 @@ impl Default for RewardConfig {
             arrival: 1500.0,
             crash: -1000.0,
             alpha: [8.0, 20.0, 15.0],
-            fuzzy: "paper".into(),
+            fuzzy: "progress".into(),
         }
     }
 }
@@ -224,9 +228,10 @@ impl FuzzyReward {
         Self::from_toml(PAPER_FUZZY_TOML).expect("embedded paper.toml is valid")
     }
 
-    /// Loads `paper`, `strict` or a TOML file.
+    /// Loads `progress`, `paper`, `strict` or a TOML file.
     pub fn load(name_or_path: &str) -> Result<Self, ConfigError> {
         let text = match name_or_path {
+            "progress" => PROGRESS_FUZZY_TOML.to_string(),
             "paper" => PAPER_FUZZY_TOML.to_string(),
             "strict" => STRICT_FUZZY_TOML.to_string(),
             path => std::fs::read_to_string(Path::new(path)).map_err(|e| ConfigError::Invalid {

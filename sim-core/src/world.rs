@@ -982,7 +982,11 @@ mod tests {
             max_steps: 5,
             ..WorldConfig::default()
         };
-        let rewards = Arc::new(RewardModel::new(RewardConfig::default()).unwrap());
+        let literal = RewardConfig {
+            fuzzy: "paper".into(),
+            ..RewardConfig::default()
+        };
+        let rewards = Arc::new(RewardModel::new(literal).unwrap());
         let mut w = World::new(Arc::new(cfg), rewards, EnvKind::Env1, 1).unwrap();
         w.reset_to(
             &layout(Pose::new(-3.0, 0.0, PI / 2.0), Vec2::new(3.0, 0.0), vec![]),

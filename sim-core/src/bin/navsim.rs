@@ -62,8 +62,8 @@ struct FuzzyArgs {
     /// Print the eight ±magnitude corners as a table instead.
     #[arg(long)]
     table: bool,
-    /// Fuzzy spec: `paper`, `strict` or a TOML file.
-    #[arg(long, default_value = "paper", value_name = "FILE")]
+    /// Fuzzy spec: `progress`, `paper`, `strict` or a TOML file.
+    #[arg(long, default_value = "progress", value_name = "FILE")]
     spec: String,
 }
 
