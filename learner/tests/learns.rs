@@ -132,9 +132,10 @@ fn the_defaults_learn_to_navigate_env1() {
         "Env 1, 1 000 episodes: {arrived} of 50 test episodes arrived; training {:?}",
         summary.table3.all
     );
-    // Measured: 38 of 50 (training: 627 arrivals, 177 crashes); with the surrogate's sign
-    // flipped, 0. The study's five seeds arrive in 57–81 % of 100 test episodes.
-    assert!(arrived >= 30, "{arrived} of 50 arrived");
+    // Measured: 45 of 50 (training: 628 arrivals, 162 crashes); with the surrogate's sign
+    // flipped, 0 (989 crashes in training). The study's five seeds arrive in 49–86 % of 100
+    // test episodes.
+    assert!(arrived >= 35, "{arrived} of 50 arrived");
 }
 
 /// The first updates of the real task stay near the policy that collected them (the previous
