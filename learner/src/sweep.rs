@@ -478,10 +478,19 @@ pub fn run(
     if let Some(e) = first_error.into_inner().expect("error slot") {
         return Err(e);
     }
+    // A finished trial's measurement belongs to its config (the id); its labels come from
+    // this file, so a renamed variant, or a trial directory shared with another sweep of
+    // the same config, reads as this sweep names it.
     let results = trials
         .iter()
-        .map(|t| read_json(&dir.join(&t.id).join("result.json")))
-        .collect::<Result<Vec<TrialResult>, _>>()?;
+        .map(|t| {
+            let mut r: TrialResult = read_json(&dir.join(&t.id).join("result.json"))?;
+            r.setting.clone_from(&t.setting);
+            r.variant.clone_from(&t.variant);
+            r.values.clone_from(&t.values);
+            Ok(r)
+        })
+        .collect::<Result<Vec<TrialResult>, SweepError>>()?;
     write_results(&opts.out, &results)?;
     Ok(results)
 }

@@ -239,3 +239,89 @@ fn ctrl_c_stops_cleanly_with_a_final_checkpoint() {
     assert!(dir.join("policy.blob").exists() && dir.join("summary.json").exists());
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `learner sweep` as a user runs it: two tiny trials as child processes, the result files,
+/// a restart that runs nothing and takes the labels of the edited file, and `learner
+/// summarize` over the output with a baseline beside it.
+#[test]
+fn a_sweep_runs_its_trials_restarts_without_rerunning_them_and_summarizes() {
+    let dir = std::env::temp_dir().join(format!("learner-sweep-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("sweep.toml");
+    let sweep = |name: &str| {
+        format!(
+            "[sweep]\nseeds = [1, 2]\njobs = 2\ntest_episodes = 4\ntest_seed = 5\n\
+             [base]\nenv = 1\nsteps = 1024\nenvs_per_actor = 4\nhorizon = 64\n\
+             transport = \"inproc\"\n[[variant]]\nname = \"{name}\"\n"
+        )
+    };
+    std::fs::write(&file, sweep("first name")).unwrap();
+    let out = dir.join("out");
+    let run = |what: &str| {
+        let o = learner(&[
+            "sweep",
+            file.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(
+            o.status.success(),
+            "{what}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        String::from_utf8_lossy(&o.stderr).into_owned()
+    };
+    let first = run("first run");
+    assert!(first.contains("[2/2]"), "{first}");
+    for f in ["results.csv", "results.json", "summary.md", "curves.png"] {
+        assert!(out.join(f).exists(), "{f} missing");
+    }
+    let results: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
+    let results = results.as_array().unwrap();
+    assert_eq!(results.len(), 2);
+    for r in results {
+        assert_eq!(r["setting"], "first name");
+        assert_eq!(r["test"]["episodes"], 4);
+        assert_eq!(r["test"]["outcomes"].as_str().unwrap().len(), 4);
+        assert_eq!(r["test_seed"], 5);
+    }
+
+    std::fs::write(&file, sweep("renamed")).unwrap();
+    let again = run("restart");
+    assert!(
+        !again.contains("[1/2]"),
+        "a finished trial ran again: {again}"
+    );
+    let results = std::fs::read_to_string(out.join("results.json")).unwrap();
+    assert!(
+        results.contains("\"renamed\"") && !results.contains("first name"),
+        "{results}"
+    );
+
+    std::fs::write(
+        out.join("baseline-env1.json"),
+        r#"{"table4":{"episodes":4,"arrived":4,"crashed":0,"outcomes":"AAAA"}}"#,
+    )
+    .unwrap();
+    let o = learner(&["summarize", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let table = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        table.contains("| 1 | renamed | 2 |") && table.contains("| 100 / 0 | 100 / 0 |"),
+        "{table}"
+    );
+    assert!(
+        table.contains("Env 1, renamed: 0 of the test layouts (none)"),
+        "{table}"
+    );
+    let o = learner(&["summarize", out.to_str().unwrap(), "--table3"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let t3 = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        t3.contains("| 1 | renamed | 2 |") && t3.contains("110 / 748 / 638"),
+        "{t3}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
