@@ -857,11 +857,13 @@ fn draw_unsolved(
     let mut out = String::new();
     for u in unsolved {
         let Some(seed) = u.test_seed else { continue };
-        let slug: String = u
+        // "literal paper reward · env=4" → "literal-paper-reward-env-4".
+        let slug = u
             .setting
-            .chars()
-            .map(|c| if c.is_ascii_alphanumeric() { c } else { '-' })
-            .collect();
+            .split(|c: char| !c.is_ascii_alphanumeric())
+            .filter(|w| !w.is_empty())
+            .collect::<Vec<_>>()
+            .join("-");
         let run = sweep.join("trials").join(&u.trial).join("run");
         for &episode in u.episodes.iter().take(3) {
             for (baseline, who) in [(false, "policy"), (true, "baseline")] {
