@@ -560,7 +560,7 @@ fn run_trial(
     let trial_json = serde_json::to_vec_pretty(trial).expect("trials serialise");
     write_atomic(&dir.join("trial.json"), &trial_json)?;
     let run = dir.join("run");
-    if !run.join("summary.json").exists() {
+    if !finished(&run, &trial.config)? {
         let mut cmd = Command::new(learner);
         if run.join("checkpoint").exists() {
             cmd.arg("train").arg("--resume").arg(&run);
@@ -630,6 +630,23 @@ fn run_trial(
     let bytes = serde_json::to_vec_pretty(&result).expect("results serialise");
     write_atomic(&dir.join("result.json"), &bytes)?;
     Ok(result)
+}
+
+/// Whether the run in `run` has spent the budget of `config`. A run stopped by a signal
+/// also writes its `summary.json` (and a checkpoint to resume from), so the summary alone
+/// does not say it finished.
+fn finished(run: &Path, config: &TrainConfig) -> Result<bool, SweepError> {
+    #[derive(Deserialize)]
+    struct Summary {
+        table3: Table3,
+        last: crate::train::Progress,
+    }
+    let path = run.join("summary.json");
+    if !path.exists() {
+        return Ok(false);
+    }
+    let s: Summary = read_json(&path)?;
+    Ok(config.budget_reached(s.table3.episodes as u64, s.last.env_steps))
 }
 
 /// Mean and sample SD (0 for one value).

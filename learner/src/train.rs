@@ -98,6 +98,16 @@ impl Default for TrainConfig {
     }
 }
 
+impl TrainConfig {
+    /// Whether a run with `episodes` finished episodes and `env_steps` environment steps has
+    /// spent its budget (the episode or the step limit, whichever comes first). A run that
+    /// stopped earlier, on a signal, has not, and resumes from its checkpoint.
+    pub fn budget_reached(&self, episodes: u64, env_steps: u64) -> bool {
+        self.episodes.is_some_and(|e| e > 0 && episodes >= e)
+            || self.steps.is_some_and(|s| env_steps >= s)
+    }
+}
+
 /// How local actors run and talk to the learner.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
@@ -457,9 +467,7 @@ impl Trainer {
 
     fn done(&self) -> bool {
         self.cfg
-            .episodes
-            .is_some_and(|e| e > 0 && self.outcomes.len() as u64 >= e)
-            || self.cfg.steps.is_some_and(|s| self.env_steps >= s)
+            .budget_reached(self.outcomes.len() as u64, self.env_steps)
     }
 
     /// Checks a chunk against what this learner expects; counts and drops the rest.
@@ -737,7 +745,9 @@ impl Trainer {
         let start = Instant::now();
         let mut recorder = crate::metrics::Recorder::default();
         source.publish(self.policy_update());
-        let mut last = Progress::default();
+        // The counters as they stand, so that a resumed run which has already spent its
+        // budget reports them rather than zeros.
+        let mut last = self.progress(start, 0.0, UpdateStats::default(), 0.0);
         let target = self.batch_transitions();
         let result = (|| -> anyhow::Result<()> {
             while !self.done() && !stop.load(Ordering::Relaxed) {

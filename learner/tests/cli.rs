@@ -300,6 +300,34 @@ fn a_sweep_runs_its_trials_restarts_without_rerunning_them_and_summarizes() {
         "{results}"
     );
 
+    // A run stopped by a signal writes its summary too; the sweep tells it from a finished
+    // one by the budget, resumes it from its checkpoint, and only then tests it.
+    let trial = std::fs::read_dir(out.join("trials"))
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap()
+        .path();
+    let summary_path = trial.join("run/summary.json");
+    let mut summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&summary_path).unwrap()).unwrap();
+    assert!(summary["last"]["env_steps"].as_u64().unwrap() >= 1024);
+    summary["last"]["env_steps"] = 512.into();
+    std::fs::write(&summary_path, summary.to_string()).unwrap();
+    std::fs::remove_file(trial.join("result.json")).unwrap();
+    let resumed = run("resume of a stopped trial");
+    assert_eq!(
+        resumed.lines().filter(|l| l.starts_with('[')).count(),
+        1,
+        "one trial resumed: {resumed}"
+    );
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&summary_path).unwrap()).unwrap();
+    assert!(
+        summary["last"]["env_steps"].as_u64().unwrap() >= 1024,
+        "{summary}"
+    );
+
     std::fs::write(
         out.join("baseline-env1.json"),
         r#"{"table4":{"episodes":4,"arrived":4,"crashed":0,"outcomes":"AAAA"}}"#,
