@@ -34,11 +34,12 @@
 //! Each trial — a setting (variant, grid values, random draw) and a seed — runs as
 //! `learner train` then `learner eval` child processes in `trials/<id>/` of the output
 //! directory, where `<id>` is a hash of the trial's settings: a restarted sweep skips the
-//! trials whose `result.json` exists and resumes those with a checkpoint. Every trial's
-//! config is resolved and checked before the first one starts. The results are
-//! `results.csv` and `results.json` (one row per trial), `summary.md` (settings ranked by
-//! mean test score over seeds, with the SD and the worst seed) and `curves.png` (each
-//! setting's arrival rate over training episodes, mean and ±1 SD over seeds).
+//! trials whose `result.json` exists and resumes from its checkpoint every run that has not
+//! spent its budget. Every trial's config is resolved and checked before the first one
+//! starts. The results are `results.csv` and `results.json` (one row per trial),
+//! `summary.md` (settings ranked by mean test score over seeds, with the SD and the worst
+//! seed) and `curves.png` (each setting's arrival rate over training episodes, mean and
+//! ±1 SD over seeds).
 
 use plotters::style::RGBColor;
 use rand::{RngExt, SeedableRng};

@@ -686,6 +686,13 @@ impl Trainer {
             self.cfg.actors >= 1,
             "in-process training needs at least one actor"
         );
+        if self.done() {
+            // A resumed run that has spent its budget: nothing to collect, and actors
+            // started only to be disconnected would fail.
+            let start = Instant::now();
+            let last = self.progress(start, 0.0, UpdateStats::default(), 0.0);
+            return Ok(self.summary(start, last));
+        }
         let world = Arc::new(self.cfg.sim.world.clone());
         let rewards = Arc::new(RewardModel::new(self.cfg.sim.reward.clone())?);
         let env = EnvKind::from_number(self.cfg.env)?;
@@ -787,6 +794,12 @@ impl Trainer {
             self.save_checkpoint()?;
         }
         result?;
+        Ok(self.summary(start, last))
+    }
+
+    /// What the run reports: Table 3 over its budget's episodes, `last`, the time since
+    /// `start`.
+    fn summary(&self, start: Instant, last: Progress) -> RunSummary {
         let e = self
             .cfg
             .episodes
@@ -794,11 +807,11 @@ impl Trainer {
             .map_or(self.outcomes.len(), |e| {
                 (e as usize).min(self.outcomes.len())
             });
-        Ok(RunSummary {
+        RunSummary {
             table3: table3(&self.outcomes[..e], 100),
             last,
             seconds: start.elapsed().as_secs_f64(),
-        })
+        }
     }
 
     /// The trained actor-critic (inference copy).

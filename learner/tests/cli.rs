@@ -302,31 +302,35 @@ fn a_sweep_runs_its_trials_restarts_without_rerunning_them_and_summarizes() {
 
     // A run stopped by a signal writes its summary too; the sweep tells it from a finished
     // one by the budget, resumes it from its checkpoint, and only then tests it.
-    let trial = std::fs::read_dir(out.join("trials"))
+    let trials: Vec<_> = std::fs::read_dir(out.join("trials"))
         .unwrap()
-        .next()
-        .unwrap()
-        .unwrap()
-        .path();
-    let summary_path = trial.join("run/summary.json");
-    let mut summary: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&summary_path).unwrap()).unwrap();
-    assert!(summary["last"]["env_steps"].as_u64().unwrap() >= 1024);
-    summary["last"]["env_steps"] = 512.into();
-    std::fs::write(&summary_path, summary.to_string()).unwrap();
-    std::fs::remove_file(trial.join("result.json")).unwrap();
-    let resumed = run("resume of a stopped trial");
+        .map(|d| d.unwrap().path())
+        .collect();
+    let summary_of = |trial: &std::path::Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(trial.join("run/summary.json")).unwrap())
+            .unwrap()
+    };
+    for trial in &trials {
+        let mut summary = summary_of(trial);
+        assert!(summary["last"]["env_steps"].as_u64().unwrap() >= 1024);
+        summary["last"]["env_steps"] = 512.into();
+        std::fs::write(trial.join("run/summary.json"), summary.to_string()).unwrap();
+        std::fs::remove_file(trial.join("result.json")).unwrap();
+    }
+    // Their checkpoints have spent the budget already: the resumed runs stop at once.
+    let resumed = run("resume of stopped trials");
     assert_eq!(
         resumed.lines().filter(|l| l.starts_with('[')).count(),
-        1,
-        "one trial resumed: {resumed}"
+        2,
+        "both trials resumed: {resumed}"
     );
-    let summary: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&summary_path).unwrap()).unwrap();
-    assert!(
-        summary["last"]["env_steps"].as_u64().unwrap() >= 1024,
-        "{summary}"
-    );
+    for trial in &trials {
+        let summary = summary_of(trial);
+        assert!(
+            summary["last"]["env_steps"].as_u64().unwrap() >= 1024,
+            "{summary}"
+        );
+    }
 
     std::fs::write(
         out.join("baseline-env1.json"),

@@ -167,3 +167,20 @@ fn a_broken_or_foreign_checkpoint_is_a_clear_error() {
     let err = Checkpoint::load(&ckpt).unwrap_err().to_string();
     assert!(err.contains("optimizer.bpk"), "{err}");
 }
+
+/// Resuming a run that has already spent its budget trains nothing, starts no actor that
+/// could fail on a closed channel, and reports where the run stands, not zeros.
+#[test]
+fn resuming_a_finished_run_reports_it_as_it_stands() {
+    let mut a = Trainer::new(config(2 * UPDATE)).unwrap();
+    run(&mut a);
+    let (version, steps) = (a.version(), a.episodes().len());
+    let mut b = Trainer::resume(a.checkpoint().unwrap(), None, None).unwrap();
+    for _ in 0..3 {
+        let summary = b.run(&AtomicBool::new(false), |_| {}).unwrap();
+        assert_eq!(summary.last.version, version);
+        assert_eq!(summary.last.env_steps, 2 * UPDATE);
+        assert_eq!(summary.last.episodes as usize, steps);
+    }
+    assert!(weights(&a) == weights(&b));
+}
