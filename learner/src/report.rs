@@ -323,6 +323,20 @@ pub fn paper_table3(env: u8, reward: &sim_core::RewardConfig) -> Option<&'static
         .find(|r| r.env == env && r.alpha == alpha)
 }
 
+/// A sweep's trials grouped by environment and setting, in that order.
+fn by_env_and_setting(
+    results: &[crate::sweep::TrialResult],
+) -> std::collections::BTreeMap<(u8, &str), Vec<&crate::sweep::TrialResult>> {
+    let mut groups: std::collections::BTreeMap<_, Vec<_>> = Default::default();
+    for r in results {
+        groups
+            .entry((r.env, r.setting.as_str()))
+            .or_default()
+            .push(r);
+    }
+    groups
+}
+
 /// Table 3 of a sweep beside the paper's: for each environment and setting, C, A and S over
 /// all training episodes (mean ± SD over seeds), over the last 100 and in the best
 /// 100-episode window (means), and the paper's row for the same reward, found through
@@ -331,41 +345,17 @@ pub fn table3_markdown(
     results: &[crate::sweep::TrialResult],
     reward_of: impl Fn(&crate::sweep::TrialResult) -> Option<sim_core::RewardConfig>,
 ) -> String {
-    let mut groups: std::collections::BTreeMap<(u8, &str), Vec<&crate::sweep::TrialResult>> =
-        Default::default();
-    for r in results {
-        groups.entry((r.env, &r.setting)).or_default().push(r);
-    }
+    let groups = by_env_and_setting(results);
     let mut out = String::from(
         "| Env | setting | seeds | C ALL | A ALL | S ALL | C / A / S L100 | S Best | paper C / A / S ALL | paper C / A / S L100 | paper S Best |\n\
          |---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for ((env, setting), trials) in groups {
-        let col = |f: &dyn Fn(&sim_core::Table3) -> u32| {
-            crate::sweep::mean_sd(
-                &trials
-                    .iter()
-                    .map(|t| f64::from(f(&t.table3)))
-                    .collect::<Vec<_>>(),
-            )
+        // Mean and SD over the seeds of one Table 3 figure.
+        let stat = |f: &dyn Fn(&sim_core::Table3) -> f64| {
+            crate::sweep::mean_sd(&trials.iter().map(|t| f(&t.table3)).collect::<Vec<_>>())
         };
         let pm = |(m, sd): (f64, f64)| format!("{m:.0} ± {sd:.0}");
-        let score = crate::sweep::mean_sd(
-            &trials
-                .iter()
-                .map(|t| t.table3.all.score as f64)
-                .collect::<Vec<_>>(),
-        );
-        let last = |f: &dyn Fn(&sim_core::Counts) -> f64| {
-            crate::sweep::mean_sd(&trials.iter().map(|t| f(&t.table3.last)).collect::<Vec<_>>()).0
-        };
-        let best = crate::sweep::mean_sd(
-            &trials
-                .iter()
-                .map(|t| t.table3.best.score as f64)
-                .collect::<Vec<_>>(),
-        )
-        .0;
         let paper = reward_of(trials[0]).and_then(|r| paper_table3(env, &r));
         let triple = |c: [i32; 3]| format!("{} / {} / {}", c[0], c[1], c[2]);
         let (p_all, p_last, p_best) = paper
@@ -373,14 +363,15 @@ pub fn table3_markdown(
                 (triple(p.all), triple(p.last), p.best[2].to_string())
             });
         out.push_str(&format!(
-            "| {env} | {setting} | {} | {} | {} | {} | {:.0} / {:.0} / {:.0} | {best:.0} | {p_all} | {p_last} | {p_best} |\n",
+            "| {env} | {setting} | {} | {} | {} | {} | {:.0} / {:.0} / {:.0} | {:.0} | {p_all} | {p_last} | {p_best} |\n",
             trials.len(),
-            pm(col(&|t| t.all.crashes)),
-            pm(col(&|t| t.all.arrivals)),
-            pm(score),
-            last(&|c| f64::from(c.crashes)),
-            last(&|c| f64::from(c.arrivals)),
-            last(&|c| c.score as f64),
+            pm(stat(&|t| f64::from(t.all.crashes))),
+            pm(stat(&|t| f64::from(t.all.arrivals))),
+            pm(stat(&|t| t.all.score as f64)),
+            stat(&|t| f64::from(t.last.crashes)).0,
+            stat(&|t| f64::from(t.last.arrivals)).0,
+            stat(&|t| t.last.score as f64).0,
+            stat(&|t| t.best.score as f64).0,
         ));
     }
     out
@@ -453,11 +444,7 @@ pub fn unsolved(
     results: &[crate::sweep::TrialResult],
     baselines: &Path,
 ) -> Result<Vec<Unsolved>, ReportError> {
-    let mut groups: std::collections::BTreeMap<(u8, &str), Vec<&crate::sweep::TrialResult>> =
-        Default::default();
-    for r in results {
-        groups.entry((r.env, &r.setting)).or_default().push(r);
-    }
+    let groups = by_env_and_setting(results);
     let mut out = Vec::new();
     for ((env, setting), mut trials) in groups {
         let path = baselines.join(format!("baseline-env{env}.json"));
