@@ -7,7 +7,9 @@ use std::sync::mpsc::{Receiver, SyncSender, TrySendError, sync_channel};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::Duration;
 
-use crate::{ActorResume, PolicyUpdate, Transport, TransportError};
+use proto::PolicyUpdate;
+
+use crate::{ActorResume, Transport, TransportError};
 
 #[derive(Default)]
 struct Slot {

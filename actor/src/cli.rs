@@ -19,6 +19,7 @@ use serde::Deserialize;
 use tracing::{info, warn};
 
 use policy::Device;
+use proto::metrics as names;
 use proto::pb;
 use sim_core::{EnvKind, RewardModel, SimConfig};
 
@@ -101,43 +102,7 @@ fn install_metrics(addr: Option<SocketAddr>) -> Result<()> {
         .context("histogram buckets")?
         .install()
         .with_context(|| format!("serving metrics on {addr}"))?;
-    use metrics::{describe_counter, describe_gauge, describe_histogram};
-    describe_counter!(
-        "fuzzynav_actor_env_steps_total",
-        "Environment steps this actor has taken."
-    );
-    describe_gauge!(
-        "fuzzynav_actor_env_steps_per_second",
-        "Environment steps per second over the last chunk."
-    );
-    describe_gauge!(
-        "fuzzynav_actor_inference_seconds_per_step",
-        "Forward pass and sampling time per environment step, seconds, since the start."
-    );
-    describe_gauge!(
-        "fuzzynav_actor_simulation_seconds_per_step",
-        "Simulation time per environment step, seconds, since the start."
-    );
-    describe_histogram!(
-        "fuzzynav_actor_send_seconds",
-        "Time to hand one chunk to the transport, seconds (includes backpressure)."
-    );
-    describe_histogram!(
-        "fuzzynav_actor_policy_wait_seconds",
-        "Time between sending a chunk and having the policy for the next, seconds."
-    );
-    describe_gauge!(
-        "fuzzynav_actor_policy_version",
-        "Version of the policy this actor collects with."
-    );
-    describe_counter!(
-        "fuzzynav_actor_reconnects_total",
-        "Times this actor lost its learner and registered again."
-    );
-    describe_counter!(
-        "fuzzynav_actor_chunks_rejected_total",
-        "Chunks the learner refused, by reason."
-    );
+    names::describe();
     Ok(())
 }
 
@@ -228,15 +193,13 @@ pub fn run(args: ActorArgs, stop: Arc<AtomicBool>) -> Result<()> {
         transport.remote().report_steps_per_second(rate);
         let timings = actor.timings();
         let per_step = |s: f64| s / timings.env_steps.max(1) as f64;
-        metrics::counter!("fuzzynav_actor_env_steps_total").increment(steps);
-        metrics::gauge!("fuzzynav_actor_env_steps_per_second").set(rate);
-        metrics::gauge!("fuzzynav_actor_inference_seconds_per_step")
-            .set(per_step(timings.inference));
-        metrics::gauge!("fuzzynav_actor_simulation_seconds_per_step")
-            .set(per_step(timings.simulation));
-        metrics::histogram!("fuzzynav_actor_send_seconds").record(t.send);
-        metrics::histogram!("fuzzynav_actor_policy_wait_seconds").record(t.policy);
-        metrics::gauge!("fuzzynav_actor_policy_version").set(actor.policy_version() as f64);
+        metrics::counter!(names::ACTOR_ENV_STEPS).increment(steps);
+        metrics::gauge!(names::ACTOR_ENV_STEPS_PER_SECOND).set(rate);
+        metrics::gauge!(names::ACTOR_INFERENCE_PER_STEP).set(per_step(timings.inference));
+        metrics::gauge!(names::ACTOR_SIMULATION_PER_STEP).set(per_step(timings.simulation));
+        metrics::histogram!(names::ACTOR_SEND_SECONDS).record(t.send);
+        metrics::histogram!(names::ACTOR_POLICY_WAIT_SECONDS).record(t.policy);
+        metrics::gauge!(names::ACTOR_POLICY_VERSION).set(actor.policy_version() as f64);
     }
     if let Some(why) = transport.remote().fatal() {
         anyhow::bail!("{why}");

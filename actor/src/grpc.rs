@@ -7,7 +7,9 @@ use std::sync::atomic::AtomicBool;
 use proto::pb;
 
 use crate::remote::{Remote, RemoteConfig};
-use crate::{PolicyUpdate, Transport, TransportError};
+use proto::PolicyUpdate;
+
+use crate::{Transport, TransportError};
 
 /// The gRPC transport.
 pub struct GrpcTransport {

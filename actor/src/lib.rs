@@ -21,12 +21,10 @@ pub mod shm;
 pub use channel::{InProcess, LearnerEnd, in_process};
 pub use grpc::GrpcTransport;
 pub use remote::{Remote, RemoteConfig};
-pub use rollout::{
-    ActorConfig, ActorError, ActorLoop, ActorResume, ChunkTimings, CollectTimings, LoadedPolicy,
-};
+pub use rollout::{ActorConfig, ActorError, ActorLoop, ActorResume, ChunkTimings, CollectTimings};
 pub use shm::ShmTransport;
 
-use std::sync::Arc;
+use proto::PolicyUpdate;
 use thiserror::Error;
 
 /// Why a transport could not carry a message.
@@ -35,15 +33,6 @@ pub enum TransportError {
     /// The learner is gone (its end was dropped); the actor stops or reconnects.
     #[error("the learner has disconnected")]
     Disconnected,
-}
-
-/// A new policy as a transport delivers it: the version and the encoded blob.
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct PolicyUpdate {
-    /// Policy version.
-    pub version: u64,
-    /// Encoded [`policy::PolicyBlob`].
-    pub blob: Arc<Vec<u8>>,
 }
 
 /// The actor's side of a connection to the learner.

@@ -24,7 +24,9 @@ use tracing::{debug, info, warn};
 use proto::pb::learner_client::LearnerClient;
 use proto::{FORMAT_VERSION, pb};
 
-use crate::{PolicyUpdate, TransportError};
+use proto::PolicyUpdate;
+
+use crate::TransportError;
 
 /// Largest message the client encodes or decodes (bytes), as the learner's server.
 pub const MAX_MESSAGE_BYTES: usize = 16 << 20;
@@ -338,7 +340,7 @@ async fn session_loop(
             Err(e) => {
                 if registered {
                     counters.reconnects.fetch_add(1, Ordering::Relaxed);
-                    metrics::counter!("fuzzynav_actor_reconnects_total").increment(1);
+                    metrics::counter!(proto::metrics::ACTOR_RECONNECTS).increment(1);
                     warn!(error = %e, "lost the learner; reconnecting");
                     backoff = cfg.initial_backoff;
                 } else {
@@ -562,7 +564,7 @@ async fn upload(
                     counters.accepted.fetch_add(1, Ordering::Relaxed);
                 } else {
                     counters.rejected.fetch_add(1, Ordering::Relaxed);
-                    metrics::counter!("fuzzynav_actor_chunks_rejected_total", "reason" => ack.reject_reason.clone()).increment(1);
+                    metrics::counter!(proto::metrics::ACTOR_CHUNKS_REJECTED, "reason" => ack.reject_reason.clone()).increment(1);
                     debug!(sequence = ack.sequence, reason = %ack.reject_reason, "chunk refused");
                 }
             }

@@ -1,22 +1,20 @@
 //! The actor loop: collect H steps of N environments with the current policy, send the
 //! chunk, pick up newer policies between chunks.
 
-use burn::tensor::{Tensor, TensorData};
 use rand::SeedableRng;
-use rand_distr::{Distribution, StandardNormal};
 use rand_pcg::Pcg64Mcg;
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 use std::time::Instant;
 
-use policy::{Actor, Device, Encoding, ObsNormalizer, PolicyBlob, PolicyError, gaussian};
-use proto::{EpisodeOutcome, EpisodeReport, FORMAT_VERSION, RolloutChunk};
+use policy::{Device, LoadedPolicy, PolicyError};
+use proto::{EpisodeOutcome, EpisodeReport, FORMAT_VERSION, PolicyUpdate, RolloutChunk};
 use sim_core::{
     ACTION_DIM, ConfigError, EnvKind, Outcome, RewardModel, STATE_DIM, StepBatch, VecEnv,
     VecEnvState, WorldConfig,
 };
 
-use crate::{PolicyUpdate, Transport, TransportError};
+use crate::{Transport, TransportError};
 
 /// What an actor runs.
 #[derive(Clone, Debug)]
@@ -36,65 +34,9 @@ pub struct ActorConfig {
     pub synchronous: bool,
 }
 
-/// A policy ready for inference: actor network on a non-autodiff device, its input encoding
-/// and its normaliser.
-pub struct LoadedPolicy {
-    /// The network.
-    pub actor: Actor,
-    /// The features it reads, computed from the state.
-    pub encoding: Encoding,
-    /// The normaliser of those features.
-    pub normalizer: ObsNormalizer,
-    /// Its version.
-    pub version: u64,
-    log_std: Vec<f32>,
-}
-
-impl LoadedPolicy {
-    /// Decodes and loads an encoded blob onto `device`.
-    pub fn from_blob(bytes: &[u8], device: &Device) -> Result<Self, PolicyError> {
-        let blob = PolicyBlob::decode(bytes)?;
-        if blob.header.obs_dim != STATE_DIM || blob.header.action_dim != ACTION_DIM {
-            return Err(PolicyError::Shape(format!(
-                "the policy reads {} values and acts in {}; fuzzynav's state has {STATE_DIM} \
-                 and its action {ACTION_DIM}",
-                blob.header.obs_dim, blob.header.action_dim
-            )));
-        }
-        let actor = blob.actor(device)?;
-        let log_std = actor
-            .log_std()
-            .into_data()
-            .try_to_vec::<f32>()
-            .map_err(|e| PolicyError::Record(format!("{e:?}")))?;
-        Ok(Self {
-            actor,
-            encoding: blob.header.encoding,
-            normalizer: blob.header.normalizer,
-            version: blob.header.version,
-            log_std,
-        })
-    }
-
-    /// Action means for raw states [n, 11] (encoded and normalised here), [n, 2].
-    pub fn means(&self, raw: &[f32], device: &Device) -> Vec<f32> {
-        let n = raw.len() / STATE_DIM;
-        let features = self.encoding.encode(raw, STATE_DIM);
-        let mut norm = vec![0.0; features.len()];
-        self.normalizer.normalize(&features, &mut norm);
-        let width = self.encoding.width(STATE_DIM);
-        let obs = Tensor::<2>::from_data(TensorData::new(norm, [n, width]), device);
-        self.actor
-            .forward(obs)
-            .into_data()
-            .try_to_vec::<f32>()
-            .expect("f32 means")
-    }
-
-    /// The state-independent log-std [2].
-    pub fn log_std(&self) -> &[f32] {
-        &self.log_std
-    }
+/// Loads a blob for fuzzynav's state and action.
+fn load(blob: &[u8], device: &Device) -> Result<LoadedPolicy, PolicyError> {
+    LoadedPolicy::from_blob(blob, STATE_DIM, ACTION_DIM, device)
 }
 
 /// What an actor needs to continue exactly where it was after its chunk `sequence − 1`:
@@ -225,7 +167,7 @@ impl ActorLoop {
         device: Device,
     ) -> Result<Self, ActorError> {
         let first = transport.wait_policy(None)?;
-        let policy = LoadedPolicy::from_blob(&first.blob, &device)?;
+        let policy = load(&first.blob, &device)?;
         let mut obs = Vec::new();
         envs.observations(&mut obs);
         Ok(Self {
@@ -264,7 +206,7 @@ impl ActorLoop {
     /// Switches to `update` unless it is the policy in use.
     pub fn adopt(&mut self, update: PolicyUpdate) -> Result<(), ActorError> {
         if update.version != self.policy.version {
-            self.policy = LoadedPolicy::from_blob(&update.blob, &self.device)?;
+            self.policy = load(&update.blob, &self.device)?;
         }
         Ok(())
     }
@@ -292,18 +234,13 @@ impl ActorLoop {
             last_observations: Vec::new(),
             episodes: Vec::new(),
         };
-        let log_std = self.policy.log_std().to_vec();
         let mut actions = vec![[0.0f32; ACTION_DIM]; n];
         for t in 0..h {
             let t0 = Instant::now();
             let means = self.policy.means(&self.obs, &self.device);
-            for (i, a) in actions.iter_mut().enumerate() {
-                let m = &means[i * ACTION_DIM..(i + 1) * ACTION_DIM];
-                for (d, slot) in a.iter_mut().enumerate() {
-                    let eps: f32 = StandardNormal.sample(&mut self.rng);
-                    *slot = m[d] + log_std[d].exp() * eps;
-                }
-                chunk.log_probs.push(gaussian::log_prob_f32(m, &log_std, a));
+            for (a, m) in actions.iter_mut().zip(means.chunks_exact(ACTION_DIM)) {
+                let log_prob = self.policy.sample(m, &mut self.rng, a);
+                chunk.log_probs.push(log_prob);
                 chunk.actions.extend_from_slice(a);
             }
             chunk.observations.extend_from_slice(&self.obs);

@@ -15,12 +15,13 @@ use serde::Serialize;
 use tokio::sync::mpsc;
 use tonic::service::interceptor::InterceptedService;
 
-use actor::{GrpcTransport, PolicyUpdate, RemoteConfig, ShmTransport, Transport};
-use proto::{FORMAT_VERSION, RolloutChunk, pb};
+use actor::{GrpcTransport, RemoteConfig, ShmTransport, Transport};
+use proto::{FORMAT_VERSION, PolicyUpdate, RolloutChunk, pb};
 use sim_core::{ACTION_DIM, STATE_DIM};
 
 use crate::cluster::{self, ClusterOptions};
-use crate::grpc::{Hub, LearnerService, token_interceptor};
+use crate::grpc::{LearnerService, token_interceptor};
+use crate::hub::{Hub, HubConfig};
 use crate::shm::{ShmHub, fresh_namespace};
 use crate::train::{LocalTransport, TrainConfig, Trainer};
 
@@ -92,7 +93,11 @@ pub struct TransportReport {
     pub end_to_end: Vec<EndToEnd>,
 }
 
-/// A valid chunk of N × H transitions.
+/// ΔEx, ΔEy, ΔE (m), Θ1, Θ2 (rad), Vx (m/s), Wz (rad/s), the four sectors (m).
+const PLAUSIBLE_STATE: [f32; STATE_DIM] =
+    [1.0, -0.5, 1.118, -0.46, 0.3, 0.1, 0.05, 0.5, 0.5, 0.4, 0.5];
+
+/// A valid chunk of N × H transitions, plausible in the default world.
 pub fn synthetic_chunk(n: usize, h: usize) -> RolloutChunk {
     let len = n * h;
     RolloutChunk {
@@ -104,8 +109,9 @@ pub fn synthetic_chunk(n: usize, h: usize) -> RolloutChunk {
         horizon: h as u32,
         obs_dim: STATE_DIM as u32,
         action_dim: ACTION_DIM as u32,
-        observations: (0..len * STATE_DIM)
-            .map(|i| (i % 97) as f32 * 0.01)
+        // A state the default world can produce, varied a little per transition.
+        observations: (0..len)
+            .flat_map(|i| PLAUSIBLE_STATE.map(|x| x * (1.0 - (i % 7) as f32 * 0.01)))
             .collect(),
         actions: (0..len * ACTION_DIM)
             .map(|i| (i % 13) as f32 * 0.1 - 0.6)
@@ -116,7 +122,7 @@ pub fn synthetic_chunk(n: usize, h: usize) -> RolloutChunk {
         truncated: vec![0; len],
         truncation_index: vec![],
         truncation_observations: vec![],
-        last_observations: vec![0.5; n * STATE_DIM],
+        last_observations: PLAUSIBLE_STATE.repeat(n),
         episodes: vec![],
     }
 }
@@ -137,13 +143,11 @@ impl Bench {
             .worker_threads(2)
             .enable_all()
             .build()?;
-        let (hub, chunks) = Hub::new(
-            queue,
-            0,
-            (STATE_DIM as u32, ACTION_DIM as u32),
-            u64::MAX,
-            toml::to_string(&TrainConfig::default())?,
-        );
+        let cfg = TrainConfig {
+            max_policy_lag: u64::MAX,
+            ..TrainConfig::default()
+        };
+        let (hub, chunks) = Hub::with_queue(HubConfig::for_run(&cfg, 0)?, queue);
         let shm = ShmHub::start(&fresh_namespace(), hub.clone())?;
         let listener = runtime.block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))?;
         let addr: SocketAddr = listener.local_addr()?;
@@ -286,7 +290,7 @@ fn broadcast(kind: &str, preset: &str, repeats: usize) -> anyhow::Result<Broadca
             .map_err(|e| anyhow::anyhow!("policy v{v}: {e}"))?;
         delivery.push(t0.elapsed().as_secs_f64());
         let t1 = Instant::now();
-        actor::LoadedPolicy::from_blob(&got.blob, &device)?;
+        policy::LoadedPolicy::from_blob(&got.blob, STATE_DIM, ACTION_DIM, &device)?;
         load.push(t1.elapsed().as_secs_f64());
     }
     let max = delivery.iter().copied().fold(0.0, f64::max);

@@ -3,7 +3,7 @@
 //!
 //! ```text
 //!  local actors (processes) ──shm──► ShmHub ──┐
-//!                                             ├─► Hub (checks, counts, bounded queue) ─► Trainer
+//!                                             ├─► Hub (admits, counts, bounded queue) ─► Trainer
 //!  remote actors ────────────gRPC──► Learner ─┘                                          │
 //!        ▲    ▲                                                                          │
 //!        └────┴──────────── policy: shm publisher + SubscribePolicy ◄────────────────────┘
@@ -26,11 +26,10 @@ use tokio::sync::mpsc;
 use tonic::service::interceptor::InterceptedService;
 use tracing::{info, warn};
 
-use actor::PolicyUpdate;
-use proto::RolloutChunk;
-use sim_core::{ACTION_DIM, STATE_DIM};
+use proto::{PolicyUpdate, RolloutChunk};
 
-use crate::grpc::{ACTOR_SILENCE, Hub, LearnerService, token_interceptor};
+use crate::grpc::{LearnerService, token_interceptor};
+use crate::hub::{ACTOR_SILENCE, Hub, HubConfig};
 use crate::policy_service::{PolicyService, standard_services};
 use crate::shm::{ShmHub, fresh_namespace};
 use crate::supervise::{LaunchSpec, Supervisor};
@@ -73,6 +72,10 @@ impl Source for HubSource {
         }
     }
 
+    fn hub(&self) -> &Hub {
+        &self.hub
+    }
+
     fn next(&mut self, timeout: Duration) -> anyhow::Result<Option<RolloutChunk>> {
         let chunks = &mut self.chunks;
         Ok(self
@@ -107,10 +110,10 @@ pub fn run(
         "in-process actors run with Trainer::run"
     );
     anyhow::ensure!(
-        cfg.actors <= actor::shm::MAX_ACTORS,
+        cfg.actors <= proto::shm::MAX_ACTORS,
         "--actors {}: one learner takes at most {} local actors (give each more --envs-per-actor)",
         cfg.actors,
-        actor::shm::MAX_ACTORS
+        proto::shm::MAX_ACTORS
     );
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -119,13 +122,7 @@ pub fn run(
         .build()
         .context("starting the I/O runtime")?;
     let queue = (2 * cfg.actors).max(4);
-    let (hub, chunks) = Hub::new(
-        queue,
-        0,
-        (STATE_DIM as u32, ACTION_DIM as u32),
-        cfg.max_policy_lag,
-        toml::to_string(&cfg)?,
-    );
+    let (hub, chunks) = Hub::with_queue(HubConfig::for_run(&cfg, 0)?, queue);
     let namespace = fresh_namespace();
     let shm = match ShmHub::start(&namespace, hub.clone()) {
         Ok(s) => Some(s),
@@ -215,7 +212,7 @@ pub fn run(
     let cleanup_ns = namespace.clone();
     let mut supervisor =
         Supervisor::start(cfg.actors, Box::new(launch), stop.clone(), move |_slot| {
-            if let Err(e) = actor::shm::cleanup_dead_nodes(&cleanup_ns) {
+            if let Err(e) = proto::shm::cleanup_dead_nodes(&cleanup_ns) {
                 warn!(error = %e, "cleaning up after a dead actor");
             }
         })

@@ -1,30 +1,27 @@
 //! The gRPC `fuzzynav.v1.Learner` service: a thin adapter from the wire onto the learner's
-//! ingest path, the [`Hub`].
+//! ingest path, the [`Hub`]. It converts — messages into chunks, the hub's verdicts into
+//! acks that name the reject reason, its errors into status codes — and nothing else.
 //!
-//! The hub registers remote actors, validates every chunk (shape, finite numbers, known
-//! actor, policy lag) and answers each with an ack that names the reject reason, counts
-//! rejects by reason, and queues accepted chunks for the trainer in a bounded queue: when it
-//! is full, `ingest` waits, so a slow learner pushes back on the stream through HTTP/2 flow
-//! control instead of growing memory. Policies are published into a watch slot that holds
-//! only the newest, which every `SubscribePolicy` stream sends in pieces of
-//! [`POLICY_PIECE_BYTES`] — a late joiner gets the newest policy first.
+//! While the hub's queue is full an upload waits, so a slow learner pushes back on the
+//! stream through HTTP/2 flow control instead of growing memory. Every `SubscribePolicy`
+//! stream sends the hub's newest policy in pieces of [`POLICY_PIECE_BYTES`] — a late joiner
+//! gets the newest policy first.
 //!
 //! With a token, every call must carry `authorization: Bearer <token>` or is refused with
 //! `UNAUTHENTICATED` ([`token_interceptor`]).
 
-use std::collections::BTreeMap;
 use std::pin::Pin;
-use std::sync::{Arc, Mutex};
-use std::time::Instant;
+use std::sync::Arc;
 
-use tokio::sync::{mpsc, watch};
+use tokio::sync::mpsc;
 use tokio_stream::Stream;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 
-use actor::PolicyUpdate;
 use proto::pb::learner_server::Learner;
-use proto::{FORMAT_VERSION, RolloutChunk, pb};
+use proto::{PolicyUpdate, RolloutChunk, pb};
+
+use crate::hub::{HeartbeatError, Hub, RegisterError, RejectReason, Via};
 
 /// Size of one `PolicyChunk` piece (bytes): well under gRPC's 4 MiB default message limit.
 pub const POLICY_PIECE_BYTES: usize = 1 << 20;
@@ -32,324 +29,12 @@ pub const POLICY_PIECE_BYTES: usize = 1 << 20;
 /// Largest message the server decodes (bytes); bigger ones fail with `OUT_OF_RANGE`.
 pub const MAX_MESSAGE_BYTES: usize = 16 << 20;
 
-/// Every reason a chunk can be refused or dropped, as counted.
-pub const REJECT_REASONS: [&str; 9] = [
-    "version",
-    "shape",
-    "non_finite",
-    "flag",
-    "malformed",
-    "unknown_actor",
-    "future_version",
-    "stale",
-    "learner_stopped",
-];
-
-/// An actor not heard from (chunk or heartbeat) for this long counts as gone.
-pub const ACTOR_SILENCE: std::time::Duration = std::time::Duration::from_secs(10);
-
-/// What the hub knows about one remote actor.
-#[derive(Clone, Debug)]
-pub struct RemoteActor {
-    /// Name it registered with.
-    pub name: String,
-    /// Its environment config.
-    pub env: pb::EnvConfig,
-    /// How its rollouts travel (`grpc` or `shm`).
-    pub transport: String,
-    /// When it was last heard from.
-    pub last_seen: Instant,
-    /// Policy version it last reported.
-    pub policy_version: u64,
-}
-
-#[derive(Default)]
-struct HubState {
-    next_id: u32,
-    actors: BTreeMap<u32, RemoteActor>,
-    rejected: BTreeMap<&'static str, u64>,
-    accepted: u64,
-}
-
-/// Shared ingest state between the transports and the trainer.
-pub struct Hub {
-    state: Mutex<HubState>,
-    chunks: mpsc::Sender<RolloutChunk>,
-    policy: watch::Sender<Option<PolicyUpdate>>,
-    obs_dim: u32,
-    action_dim: u32,
-    max_policy_lag: u64,
-    run_config_toml: String,
-    shm_namespace: Mutex<String>,
-    session: u64,
-}
-
 /// The accepted connections of `listener`, with `TCP_NODELAY`: without it, a response that
 /// the server writes in several pieces (headers, data, trailers) waits for the client's
 /// delayed ACK — a 40 ms stall per `ActBatch` answer on loopback, measured by
 /// `learner bench-policy`.
 pub fn incoming(listener: tokio::net::TcpListener) -> tonic::transport::server::TcpIncoming {
     tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true))
-}
-
-/// A random non-zero `u64` from the OS-seeded keys of std's hasher.
-fn random_session() -> u64 {
-    use std::hash::{BuildHasher, Hasher};
-    std::collections::hash_map::RandomState::new()
-        .build_hasher()
-        .finish()
-        .max(1)
-}
-
-impl Hub {
-    /// A hub whose remote actor ids start at `first_remote_id` (local actors use the ids
-    /// below), queueing at most `queue` chunks; returns it and the trainer's end of the queue.
-    pub fn new(
-        queue: usize,
-        first_remote_id: u32,
-        dims: (u32, u32),
-        max_policy_lag: u64,
-        run_config_toml: String,
-    ) -> (Arc<Self>, mpsc::Receiver<RolloutChunk>) {
-        let (chunks, rx) = mpsc::channel(queue.max(1));
-        let hub = Self {
-            state: Mutex::new(HubState {
-                next_id: first_remote_id,
-                ..HubState::default()
-            }),
-            chunks,
-            policy: watch::channel(None).0,
-            obs_dim: dims.0,
-            action_dim: dims.1,
-            max_policy_lag,
-            run_config_toml,
-            shm_namespace: Mutex::default(),
-            session: random_session(),
-        };
-        (Arc::new(hub), rx)
-    }
-
-    /// This learner's session (`RegisterResponse.learner_session`): random per hub, so a
-    /// learner restarted on the same address never takes an old actor's heartbeat as live.
-    pub fn session(&self) -> u64 {
-        self.session
-    }
-
-    /// Announces the shared-memory namespace to actors that register from now on.
-    pub fn offer_shm(&self, namespace: &str) {
-        *self.shm_namespace.lock().expect("hub") = namespace.to_string();
-    }
-
-    /// Forgets actors not heard from for `silence` and updates the connected-actors gauge;
-    /// returns the ids forgotten.
-    pub fn expire(&self, silence: std::time::Duration) -> Vec<u32> {
-        let mut s = self.state.lock().expect("hub");
-        let gone: Vec<u32> = s
-            .actors
-            .iter()
-            .filter(|(_, a)| a.last_seen.elapsed() > silence)
-            .map(|(id, _)| *id)
-            .collect();
-        for id in &gone {
-            s.actors.remove(id);
-        }
-        for transport in ["grpc", "shm"] {
-            let n = s
-                .actors
-                .values()
-                .filter(|a| a.transport == transport)
-                .count();
-            metrics::gauge!("fuzzynav_actors_connected", "transport" => transport).set(n as f64);
-        }
-        gone
-    }
-
-    /// Makes `update` the policy every subscriber gets next.
-    pub fn publish(&self, update: PolicyUpdate) {
-        self.policy.send_replace(Some(update));
-    }
-
-    /// The newest published policy version.
-    pub fn policy_version(&self) -> u64 {
-        self.policy.borrow().as_ref().map_or(0, |p| p.version)
-    }
-
-    /// Rejected chunks by reason so far.
-    pub fn rejected(&self) -> BTreeMap<&'static str, u64> {
-        self.state.lock().expect("hub").rejected.clone()
-    }
-
-    /// Accepted chunks so far.
-    pub fn accepted(&self) -> u64 {
-        self.state.lock().expect("hub").accepted
-    }
-
-    /// The registered remote actors.
-    pub fn actors(&self) -> BTreeMap<u32, RemoteActor> {
-        self.state.lock().expect("hub").actors.clone()
-    }
-
-    /// Registers an actor (or re-registers it under its previous id).
-    pub fn register(&self, req: pb::RegisterRequest) -> Result<pb::RegisterResponse, Status> {
-        if req.format_version != FORMAT_VERSION {
-            return Err(Status::failed_precondition(format!(
-                "actor speaks format version {}, this learner {FORMAT_VERSION}",
-                req.format_version
-            )));
-        }
-        let env = req
-            .env
-            .ok_or_else(|| Status::invalid_argument("register: `env` is required"))?;
-        if !(1..=4).contains(&env.env) || env.num_envs == 0 || env.horizon == 0 {
-            return Err(Status::invalid_argument(format!(
-                "register: env must be 1–4 and num_envs, horizon positive (got env {}, {} envs, horizon {})",
-                env.env, env.num_envs, env.horizon
-            )));
-        }
-        let transport = match req.transport.as_str() {
-            "" | "grpc" => "grpc",
-            "shm" => "shm",
-            other => {
-                return Err(Status::invalid_argument(format!(
-                    "register: transport must be grpc or shm, not {other:?}"
-                )));
-            }
-        };
-        let mut s = self.state.lock().expect("hub");
-        // An actor gets its previous id back only if that id is still its own here: after
-        // a learner restart the old ids mean nothing and may belong to other actors.
-        let id = match req.previous_actor_id {
-            Some(id) if s.actors.get(&id).is_some_and(|a| a.name == req.name) => id,
-            _ => {
-                let id = s.next_id;
-                s.next_id += 1;
-                id
-            }
-        };
-        s.actors.insert(
-            id,
-            RemoteActor {
-                name: req.name,
-                transport: transport.into(),
-                env,
-                last_seen: Instant::now(),
-                policy_version: 0,
-            },
-        );
-        drop(s);
-        self.expire(ACTOR_SILENCE);
-        tracing::info!(actor_id = id, transport, "actor registered");
-        Ok(pb::RegisterResponse {
-            actor_id: id,
-            policy_version: self.policy_version(),
-            run_config_toml: self.run_config_toml.clone(),
-            max_policy_lag: self.max_policy_lag,
-            shm_namespace: if transport == "shm" {
-                self.shm_namespace.lock().expect("hub").clone()
-            } else {
-                String::new()
-            },
-            learner_session: self.session,
-        })
-    }
-
-    fn check(&self, chunk: RolloutChunk) -> Result<RolloutChunk, &'static str> {
-        chunk.validate().map_err(|e| e.reason())?;
-        if chunk.obs_dim != self.obs_dim || chunk.action_dim != self.action_dim {
-            return Err("shape");
-        }
-        let known = {
-            let mut s = self.state.lock().expect("hub");
-            match s.actors.get_mut(&chunk.actor_id) {
-                Some(a) => {
-                    a.last_seen = Instant::now();
-                    a.policy_version = chunk.policy_version;
-                    metrics::gauge!(
-                        "fuzzynav_actor_policy_version",
-                        "actor_id" => chunk.actor_id.to_string(),
-                        "transport" => a.transport.clone()
-                    )
-                    .set(chunk.policy_version as f64);
-                    true
-                }
-                None => false,
-            }
-        };
-        if !known {
-            return Err("unknown_actor");
-        }
-        let version = self.policy_version();
-        if chunk.policy_version > version {
-            return Err("future_version");
-        }
-        let lag = version - chunk.policy_version;
-        metrics::histogram!("fuzzynav_policy_lag").record(lag as f64);
-        if lag > self.max_policy_lag {
-            return Err("stale");
-        }
-        Ok(chunk)
-    }
-
-    /// Counts a verdict and turns it into an ack.
-    fn verdict(
-        &self,
-        sequence: u64,
-        transport: &'static str,
-        verdict: Result<(), &'static str>,
-    ) -> pb::ChunkAck {
-        let mut s = self.state.lock().expect("hub");
-        let reject_reason = match verdict {
-            Ok(()) => {
-                s.accepted += 1;
-                metrics::counter!("fuzzynav_rollouts_received_total", "transport" => transport)
-                    .increment(1);
-                String::new()
-            }
-            Err(reason) => {
-                *s.rejected.entry(reason).or_default() += 1;
-                metrics::counter!("fuzzynav_rollouts_rejected_total", "reason" => reason)
-                    .increment(1);
-                reason.to_string()
-            }
-        };
-        pb::ChunkAck {
-            sequence,
-            accepted: reject_reason.is_empty(),
-            reject_reason,
-            policy_version: self.policy_version(),
-        }
-    }
-
-    /// Counts a chunk refused before it reached the hub's checks (a bad shared-memory frame).
-    pub fn reject(&self, reason: &'static str) {
-        self.verdict(0, "shm", Err(reason));
-    }
-
-    /// [`Hub::ingest`] for callers outside the async runtime (the shared-memory thread):
-    /// blocks while the queue is full.
-    pub fn ingest_blocking(&self, chunk: RolloutChunk, transport: &'static str) -> pb::ChunkAck {
-        let sequence = chunk.sequence;
-        let verdict = self.check(chunk).and_then(|chunk| {
-            self.chunks
-                .blocking_send(chunk)
-                .map_err(|_| "learner_stopped")
-        });
-        self.verdict(sequence, transport, verdict)
-    }
-
-    /// Validates one chunk and queues it for the trainer (waiting while the queue is full);
-    /// the ack says whether it was taken and, if not, why.
-    pub async fn ingest(&self, wire: pb::RolloutChunk) -> pb::ChunkAck {
-        let sequence = wire.sequence;
-        let checked = RolloutChunk::try_from(wire)
-            .map_err(|e| e.reason())
-            .and_then(|c| self.check(c));
-        let verdict = match checked {
-            Ok(chunk) => self.chunks.send(chunk).await.map_err(|_| "learner_stopped"),
-            Err(reason) => Err(reason),
-        };
-        self.verdict(sequence, "grpc", verdict)
-    }
 }
 
 /// Splits a policy into `PolicyChunk` pieces of at most [`POLICY_PIECE_BYTES`].
@@ -395,7 +80,13 @@ impl Learner for LearnerService {
         &self,
         req: Request<pb::RegisterRequest>,
     ) -> Result<Response<pb::RegisterResponse>, Status> {
-        self.hub.register(req.into_inner()).map(Response::new)
+        match self.hub.register(req.into_inner()) {
+            Ok(r) => Ok(Response::new(r)),
+            Err(e @ RegisterError::Version { .. }) => {
+                Err(Status::failed_precondition(e.to_string()))
+            }
+            Err(e @ RegisterError::Invalid(_)) => Err(Status::invalid_argument(e.to_string())),
+        }
     }
 
     type UploadRolloutsStream = BoxStream<pb::ChunkAck>;
@@ -410,7 +101,7 @@ impl Learner for LearnerService {
         tokio::spawn(async move {
             loop {
                 let ack = match inbound.message().await {
-                    Ok(Some(chunk)) => Ok(hub.ingest(chunk).await),
+                    Ok(Some(chunk)) => Ok(ingest(&hub, chunk).await),
                     Ok(None) => return,
                     Err(status) => Err(status),
                 };
@@ -431,7 +122,7 @@ impl Learner for LearnerService {
     ) -> Result<Response<Self::SubscribePolicyStream>, Status> {
         // `have_version` 0 means "none" (the proto's contract): version 0 is sent too.
         let mut sent = Some(req.into_inner().have_version).filter(|v| *v > 0);
-        let mut policy = self.hub.policy.subscribe();
+        let mut policy = self.hub.subscribe_policy();
         let (tx, rx) = mpsc::channel(8);
         tokio::spawn(async move {
             loop {
@@ -460,21 +151,36 @@ impl Learner for LearnerService {
         req: Request<pb::HeartbeatRequest>,
     ) -> Result<Response<pb::HeartbeatResponse>, Status> {
         let req = req.into_inner();
-        if req.learner_session != self.hub.session {
-            return Err(Status::not_found(format!(
-                "actor {} registered with another learner; register again",
-                req.actor_id
-            )));
+        match self
+            .hub
+            .heartbeat(req.actor_id, req.learner_session, req.policy_version)
+        {
+            Ok(policy_version) => Ok(Response::new(pb::HeartbeatResponse { policy_version })),
+            Err(e @ (HeartbeatError::OtherLearner(_) | HeartbeatError::NotRegistered(_))) => {
+                Err(Status::not_found(e.to_string()))
+            }
         }
-        let mut s = self.hub.state.lock().expect("hub");
-        let actor = s.actors.get_mut(&req.actor_id).ok_or_else(|| {
-            Status::not_found(format!("actor {} is not registered", req.actor_id))
-        })?;
-        actor.last_seen = Instant::now();
-        actor.policy_version = req.policy_version;
-        Ok(Response::new(pb::HeartbeatResponse {
-            policy_version: self.hub.policy_version(),
-        }))
+    }
+}
+
+/// Converts one uploaded chunk, hands it to the hub and turns the verdict into its ack.
+async fn ingest(hub: &Hub, wire: pb::RolloutChunk) -> pb::ChunkAck {
+    let sequence = wire.sequence;
+    let verdict = match RolloutChunk::try_from(wire) {
+        Ok(chunk) => hub.ingest(chunk, Via::Grpc).await,
+        Err(e) => {
+            let reason = RejectReason::from(&e);
+            hub.refuse(Via::Grpc, reason);
+            Err(reason)
+        }
+    };
+    pb::ChunkAck {
+        sequence,
+        accepted: verdict.is_ok(),
+        reject_reason: verdict
+            .err()
+            .map_or_else(String::new, |r| r.label().to_string()),
+        policy_version: hub.policy_version(),
     }
 }
 

@@ -4,15 +4,15 @@
 //! many actors with a staleness bound, training runs that write a run directory
 //! ([`train`]), exact checkpoints ([`checkpoint`]), the paper's training figures
 //! ([`report`]), hyperparameter sweeps over seeds ([`sweep`]), the throughput benchmark
-//! ([`bench`]), and the distributed side: the gRPC
-//! `Learner` service ([`grpc`]), iceoryx2 shared memory ([`shm`]), supervised actor
+//! ([`bench`]), and the distributed side: the one ingest path every chunk takes ([`hub`]),
+//! the gRPC `Learner` service ([`grpc`]), iceoryx2 shared memory ([`shm`]), supervised actor
 //! processes ([`supervise`]) tied together by [`cluster`], with Prometheus metrics
 //! ([`metrics`]). The `learner` binary's `train` spawns and supervises actors and shows
 //! progress; `eval` tests a trained policy with the paper's Table 4.
 //!
 //! It knows nothing of the simulator's internals beyond `sim-core`'s public API.
 //!
-//! Tests: `cargo test -p learner` (the PPO math against hand-computed values, checkpoint →
+//! Tests: `cargo test --workspace` (the PPO math against hand-computed values, checkpoint →
 //! resume equality, the CLI as a user runs it, the gRPC service over a real socket, and a
 //! small seeded learning test).
 
@@ -25,6 +25,7 @@ pub mod checkpoint;
 pub mod cluster;
 pub mod gae;
 pub mod grpc;
+pub mod hub;
 pub mod metrics;
 pub mod policy_service;
 pub mod ppo;

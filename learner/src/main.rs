@@ -8,10 +8,11 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use actor::LoadedPolicy;
 use learner::{Checkpoint, TrainConfig, Trainer};
-use policy::Device;
-use sim_core::{EnvKind, RewardKind, RewardModel, SimConfig, World, evaluate, table4};
+use policy::{Device, LoadedPolicy};
+use sim_core::{
+    ACTION_DIM, EnvKind, RewardKind, RewardModel, STATE_DIM, SimConfig, World, evaluate, table4,
+};
 
 /// fuzzynav's learner: PPO on the paper's navigation task.
 #[derive(Parser)]
@@ -553,7 +554,7 @@ fn load_policy(path: &Path) -> Result<(LoadedPolicy, Option<TrainConfig>)> {
     };
     let bytes = std::fs::read(&blob).with_context(|| format!("reading {}", blob.display()))?;
     Ok((
-        LoadedPolicy::from_blob(&bytes, &Device::default())
+        LoadedPolicy::from_blob(&bytes, STATE_DIM, ACTION_DIM, &Device::default())
             .with_context(|| format!("loading {}", blob.display()))?,
         cfg,
     ))
@@ -651,11 +652,11 @@ fn serve(args: ServeArgs) -> Result<()> {
         args.checkpoint.clone()
     };
     let bytes = std::fs::read(&blob).with_context(|| format!("reading {}", blob.display()))?;
-    let version = LoadedPolicy::from_blob(&bytes, &Device::default())
+    let version = LoadedPolicy::from_blob(&bytes, STATE_DIM, ACTION_DIM, &Device::default())
         .with_context(|| format!("loading {}", blob.display()))?
         .version;
     let svc = PolicyService::start(args.seed).context("starting the inference thread")?;
-    svc.publish(actor::PolicyUpdate {
+    svc.publish(proto::PolicyUpdate {
         version,
         blob: Arc::new(bytes),
     });

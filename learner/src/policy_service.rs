@@ -14,13 +14,13 @@ use std::sync::mpsc::{Receiver, SyncSender, TrySendError, sync_channel};
 use std::sync::{Arc, Mutex};
 
 use rand::SeedableRng;
-use rand_distr::{Distribution, StandardNormal};
 use tokio::sync::oneshot;
 use tonic::{Request, Response, Status};
 use tracing::warn;
 
-use actor::{LoadedPolicy, PolicyUpdate};
 use policy::Device;
+use policy::LoadedPolicy;
+use proto::PolicyUpdate;
 use proto::pb;
 use sim_core::{ACTION_DIM, STATE_DIM};
 
@@ -140,7 +140,7 @@ impl pb::policy_server::Policy for PolicyService {
     async fn act(&self, req: Request<pb::ActRequest>) -> Result<Response<pb::ActResponse>, Status> {
         let req = req.into_inner();
         check_states(&req.state, 1)?;
-        metrics::counter!("fuzzynav_policy_requests_total", "method" => "act").increment(1);
+        metrics::counter!(proto::metrics::POLICY_REQUESTS, "method" => "act").increment(1);
         let (action, policy_version) = self.run(req.state, req.sample).await?;
         Ok(Response::new(pb::ActResponse {
             action,
@@ -161,7 +161,7 @@ impl pb::policy_server::Policy for PolicyService {
             )));
         }
         check_states(&req.states, rows)?;
-        metrics::counter!("fuzzynav_policy_requests_total", "method" => "act_batch").increment(1);
+        metrics::counter!(proto::metrics::POLICY_REQUESTS, "method" => "act_batch").increment(1);
         let (actions, policy_version) = self.run(req.states, req.sample).await?;
         Ok(Response::new(pb::ActBatchResponse {
             actions,
@@ -188,7 +188,7 @@ fn infer(jobs: Receiver<Job>, newest: &Mutex<Option<PolicyUpdate>>, stats: &Serv
             }
         }
         if let Some(update) = newest.lock().expect("policy slot").take() {
-            match LoadedPolicy::from_blob(&update.blob, &device) {
+            match LoadedPolicy::from_blob(&update.blob, STATE_DIM, ACTION_DIM, &device) {
                 Ok(p) => loaded = Some(p),
                 Err(e) => warn!(error = %e, version = update.version, "cannot load a policy"),
             }
@@ -209,17 +209,19 @@ fn infer(jobs: Receiver<Job>, newest: &Mutex<Option<PolicyUpdate>>, stats: &Serv
         stats.batches.fetch_add(1, Ordering::Relaxed);
         stats.rows.fetch_add(rows as u64, Ordering::Relaxed);
         stats.max_rows.fetch_max(rows as u64, Ordering::Relaxed);
-        metrics::histogram!("fuzzynav_policy_batch_rows").record(rows as f64);
-        let std: Vec<f32> = policy.log_std().iter().map(|l| l.exp()).collect();
+        metrics::histogram!(proto::metrics::POLICY_BATCH_ROWS).record(rows as f64);
         let mut at = 0;
         for job in batch {
             let n = job.states.len() / STATE_DIM * ACTION_DIM;
-            let mut actions = means[at..at + n].to_vec();
+            let mean = &means[at..at + n];
             at += n;
+            let mut actions = mean.to_vec();
             if job.sample {
-                for (k, a) in actions.iter_mut().enumerate() {
-                    let eps: f32 = StandardNormal.sample(&mut rng);
-                    *a += std[k % ACTION_DIM] * eps;
+                for (m, a) in mean
+                    .chunks_exact(ACTION_DIM)
+                    .zip(actions.chunks_exact_mut(ACTION_DIM))
+                {
+                    policy.sample(m, &mut rng, a);
                 }
             }
             let _ = job.reply.send(Ok((actions, policy.version)));

@@ -2,7 +2,7 @@
 //! every local actor into the [`Hub`], and the policy publisher.
 //!
 //! A frame that does not parse is counted (`malformed`, `version`) and dropped; a parsed
-//! chunk goes through the same checks as one from gRPC. While the hub's queue is full the
+//! chunk goes to the hub, which admits it as it admits every chunk. While the hub's queue is full the
 //! thread waits with the sample in hand, so actors' publishes wait in turn (backpressure).
 //! On shutdown the ports close and the resources of actors that died are removed.
 
@@ -17,13 +17,13 @@ use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::AllocationStrategy;
 use tracing::{debug, warn};
 
-use actor::PolicyUpdate;
-use actor::shm::{
-    POLICY_SAMPLES, Services, ShmError, Svc, cleanup_dead_nodes, node, publish_policy,
+use proto::PolicyUpdate;
+use proto::shm::{
+    POLICY_SAMPLES, Services, ShmError, ShmNames, Svc, cleanup_dead_nodes, decode_rollout, node,
+    publish_policy,
 };
-use proto::shm::{ShmNames, decode_rollout};
 
-use crate::grpc::Hub;
+use crate::hub::{Hub, RejectReason, Via};
 
 struct PolicyPorts {
     publisher: Publisher<Svc, [u8], ()>,
@@ -133,7 +133,7 @@ impl ShmHub {
             Ok(n) => debug!(nodes = n, "removed resources of dead actors"),
             Err(e) => warn!(error = %e, "cleaning up shared memory"),
         }
-        match actor::shm::remove_namespace_if_unused(&self.namespace) {
+        match proto::shm::remove_namespace_if_unused(&self.namespace) {
             Ok(0) => {}
             Ok(n) => debug!(
                 nodes = n,
@@ -198,14 +198,13 @@ fn ingest_loop(
             };
             match decode_rollout(sample.payload()) {
                 Ok(chunk) => {
-                    let ack = hub.ingest_blocking(chunk, "shm");
-                    if !ack.accepted {
-                        debug!(reason = %ack.reject_reason, "shared-memory chunk refused");
+                    if let Err(reason) = hub.ingest_blocking(chunk, Via::Shm) {
+                        debug!(reason = reason.label(), "shared-memory chunk refused");
                     }
                 }
                 Err(e) => {
                     warn!(error = %e, "bad rollout frame");
-                    hub.reject(e.reason());
+                    hub.refuse(Via::Shm, RejectReason::from(&e));
                 }
             }
         }

@@ -198,7 +198,7 @@ fn watch(
                     Ok(c) => {
                         info!(slot = i, pid = c.id(), "actor restarted");
                         restarts.fetch_add(1, Ordering::Relaxed);
-                        metrics::counter!("fuzzynav_actor_restarts_total").increment(1);
+                        metrics::counter!(proto::metrics::ACTOR_RESTARTS).increment(1);
                         s.child = Some(c);
                         s.started = Instant::now();
                         s.starts += 1;

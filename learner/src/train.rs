@@ -20,13 +20,14 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use actor::{ActorConfig, ActorLoop, ActorResume, LearnerEnd, PolicyUpdate, in_process};
+use actor::{ActorConfig, ActorLoop, ActorResume, LearnerEnd, in_process};
 use policy::{ActorCritic, Device, Encoding, ObsNormalizer, PolicyBlob, PolicyHeader, Preset};
-use proto::{EpisodeOutcome, EpisodeReport, RolloutChunk};
+use proto::{EpisodeOutcome, EpisodeReport, PolicyUpdate, RolloutChunk};
 use sim_core::{ACTION_DIM, EnvKind, Outcome, RewardModel, STATE_DIM, SimConfig, Table3, table3};
 
 use crate::checkpoint::{CHECKPOINT_VERSION, Checkpoint, LearnerState};
 use crate::gae::{explained_variance, gae};
+use crate::hub::{Hub, HubConfig, RejectReason, Via};
 use crate::ppo::{self, Batch, PpoConfig, UpdateStats};
 use crate::reward_scale::RewardScaler;
 
@@ -125,8 +126,11 @@ pub enum LocalTransport {
 pub trait Source {
     /// Makes `update` the policy every actor collects with next.
     fn publish(&mut self, update: PolicyUpdate);
-    /// The next chunk, waiting up to `timeout`; an error when no actor can send any more.
+    /// The next chunk the source's [`Hub`] admitted, waiting up to `timeout`; an error when
+    /// no actor can send any more.
     fn next(&mut self, timeout: Duration) -> anyhow::Result<Option<RolloutChunk>>;
+    /// The hub every chunk of this source passed through, which counts what it refused.
+    fn hub(&self) -> &Hub;
     /// Each actor's state as of its last chunk, when the source keeps them (in-process).
     fn resume_states(&self) -> Option<BTreeMap<u32, ActorResume>> {
         None
@@ -135,22 +139,28 @@ pub trait Source {
 
 struct Threads<'a> {
     end: &'a LearnerEnd,
+    hub: Arc<Hub>,
     handles: &'a [std::thread::JoinHandle<anyhow::Result<()>>],
 }
 
 impl Source for Threads<'_> {
     fn publish(&mut self, update: PolicyUpdate) {
+        self.hub.publish(update.clone());
         self.end.publish(update);
     }
 
     fn next(&mut self, timeout: Duration) -> anyhow::Result<Option<RolloutChunk>> {
         match self.end.recv_timeout(timeout) {
-            Some(c) => Ok(Some(c)),
+            Some(c) => Ok(self.hub.admit(c, Via::InProcess).ok()),
             None if self.handles.iter().all(|h| h.is_finished()) => {
                 anyhow::bail!("every actor has stopped")
             }
             None => Ok(None),
         }
+    }
+
+    fn hub(&self) -> &Hub {
+        &self.hub
     }
 
     fn resume_states(&self) -> Option<BTreeMap<u32, ActorResume>> {
@@ -175,9 +185,9 @@ pub struct Progress {
     pub score_last100: i64,
     /// Environment steps per second of the whole loop.
     pub steps_per_second: f64,
-    /// Chunks dropped as stale so far.
+    /// Chunks dropped as stale so far (at arrival or when the update used them).
     pub stale_dropped: u64,
-    /// Chunks rejected as malformed so far.
+    /// Chunks refused so far for any other reason (the hub's counts by reason say which).
     pub rejected: u64,
     /// Explained variance of the critic on this batch.
     pub explained_variance: f64,
@@ -470,24 +480,13 @@ impl Trainer {
             .budget_reached(self.outcomes.len() as u64, self.env_steps)
     }
 
-    /// Checks a chunk against what this learner expects; counts and drops the rest.
-    fn accept(&mut self, chunk: &RolloutChunk) -> bool {
-        let fits = chunk.validate().is_ok()
-            && chunk.obs_dim as usize == STATE_DIM
-            && chunk.action_dim as usize == ACTION_DIM
-            && chunk.policy_version <= self.version;
-        if !fits {
-            self.rejected += 1;
-            metrics::counter!("fuzzynav_rollouts_rejected_total", "reason" => "shape").increment(1);
-            return false;
-        }
-        // A chunk fresh when it arrived can go stale while it waits for the update.
-        if self.version - chunk.policy_version > self.cfg.max_policy_lag {
-            self.stale_dropped += 1;
-            metrics::counter!("fuzzynav_rollouts_rejected_total", "reason" => "stale").increment(1);
-            return false;
-        }
-        true
+    /// Takes the hub's refusals since `base` (the counts when the run started) into the
+    /// run's totals.
+    fn count_refusals(&mut self, hub: &Hub, base: (u64, u64)) {
+        let by_reason = hub.rejected();
+        let stale = by_reason.get(&RejectReason::Stale).copied().unwrap_or(0);
+        self.stale_dropped = base.0 + stale;
+        self.rejected = base.1 + by_reason.values().sum::<u64>() - stale;
     }
 
     /// Transitions per update.
@@ -697,6 +696,7 @@ impl Trainer {
         let rewards = Arc::new(RewardModel::new(self.cfg.sim.reward.clone())?);
         let env = EnvKind::from_number(self.cfg.env)?;
         let end = in_process(self.cfg.actors * 2);
+        let hub = Hub::new(HubConfig::for_run(&self.cfg, self.cfg.actors as u32)?);
         let mut handles = Vec::new();
         for id in 0..self.cfg.actors {
             let cfg = ActorConfig {
@@ -710,6 +710,7 @@ impl Trainer {
             let mut transport = end.connect();
             let (world, rewards) = (world.clone(), rewards.clone());
             let resume = self.actor_states.get(&(id as u32)).cloned();
+            hub.register_in_process(id as u32);
             handles.push(std::thread::spawn(move || -> anyhow::Result<()> {
                 let mut actor = match resume {
                     Some(state) => ActorLoop::resume(
@@ -728,6 +729,7 @@ impl Trainer {
         }
         let mut source = Threads {
             end: &end,
+            hub,
             handles: &handles,
         };
         let result = self.run_on(&mut source, stop, on_update);
@@ -756,6 +758,7 @@ impl Trainer {
         // budget reports them rather than zeros.
         let mut last = self.progress(start, 0.0, UpdateStats::default(), 0.0);
         let target = self.batch_transitions();
+        let base = (self.stale_dropped, self.rejected);
         let result = (|| -> anyhow::Result<()> {
             while !self.done() && !stop.load(Ordering::Relaxed) {
                 let mut chunks: Vec<RolloutChunk> = Vec::new();
@@ -764,8 +767,9 @@ impl Trainer {
                     if stop.load(Ordering::Relaxed) {
                         return Ok(());
                     }
+                    // A chunk fresh when it arrived can go stale while it waits for the update.
                     if let Some(chunk) = source.next(Duration::from_millis(200))?
-                        && self.accept(&chunk)
+                        && source.hub().fresh_for_update(&chunk, self.version)
                     {
                         transitions += chunk.len();
                         chunks.push(chunk);
@@ -774,6 +778,7 @@ impl Trainer {
                 chunks.sort_by_key(|c| (c.actor_id, c.sequence));
                 self.take_resume_states(source, &chunks);
                 let (episodes_before, steps_before) = (self.episodes.len(), self.env_steps);
+                self.count_refusals(source.hub(), base);
                 let it = self.iterate(&mut chunks);
                 let every = self.cfg.checkpoint_every;
                 if every > 0 && self.version.is_multiple_of(every) && !self.done() {

@@ -100,17 +100,18 @@ fn value(e: &Exposition, key: &str) -> f64 {
     e.series.get(key).copied().unwrap_or(0.0)
 }
 
-/// Policy version of each actor's last accepted chunk, by (actor id, transport).
-fn actor_versions(e: &Exposition) -> BTreeMap<(u32, String), f64> {
-    e.series
-        .iter()
-        .filter_map(|(k, v)| {
-            let labels = k.strip_prefix("fuzzynav_actor_policy_version{")?;
-            let id = labels.split("actor_id=\"").nth(1)?.split('"').next()?;
-            let t = labels.split("transport=\"").nth(1)?.split('"').next()?;
-            Some(((id.parse().ok()?, t.to_string()), *v))
-        })
-        .collect()
+/// Versions the furthest-behind registered actor of `transport` is behind the newest policy.
+fn lag(e: &Exposition, transport: &str) -> f64 {
+    value(
+        e,
+        &format!("fuzzynav_actors_policy_lag_max{{transport=\"{transport}\"}}"),
+    )
+}
+
+/// Both local shared-memory actors and the remote gRPC one are registered and heard from.
+fn all_connected(e: &Exposition) -> bool {
+    value(e, "fuzzynav_actors_connected{transport=\"shm\"}") == 2.0
+        && value(e, "fuzzynav_actors_connected{transport=\"grpc\"}") == 1.0
 }
 
 /// Polls `/metrics` until `done` holds (or panics after `limit`, with the last scrape).
@@ -176,7 +177,7 @@ fn shm_leftovers(pid: u32) -> Vec<String> {
     found
 }
 
-const METRICS: [&str; 19] = [
+const METRICS: [&str; 20] = [
     "fuzzynav_episodes_total",
     "fuzzynav_arrival_rate",
     "fuzzynav_crash_rate",
@@ -188,6 +189,7 @@ const METRICS: [&str; 19] = [
     "fuzzynav_rollouts_received_total",
     "fuzzynav_rollouts_rejected_total",
     "fuzzynav_actors_connected",
+    "fuzzynav_actors_policy_lag_max",
     "fuzzynav_ppo_policy_loss",
     "fuzzynav_ppo_value_loss",
     "fuzzynav_ppo_entropy",
@@ -207,32 +209,23 @@ fn shm_and_grpc_actors_train_one_policy_and_a_killed_actor_is_replaced() {
     let _remote = Proc(grpc_actor(grpc, None).spawn().unwrap());
     let limit = Duration::from_secs(90);
 
-    // All three actors feed the same learner and collect with ever newer policies.
+    // All three actors feed the same learner and collect with ever newer policies: while the
+    // version advances, no actor of either transport falls more than a version behind.
     let first = wait_for(metrics, limit, "three actors with accepted chunks", |e| {
-        actor_versions(e).len() >= 3
-            && value(e, "fuzzynav_actors_connected{transport=\"shm\"}") == 2.0
-            && value(e, "fuzzynav_actors_connected{transport=\"grpc\"}") == 1.0
+        all_connected(e)
+            && value(e, "fuzzynav_rollouts_received_total{transport=\"shm\"}") > 0.0
+            && value(e, "fuzzynav_rollouts_received_total{transport=\"grpc\"}") > 0.0
     });
-    let before = actor_versions(&first);
-    assert_eq!(
-        before.keys().filter(|(_, t)| t == "shm").count(),
-        2,
-        "{before:?}"
-    );
-    assert_eq!(
-        before.keys().filter(|(_, t)| t == "grpc").count(),
-        1,
-        "{before:?}"
-    );
+    let start_version = value(&first, "fuzzynav_policy_version");
     wait_for(
         metrics,
         limit,
-        "every actor's policy version to advance",
+        "every actor to keep up with an advancing policy",
         |e| {
-            let now = actor_versions(e);
-            before
-                .iter()
-                .all(|(k, v)| now.get(k).is_some_and(|n| *n >= v + 3.0))
+            value(e, "fuzzynav_policy_version") >= start_version + 3.0
+                && all_connected(e)
+                && lag(e, "shm") <= 1.0
+                && lag(e, "grpc") <= 1.0
         },
     );
 
@@ -261,12 +254,14 @@ fn shm_and_grpc_actors_train_one_policy_and_a_killed_actor_is_replaced() {
     assert_eq!(kids.len(), 2, "the learner supervises two actors: {kids:?}");
     signal(kids[0], libc::SIGKILL);
     let version = value(&first, "fuzzynav_policy_version");
+    // The dead actor is forgotten once silent; its replacement then keeps up like the rest.
     let after = wait_for(metrics, limit, "the killed actor's replacement", |e| {
-        value(e, "fuzzynav_actor_restarts_total") >= 1.0
-            && actor_versions(e).keys().filter(|(_, t)| t == "shm").count() >= 3
+        value(e, "fuzzynav_actor_restarts_total") >= 1.0 && all_connected(e) && lag(e, "shm") <= 1.0
     });
     wait_for(metrics, limit, "training to go on", |e| {
         value(e, "fuzzynav_policy_version") >= value(&after, "fuzzynav_policy_version") + 3.0
+            && all_connected(e)
+            && lag(e, "shm") <= 1.0
     });
     assert!(value(&after, "fuzzynav_policy_version") > version);
     let replaced = children(learner_pid);

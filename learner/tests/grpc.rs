@@ -5,10 +5,11 @@
 
 use std::sync::Arc;
 
-use actor::PolicyUpdate;
-use learner::grpc::{Hub, LearnerService, POLICY_PIECE_BYTES, token_interceptor};
+use learner::TrainConfig;
+use learner::grpc::{LearnerService, POLICY_PIECE_BYTES, token_interceptor};
+use learner::hub::{Hub, HubConfig, RejectReason};
 use proto::pb::learner_client::LearnerClient;
-use proto::{FORMAT_VERSION, RolloutChunk, pb};
+use proto::{FORMAT_VERSION, PolicyUpdate, RolloutChunk, pb};
 use tokio_stream::StreamExt;
 use tonic::transport::{Channel, Server};
 
@@ -38,6 +39,19 @@ fn authed<T>(msg: T) -> tonic::Request<T> {
     req
 }
 
+/// The hub of an Env-4 run that drops chunks more than one version behind; remote ids from 4.
+fn env4_hub() -> (Arc<Hub>, tokio::sync::mpsc::Receiver<RolloutChunk>) {
+    let cfg = TrainConfig {
+        env: 4,
+        max_policy_lag: 1,
+        ..TrainConfig::default()
+    };
+    Hub::with_queue(HubConfig::for_run(&cfg, 4).unwrap(), 8)
+}
+
+/// ΔEx, ΔEy, ΔE (m), Θ1, Θ2 (rad), Vx (m/s), Wz (rad/s), the four sectors (m).
+const STATE: [f32; 11] = [1.0, -0.5, 1.118, -0.46, 0.3, 0.1, 0.05, 0.5, 0.5, 0.4, 0.5];
+
 fn chunk(actor_id: u32, policy_version: u64) -> pb::RolloutChunk {
     let (n, h, d) = (2usize, 2usize, 11usize);
     pb::RolloutChunk::from(RolloutChunk {
@@ -49,7 +63,7 @@ fn chunk(actor_id: u32, policy_version: u64) -> pb::RolloutChunk {
         horizon: h as u32,
         obs_dim: d as u32,
         action_dim: 2,
-        observations: vec![0.5; n * h * d],
+        observations: STATE.repeat(n * h),
         actions: vec![0.1; n * h * 2],
         log_probs: vec![-1.0; n * h],
         rewards: vec![0.25; n * h],
@@ -57,7 +71,7 @@ fn chunk(actor_id: u32, policy_version: u64) -> pb::RolloutChunk {
         truncated: vec![0; n * h],
         truncation_index: vec![],
         truncation_observations: vec![],
-        last_observations: vec![0.0; n * d],
+        last_observations: STATE.repeat(n),
         episodes: vec![],
     })
 }
@@ -79,7 +93,7 @@ async fn upload(
 
 #[tokio::test]
 async fn the_learner_service_registers_streams_policies_and_validates_chunks() {
-    let (hub, mut trainer_end) = Hub::new(8, 4, (11, 2), 1, "env = 4\n".into());
+    let (hub, mut trainer_end) = env4_hub();
     hub.publish(PolicyUpdate {
         version: 3,
         blob: Arc::new(vec![7u8; POLICY_PIECE_BYTES + 10]),
@@ -122,7 +136,8 @@ async fn the_learner_service_registers_streams_policies_and_validates_chunks() {
         .into_inner();
     assert_eq!(reg.actor_id, 4);
     assert_eq!(reg.policy_version, 3);
-    assert_eq!(reg.run_config_toml, "env = 4\n");
+    let run: TrainConfig = toml::from_str(&reg.run_config_toml).unwrap();
+    assert_eq!((run.env, run.max_policy_lag), (4, 1));
     let bad = client
         .register(authed(pb::RegisterRequest {
             format_version: FORMAT_VERSION + 1,
@@ -166,6 +181,8 @@ async fn the_learner_service_registers_streams_policies_and_validates_chunks() {
     version.format_version = 99;
     let mut shape = chunk(4, 4);
     shape.observations.pop();
+    let mut implausible = chunk(4, 4);
+    implausible.observations[5] = 7.0;
     let mut no_outcome = chunk(4, 4);
     no_outcome.episodes.push(pb::EpisodeReport {
         env: 4,
@@ -182,6 +199,7 @@ async fn the_learner_service_registers_streams_policies_and_validates_chunks() {
             chunk(4, 2),
             chunk(4, 7),
             no_outcome,
+            implausible,
         ],
     )
     .await;
@@ -196,7 +214,8 @@ async fn the_learner_service_registers_streams_policies_and_validates_chunks() {
             "unknown_actor",
             "stale",
             "future_version",
-            "flag"
+            "episodes",
+            "implausible"
         ]
     );
     assert!(acks[0].accepted && acks[1..].iter().all(|a| !a.accepted));
@@ -207,8 +226,8 @@ async fn the_learner_service_registers_streams_policies_and_validates_chunks() {
         "only the good chunk is queued"
     );
     let rejected = hub.rejected();
-    assert_eq!(rejected.values().sum::<u64>(), 7);
-    assert_eq!(rejected["stale"], 1);
+    assert_eq!(rejected.values().sum::<u64>(), 8);
+    assert_eq!(rejected[&RejectReason::Stale], 1);
 
     // An oversized message is refused by the server, not buffered.
     let mut huge = chunk(4, 4);
@@ -241,7 +260,7 @@ async fn the_learner_service_registers_streams_policies_and_validates_chunks() {
     // A learner restarted on the same address hands the old id to someone else: the old
     // holder's heartbeat (whose channel reconnects by itself) names the old learner's
     // session, so it is refused rather than taken as the new holder's.
-    let (restarted, _trainer_end) = Hub::new(8, 4, (11, 2), 1, "env = 4\n".into());
+    let (restarted, _trainer_end) = env4_hub();
     assert_ne!(restarted.session(), hub.session());
     let mut other = LearnerClient::connect(serve(restarted).await)
         .await

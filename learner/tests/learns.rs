@@ -5,12 +5,12 @@
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 
-use actor::LoadedPolicy;
 use learner::{PpoConfig, TrainConfig, Trainer};
-use policy::Device;
+use policy::{Device, LoadedPolicy};
 use rand::{RngExt, SeedableRng};
 use sim_core::{
-    EnvKind, Outcome, RewardKind, RewardModel, SimConfig, World, WorldConfig, evaluate,
+    ACTION_DIM, EnvKind, Outcome, RewardKind, RewardModel, STATE_DIM, SimConfig, World,
+    WorldConfig, evaluate,
 };
 
 fn short_task() -> SimConfig {
@@ -74,7 +74,13 @@ fn ppo_beats_random_on_a_short_task() {
     let summary = trainer.run(&AtomicBool::new(false), |_| {}).unwrap();
     assert!(summary.last.env_steps >= 120_000);
 
-    let policy = LoadedPolicy::from_blob(&trainer.policy_blob(), &Device::default()).unwrap();
+    let policy = LoadedPolicy::from_blob(
+        &trainer.policy_blob(),
+        STATE_DIM,
+        ACTION_DIM,
+        &Device::default(),
+    )
+    .unwrap();
     let device = Device::default();
     let rewards = Arc::new(RewardModel::new(sim.reward.clone()).unwrap());
     let mut world = World::new(Arc::new(sim.world.clone()), rewards, EnvKind::Env1, 1).unwrap();
@@ -115,7 +121,13 @@ fn the_defaults_learn_to_navigate_env1() {
     let sim = cfg.sim.clone();
     let mut trainer = Trainer::new(cfg).unwrap();
     let summary = trainer.run(&AtomicBool::new(false), |_| {}).unwrap();
-    let policy = LoadedPolicy::from_blob(&trainer.policy_blob(), &Device::default()).unwrap();
+    let policy = LoadedPolicy::from_blob(
+        &trainer.policy_blob(),
+        STATE_DIM,
+        ACTION_DIM,
+        &Device::default(),
+    )
+    .unwrap();
     let device = Device::default();
     let rewards = Arc::new(RewardModel::new(sim.reward.clone()).unwrap());
     let mut world = World::new(Arc::new(sim.world.clone()), rewards, EnvKind::Env1, 1).unwrap();

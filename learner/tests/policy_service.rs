@@ -6,10 +6,11 @@ use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use actor::LoadedPolicy;
 use learner::{TrainConfig, Trainer};
+use policy::LoadedPolicy;
 use proto::pb;
 use proto::pb::policy_client::PolicyClient;
+use sim_core::{ACTION_DIM, STATE_DIM};
 use tokio_stream::StreamExt;
 use tonic::transport::Channel;
 
@@ -105,7 +106,8 @@ async fn the_policy_service_answers_like_the_library_and_batches_under_load() {
     assert!(names.contains(&"fuzzynav.v1.Policy"), "{names:?}");
 
     // Act = the library's mean action for the same raw state.
-    let library = LoadedPolicy::from_blob(&bytes, &policy::Device::default()).unwrap();
+    let library =
+        LoadedPolicy::from_blob(&bytes, STATE_DIM, ACTION_DIM, &policy::Device::default()).unwrap();
     let mut client = PolicyClient::new(channel.clone());
     for k in 0..5 {
         let s = state(k);

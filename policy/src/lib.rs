@@ -4,7 +4,8 @@
 //! with a state-independent log-std, orthogonal initialisation, the input encoding (the
 //! features the network computes from the state), the running observation normaliser, and
 //! the **policy blob**: actor weights + encoding + normaliser + version + preset in one
-//! versioned, checksummed byte string that an actor, a server or a checkpoint can load.
+//! versioned, checksummed byte string that an actor, a server or a checkpoint can load —
+//! and [`LoadedPolicy`], the one way to act with a loaded blob.
 //!
 //! Following CleanRL's agent, the networks answer two questions: the value of states
 //! ([`ActorCritic::value`]) and the action distribution of states
@@ -21,6 +22,7 @@ pub mod blob;
 pub mod encoding;
 pub mod error;
 pub mod gaussian;
+pub mod inference;
 pub mod init;
 pub mod net;
 pub mod normalizer;
@@ -29,6 +31,7 @@ pub mod preset;
 pub use blob::{BLOB_FORMAT_VERSION, PolicyBlob, PolicyHeader};
 pub use encoding::Encoding;
 pub use error::PolicyError;
+pub use inference::LoadedPolicy;
 pub use net::{Actor, ActorCritic, Critic, Mlp, flat_parameters};
 pub use normalizer::{ObsNormalizer, RunningMeanStd};
 pub use preset::Preset;

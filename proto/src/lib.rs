@@ -9,9 +9,12 @@
 
 #![warn(missing_docs)]
 
+use std::sync::Arc;
+
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
+pub mod metrics;
 pub mod shm;
 pub mod wire;
 
@@ -92,7 +95,19 @@ pub struct RolloutChunk {
     pub episodes: Vec<EpisodeReport>,
 }
 
-/// Why a chunk was refused; the label is the `reason` of the rejects counter.
+/// A new policy as every transport delivers it, learner → actors: the version and the
+/// encoded policy blob (the `policy` crate's `PolicyBlob`), shared rather than copied
+/// between the transports that broadcast it.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct PolicyUpdate {
+    /// Policy version: the learner's update counter.
+    pub version: u64,
+    /// The encoded blob.
+    pub blob: Arc<Vec<u8>>,
+}
+
+/// Why a chunk is not a valid chunk of the contract (the learner counts each as a reject
+/// reason of its own).
 #[derive(Clone, Debug, Error, PartialEq, Eq)]
 pub enum ChunkError {
     /// Another [`FORMAT_VERSION`].
@@ -107,18 +122,9 @@ pub enum ChunkError {
     /// A flag that is not 0 or 1, or a truncation index out of range.
     #[error("invalid flag: {0}")]
     Flag(String),
-}
-
-impl ChunkError {
-    /// Metric label.
-    pub fn reason(&self) -> &'static str {
-        match self {
-            ChunkError::Version(_) => "version",
-            ChunkError::Shape(_) => "shape",
-            ChunkError::NonFinite(_) => "non_finite",
-            ChunkError::Flag(_) => "flag",
-        }
-    }
+    /// The episode reports disagree with the chunk's flags or are not valid reports.
+    #[error("episode reports: {0}")]
+    Episodes(String),
 }
 
 impl RolloutChunk {
@@ -133,8 +139,10 @@ impl RolloutChunk {
     }
 
     /// Checks the format version, every length against the declared shape, that all
-    /// numbers are finite and that flags and indices are in range. The receiver's own
-    /// expectations (dimensions, known actor, policy lag) are checked by the receiver.
+    /// numbers are finite, that flags and indices are in range, and that the episode
+    /// reports match the steps that ended episodes. The receiver's own expectations
+    /// (dimensions, plausible values, known actor, policy lag) are the learner's ingest
+    /// hub's.
     pub fn validate(&self) -> Result<(), ChunkError> {
         if self.format_version != FORMAT_VERSION {
             return Err(ChunkError::Version(self.format_version));
@@ -196,6 +204,16 @@ impl RolloutChunk {
                 "terminated/truncated must be 0 or 1".into(),
             ));
         }
+        if self
+            .terminated
+            .iter()
+            .zip(&self.truncated)
+            .any(|(&t, &u)| t == 1 && u == 1)
+        {
+            return Err(ChunkError::Flag(
+                "a step cannot be both terminated and truncated".into(),
+            ));
+        }
         let truncated = self.truncated.iter().filter(|&&f| f == 1).count();
         if truncated != self.truncation_index.len()
             || self
@@ -206,6 +224,39 @@ impl RolloutChunk {
             return Err(ChunkError::Flag(
                 "truncation_index must list exactly the truncated steps".into(),
             ));
+        }
+        self.validate_episodes(truncated)
+    }
+
+    /// Every step that ends an episode reports it: one arrival or crash per terminal step,
+    /// one timeout per truncated step, each a well-formed report.
+    fn validate_episodes(&self, truncated: usize) -> Result<(), ChunkError> {
+        for e in &self.episodes {
+            if !(1..=4).contains(&e.env) {
+                return Err(ChunkError::Episodes(format!("env {} is not 1–4", e.env)));
+            }
+            if e.length == 0 {
+                return Err(ChunkError::Episodes("an episode of 0 steps".into()));
+            }
+            if !e.episode_return.is_finite()
+                || !e.distance_travelled.is_finite()
+                || e.arrival_time.is_some_and(|t| !t.is_finite())
+            {
+                return Err(ChunkError::NonFinite("episodes"));
+            }
+        }
+        let terminal = self.terminated.iter().filter(|&&f| f == 1).count();
+        let timeouts = self
+            .episodes
+            .iter()
+            .filter(|e| e.outcome == EpisodeOutcome::Timeout)
+            .count();
+        let ends = self.episodes.len() - timeouts;
+        if ends != terminal || timeouts != truncated {
+            return Err(ChunkError::Episodes(format!(
+                "{ends} arrivals and crashes and {timeouts} timeouts reported for {terminal} \
+                 terminal and {truncated} truncated steps"
+            )));
         }
         Ok(())
     }
@@ -237,7 +288,7 @@ mod tests {
             truncation_index: vec![3],
             truncation_observations: vec![0.0; d],
             last_observations: vec![0.0; n * d],
-            episodes: vec![],
+            episodes: vec![report(EpisodeOutcome::Timeout)],
         }
     }
 
@@ -251,7 +302,7 @@ mod tests {
     fn malformed_chunks_are_refused_with_a_reason() {
         let mut c = chunk();
         c.format_version = FORMAT_VERSION + 1;
-        assert_eq!(c.validate().unwrap_err().reason(), "version");
+        assert!(matches!(c.validate().unwrap_err(), ChunkError::Version(_)));
         let mut c = chunk();
         c.rewards.pop();
         assert!(c.validate().unwrap_err().to_string().contains("`rewards`"));
@@ -260,12 +311,65 @@ mod tests {
         assert_eq!(c.validate().unwrap_err(), ChunkError::NonFinite("actions"));
         let mut c = chunk();
         c.terminated[0] = 2;
-        assert_eq!(c.validate().unwrap_err().reason(), "flag");
+        assert!(matches!(c.validate().unwrap_err(), ChunkError::Flag(_)));
         let mut c = chunk();
         c.truncation_index = vec![2];
-        assert_eq!(c.validate().unwrap_err().reason(), "flag");
+        assert!(matches!(c.validate().unwrap_err(), ChunkError::Flag(_)));
         let mut c = chunk();
         c.num_envs = 0;
-        assert_eq!(c.validate().unwrap_err().reason(), "shape");
+        assert!(matches!(c.validate().unwrap_err(), ChunkError::Shape(_)));
+        let mut c = chunk();
+        c.terminated[3] = 1;
+        assert!(matches!(c.validate().unwrap_err(), ChunkError::Flag(_)));
+    }
+
+    fn report(outcome: EpisodeOutcome) -> EpisodeReport {
+        EpisodeReport {
+            env: 2,
+            outcome,
+            crash_cause: None,
+            episode_return: 12.5,
+            length: 40,
+            arrival_time: None,
+            distance_travelled: 1.5,
+        }
+    }
+
+    #[test]
+    fn episode_reports_must_match_the_steps_that_ended_episodes() {
+        // The fixture truncates step 3 and reports its timeout; without the report:
+        let mut c = chunk();
+        c.episodes.clear();
+        let e = c.validate().unwrap_err();
+        assert!(matches!(e, ChunkError::Episodes(_)));
+        assert!(
+            e.to_string()
+                .contains("0 timeouts reported for 0 terminal and 1 truncated")
+        );
+        let mut c = chunk();
+        // A crash where no step terminated, or an arrival reported as a timeout.
+        c.episodes.push(report(EpisodeOutcome::Crashed));
+        assert!(matches!(c.validate().unwrap_err(), ChunkError::Episodes(_)));
+        c.terminated[0] = 1;
+        c.validate().unwrap();
+        c.episodes[1].outcome = EpisodeOutcome::Timeout;
+        assert!(matches!(c.validate().unwrap_err(), ChunkError::Episodes(_)));
+    }
+
+    #[test]
+    fn a_malformed_episode_report_is_refused() {
+        let good = chunk();
+        let mut c = good.clone();
+        c.episodes[0].env = 9;
+        assert!(c.validate().unwrap_err().to_string().contains("env 9"));
+        let mut c = good.clone();
+        c.episodes[0].length = 0;
+        assert!(matches!(c.validate().unwrap_err(), ChunkError::Episodes(_)));
+        let mut c = good.clone();
+        c.episodes[0].episode_return = f32::NAN;
+        assert_eq!(c.validate().unwrap_err(), ChunkError::NonFinite("episodes"));
+        let mut c = good;
+        c.episodes[0].arrival_time = Some(f32::INFINITY);
+        assert_eq!(c.validate().unwrap_err(), ChunkError::NonFinite("episodes"));
     }
 }

@@ -2,8 +2,8 @@
 //!
 //! The plain [`RolloutChunk`] is what the actor loop builds and the learner consumes; the
 //! generated [`pb::RolloutChunk`] is its wire twin. Conversions move the vectors, they never
-//! copy them. Decoding checks what protobuf cannot (an outcome must be set; flags and
-//! dimensions are left to [`RolloutChunk::validate`]).
+//! copy them. Decoding fails only where the plain type cannot hold what came (an outcome
+//! that is not set, an env past 255); every other check is [`RolloutChunk::validate`]'s.
 
 use crate::{ChunkError, EpisodeOutcome, EpisodeReport, RolloutChunk};
 
@@ -50,22 +50,14 @@ impl TryFrom<pb::EpisodeReport> for EpisodeReport {
             Ok(pb::Outcome::Crashed) => EpisodeOutcome::Crashed,
             Ok(pb::Outcome::Timeout) => EpisodeOutcome::Timeout,
             Ok(pb::Outcome::Unspecified) | Err(_) => {
-                return Err(ChunkError::Flag(format!(
+                return Err(ChunkError::Episodes(format!(
                     "episode outcome {} is not arrived, crashed or timeout",
                     e.outcome
                 )));
             }
         };
         let env = u8::try_from(e.env)
-            .ok()
-            .filter(|v| (1..=4).contains(v))
-            .ok_or_else(|| ChunkError::Flag(format!("episode env {} is not 1–4", e.env)))?;
-        if !e.episode_return.is_finite()
-            || !e.distance_travelled.is_finite()
-            || e.arrival_time.is_some_and(|t| !t.is_finite())
-        {
-            return Err(ChunkError::NonFinite("episodes"));
-        }
+            .map_err(|_| ChunkError::Episodes(format!("env {} is not 1–4", e.env)))?;
         Ok(EpisodeReport {
             env,
             outcome,
@@ -150,15 +142,26 @@ mod tests {
             truncation_index: vec![1],
             truncation_observations: vec![9.0],
             last_observations: vec![1.0, 2.0],
-            episodes: vec![EpisodeReport {
-                env: 4,
-                outcome: EpisodeOutcome::Crashed,
-                crash_cause: Some("contact".into()),
-                episode_return: -1000.0,
-                length: 12,
-                arrival_time: None,
-                distance_travelled: 0.5,
-            }],
+            episodes: vec![
+                EpisodeReport {
+                    env: 4,
+                    outcome: EpisodeOutcome::Crashed,
+                    crash_cause: Some("contact".into()),
+                    episode_return: -1000.0,
+                    length: 12,
+                    arrival_time: None,
+                    distance_travelled: 0.5,
+                },
+                EpisodeReport {
+                    env: 4,
+                    outcome: EpisodeOutcome::Timeout,
+                    crash_cause: None,
+                    episode_return: 80.0,
+                    length: 512,
+                    arrival_time: None,
+                    distance_travelled: 3.25,
+                },
+            ],
         }
     }
 
@@ -171,25 +174,28 @@ mod tests {
     }
 
     #[test]
-    fn a_report_without_an_outcome_or_with_a_bad_env_is_refused() {
+    fn a_report_that_the_plain_type_cannot_hold_does_not_convert() {
         let mut wire = pb::RolloutChunk::from(chunk());
         wire.episodes[0].outcome = 0;
         let err = RolloutChunk::try_from(wire).unwrap_err();
-        assert_eq!(err.reason(), "flag");
+        assert!(matches!(err, ChunkError::Episodes(_)));
         let mut wire = pb::RolloutChunk::from(chunk());
-        wire.episodes[0].env = 9;
+        wire.episodes[0].env = 300;
         assert!(
             RolloutChunk::try_from(wire)
                 .unwrap_err()
                 .to_string()
-                .contains("env 9")
+                .contains("env 300")
         );
+        // What it can hold converts, and validation refuses it: the one check.
         let mut wire = pb::RolloutChunk::from(chunk());
-        wire.episodes[0].episode_return = f32::NAN;
-        assert_eq!(
-            RolloutChunk::try_from(wire).unwrap_err().reason(),
-            "non_finite"
-        );
+        wire.episodes[0].env = 9;
+        wire.episodes[1].episode_return = f32::NAN;
+        let plain = RolloutChunk::try_from(wire).unwrap();
+        assert!(matches!(
+            plain.validate().unwrap_err(),
+            ChunkError::Episodes(_)
+        ));
     }
 
     #[test]

@@ -8,6 +8,7 @@ use std::f32::consts::PI;
 
 use crate::error::ConfigError;
 use crate::reward::RewardConfig;
+use crate::world::STATE_DIM;
 
 /// A simulator config file: the world and the rewards (`configs/default.toml` spells out
 /// every default).
@@ -221,6 +222,33 @@ fn positive(field: &'static str, value: f32) -> Result<(), ConfigError> {
 }
 
 impl WorldConfig {
+    /// The range [min, max] each value of S(k) (SPEC §5) can take in this world: ΔEx and ΔEy
+    /// within the arena's width (m), ΔE within its diagonal (m), Θ1 and Θ2 within [−π, π]
+    /// (rad), Vx and Wz within their clamps (m/s, rad/s), each sector within [min_range,
+    /// saturation] (m), give or take f32 rounding (the wheel round trip can land a rounding
+    /// error past a clamp). The learner refuses rollouts whose states leave it.
+    pub fn state_bounds(&self) -> [[f32; 2]; STATE_DIM] {
+        let width = 2.0 * self.arena_half_size;
+        let (v, w) = (self.robot.max_linear_speed, self.robot.max_angular_speed);
+        let sector = [
+            self.lidar.min_range.min(self.lidar.saturation),
+            self.lidar.saturation,
+        ];
+        [
+            [-width, width],
+            [-width, width],
+            [0.0, width * std::f32::consts::SQRT_2],
+            [-PI, PI],
+            [-PI, PI],
+            [-v, v],
+            [-w, w],
+            sector,
+            sector,
+            sector,
+            sector,
+        ]
+    }
+
     /// Parses a TOML world config; missing keys take SPEC defaults, unknown keys are errors.
     pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
         let cfg: Self = toml::from_str(text).map_err(|e| ConfigError::Toml(e.to_string()))?;

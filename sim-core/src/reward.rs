@@ -3,6 +3,7 @@
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
+use crate::config::WorldConfig;
 use crate::error::ConfigError;
 use crate::fuzzy::{FuzzyError, FuzzySpec, MamdaniEngine};
 use crate::world::Outcome;
@@ -355,6 +356,21 @@ impl RewardModel {
         }
         let fuzzy = FuzzyReward::load(&config.fuzzy)?;
         Ok(Self { config, fuzzy })
+    }
+
+    /// The largest magnitude one step's reward can have in `world`, whichever reward
+    /// trains: the terminals, the fuzzy reward's corners (its only values), and Eq. 9 at
+    /// the arena's diagonal, γ = 1 and |θ| = π. The learner refuses rollouts beyond it.
+    pub fn step_bound(&self, world: &WorldConfig) -> f32 {
+        let [a1, a2, a3] = self.config.alpha.map(f32::abs);
+        let diagonal = 2.0 * world.arena_half_size * std::f32::consts::SQRT_2;
+        let classic = a1 * diagonal + a2 + a3 * std::f32::consts::PI;
+        self.fuzzy
+            .corners()
+            .iter()
+            .map(|(_, r)| r.abs())
+            .chain([self.config.arrival.abs(), self.config.crash.abs(), classic])
+            .fold(0.0, f32::max)
     }
 
     fn terminal(&self, outcome: Outcome) -> Option<f32> {

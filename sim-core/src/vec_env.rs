@@ -244,6 +244,7 @@ impl VecEnv {
 mod tests {
     use super::*;
     use crate::reward::RewardConfig;
+    use rand::RngExt;
 
     fn venv(seed: u64, n: usize) -> VecEnv {
         let cfg = Arc::new(WorldConfig::default());
@@ -270,6 +271,64 @@ mod tests {
             all.extend(out.episodes.iter().cloned());
         }
         (trace, all)
+    }
+
+    #[test]
+    fn states_and_rewards_stay_within_the_bounds_the_learner_checks() {
+        let world = WorldConfig::default();
+        let bounds = world.state_bounds();
+        for kind in [RewardKind::Fuzzy, RewardKind::Classic] {
+            let rewards = RewardModel::new(RewardConfig {
+                kind,
+                ..RewardConfig::default()
+            })
+            .unwrap();
+            let bound = rewards.step_bound(&world);
+            let mut v = VecEnv::new(
+                Arc::new(world.clone()),
+                Arc::new(rewards),
+                EnvKind::Env4,
+                8,
+                5,
+            )
+            .unwrap();
+            let mut out = StepBatch::default();
+            let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(9);
+            let (mut terminals, mut largest) = (0, 0.0f32);
+            for _ in 0..3000 {
+                let actions: Vec<[f32; 2]> = (0..8)
+                    .map(|_| [rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)])
+                    .collect();
+                v.step(&actions, &mut out).unwrap();
+                // A final observation is written only where the episode ended.
+                let ended = out
+                    .final_observations
+                    .chunks_exact(STATE_DIM)
+                    .enumerate()
+                    .filter(|(i, _)| out.terminated[*i] || out.truncated[*i])
+                    .map(|(_, s)| s);
+                for state in out.observations.chunks_exact(STATE_DIM).chain(ended) {
+                    for (x, [lo, hi]) in state.iter().zip(bounds) {
+                        // The wheel round trip may land a rounding error past a clamp.
+                        let slack = 1e-4 * (hi - lo);
+                        assert!(
+                            (lo - slack..=hi + slack).contains(x),
+                            "{x} outside [{lo}, {hi}] in {state:?}"
+                        );
+                    }
+                }
+                terminals += out.terminated.iter().filter(|t| **t).count();
+                largest = out.rewards.iter().fold(largest, |m, r| m.max(r.abs()));
+            }
+            assert!(terminals > 10, "{terminals} terminal steps");
+            assert!(largest <= bound, "{largest} > {bound}");
+        }
+        assert_eq!(
+            RewardModel::new(RewardConfig::default())
+                .unwrap()
+                .step_bound(&world),
+            1500.0
+        );
     }
 
     #[test]

@@ -1,27 +1,4 @@
-//! The shared-memory message layout: how a protobuf message of this contract travels in one
-//! iceoryx2 sample.
-//!
-//! A sample is a 16-byte little-endian header followed by the message's protobuf encoding:
-//!
-//! | bytes | field |
-//! | --- | --- |
-//! | 0–3 | magic `FZNV` |
-//! | 4–5 | [`SHM_FORMAT_VERSION`] |
-//! | 6–7 | [`FrameKind`] |
-//! | 8–15 | body length (bytes) |
-//!
-//! Bodies are laid out for copying, not parsing — shared memory exists to avoid
-//! serialisation. A policy's body is its version (u64) and the encoded blob. A rollout's is a 48-byte little-endian field block followed by the arrays of
-//! [`RolloutChunk`] in this order, each packed:
-//!
-//! | field block (u32 unless noted) | arrays |
-//! | --- | --- |
-//! | format_version, actor_id, sequence (u64), policy_version (u64), num_envs, horizon, obs_dim, action_dim, truncations, episode_bytes | observations, actions, log_probs, rewards, truncation_index (u32), truncation_observations, last_observations (f32 unless noted), terminated, truncated (u8), episodes (a protobuf `RolloutChunk` with only `episodes` set) |
-//!
-//! Every length follows from the field block; a frame whose size disagrees is refused
-//! before anything is allocated. The receiver then runs the same [`RolloutChunk::validate`]
-//! as for gRPC. The service names of a run live here too: every actor and the learner
-//! derive them from the run's namespace.
+//! The frame layout: a protobuf message of the contract in one iceoryx2 sample.
 
 use prost::Message;
 use thiserror::Error;
@@ -84,17 +61,6 @@ pub enum FrameError {
     /// The chunk decoded but is not a valid chunk.
     #[error(transparent)]
     Chunk(#[from] ChunkError),
-}
-
-impl FrameError {
-    /// The rejects-counter label, as for gRPC acks.
-    pub fn reason(&self) -> &'static str {
-        match self {
-            Self::Version(_) => "version",
-            Self::Chunk(e) => e.reason(),
-            _ => "malformed",
-        }
-    }
 }
 
 /// Length of the policy frame of a `blob_len`-byte blob (bytes).
@@ -266,7 +232,8 @@ impl<'a> Reader<'a> {
     }
 }
 
-/// Checks and decodes a rollout frame (then validates the chunk as gRPC's path does).
+/// Checks a rollout frame's layout and decodes it; the chunk itself is validated where every
+/// chunk is, in the learner's ingest hub, whatever transport brought it.
 pub fn decode_rollout(bytes: &[u8]) -> Result<RolloutChunk, FrameError> {
     let mut r = Reader {
         bytes: body(FrameKind::Rollout, bytes)?,
@@ -331,7 +298,6 @@ pub fn decode_rollout(bytes: &[u8]) -> Result<RolloutChunk, FrameError> {
             .map(TryInto::try_into)
             .collect::<Result<_, _>>()?,
     };
-    chunk.validate()?;
     Ok(chunk)
 }
 
@@ -392,15 +358,26 @@ mod tests {
             truncation_index: vec![3],
             truncation_observations: vec![7.0; d],
             last_observations: vec![0.25; n * d],
-            episodes: vec![EpisodeReport {
-                env: 3,
-                outcome: EpisodeOutcome::Crashed,
-                crash_cause: Some("contact".into()),
-                episode_return: -4.0,
-                length: 17,
-                arrival_time: None,
-                distance_travelled: 1.25,
-            }],
+            episodes: vec![
+                EpisodeReport {
+                    env: 3,
+                    outcome: EpisodeOutcome::Crashed,
+                    crash_cause: Some("contact".into()),
+                    episode_return: -4.0,
+                    length: 17,
+                    arrival_time: None,
+                    distance_travelled: 1.25,
+                },
+                EpisodeReport {
+                    env: 3,
+                    outcome: EpisodeOutcome::Timeout,
+                    crash_cause: None,
+                    episode_return: 8.0,
+                    length: 512,
+                    arrival_time: None,
+                    distance_travelled: 4.5,
+                },
+            ],
         }
     }
 
@@ -410,6 +387,7 @@ mod tests {
         let mut out = vec![0; rollout_frame_len(&chunk)];
         write_rollout(&chunk, &mut out);
         assert_eq!(decode_rollout(&out).unwrap(), chunk);
+        chunk.validate().unwrap();
     }
 
     #[test]
@@ -419,7 +397,7 @@ mod tests {
         write_rollout(&chunk, &mut out);
         // Cut short: the header's length disagrees.
         let short = decode_rollout(&out[..out.len() - 3]).unwrap_err();
-        assert_eq!(short.reason(), "malformed");
+        assert!(matches!(short, FrameError::Length { .. }));
         // Claims more environments than the bytes hold.
         let mut lying = out.clone();
         lying[HEADER_BYTES + 24..HEADER_BYTES + 28].copy_from_slice(&1000u32.to_le_bytes());
@@ -428,16 +406,24 @@ mod tests {
         let mut huge = out.clone();
         huge[HEADER_BYTES + 24..HEADER_BYTES + 32].copy_from_slice(&[0xFF; 8]);
         assert!(decode_rollout(&huge).is_err());
-        // A NaN observation decodes but fails validation like a gRPC chunk would.
+        // A NaN observation travels as it is; validation, the same for every transport,
+        // refuses it.
         let mut nan = chunk.clone();
         nan.observations[5] = f32::NAN;
         let mut out = vec![0; rollout_frame_len(&nan)];
         write_rollout(&nan, &mut out);
-        assert_eq!(decode_rollout(&out).unwrap_err().reason(), "non_finite");
+        let decoded = decode_rollout(&out).unwrap();
+        assert!(matches!(
+            decoded.validate().unwrap_err(),
+            ChunkError::NonFinite(_)
+        ));
         // Another layout version.
         let mut version = out.clone();
         version[4] = 7;
-        assert_eq!(decode_rollout(&version).unwrap_err().reason(), "version");
+        assert!(matches!(
+            decode_rollout(&version).unwrap_err(),
+            FrameError::Version(_)
+        ));
     }
 
     fn policy_frame() -> Vec<u8> {
@@ -472,7 +458,7 @@ mod tests {
         version[4] = 9;
         let err = decode_policy(&version).unwrap_err();
         assert_eq!(err, FrameError::Version(9));
-        assert_eq!(err.reason(), "version");
+        assert!(matches!(err, FrameError::Version(_)));
         assert!(matches!(
             decode_rollout(&good),
             Err(FrameError::Kind { got: 2, .. })
