@@ -19,7 +19,8 @@ use actor::{ActorConfig, ActorLoop, in_process};
 use policy::{Device, flat_parameters};
 use sim_core::{EnvKind, RewardModel};
 
-use crate::train::{TrainConfig, Trainer};
+use crate::config::TrainConfig;
+use crate::train::Trainer;
 
 /// Seconds per phase, and each phase's share of their sum.
 #[derive(Clone, Debug, Default, Serialize)]

@@ -16,8 +16,9 @@ use proto::pb::policy_client::PolicyClient;
 use sim_core::STATE_DIM;
 
 use crate::bench::quantile;
+use crate::config::TrainConfig;
 use crate::policy_service::PolicyService;
-use crate::train::{TrainConfig, Trainer};
+use crate::train::Trainer;
 
 /// What to measure.
 #[derive(Clone, Debug)]

@@ -20,10 +20,11 @@ use proto::{FORMAT_VERSION, PolicyUpdate, RolloutChunk, pb};
 use sim_core::{ACTION_DIM, STATE_DIM};
 
 use crate::cluster::{self, ClusterOptions};
+use crate::config::{LocalTransport, TrainConfig};
 use crate::grpc::{LearnerService, token_interceptor};
 use crate::hub::{Hub, HubConfig};
 use crate::shm::{ShmHub, fresh_namespace};
-use crate::train::{LocalTransport, TrainConfig, Trainer};
+use crate::train::Trainer;
 
 /// Rollout throughput over one transport.
 #[derive(Clone, Debug, Serialize)]

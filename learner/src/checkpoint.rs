@@ -20,8 +20,8 @@ use actor::ActorResume;
 use policy::ObsNormalizer;
 use proto::EpisodeReport;
 
+use crate::config::TrainConfig;
 use crate::reward_scale::RewardScaler;
-use crate::train::TrainConfig;
 
 /// Version of the checkpoint layout; a checkpoint of another version is refused.
 pub const CHECKPOINT_VERSION: u32 = 1;

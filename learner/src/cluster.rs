@@ -28,12 +28,14 @@ use tracing::{info, warn};
 
 use proto::{PolicyUpdate, RolloutChunk};
 
+use crate::config::LocalTransport;
 use crate::grpc::{LearnerService, token_interceptor};
 use crate::hub::{ACTOR_SILENCE, Hub, HubConfig};
 use crate::policy_service::{PolicyService, standard_services};
+use crate::progress::RunSummary;
 use crate::shm::{ShmHub, fresh_namespace};
 use crate::supervise::{LaunchSpec, Supervisor};
-use crate::train::{LocalTransport, RunSummary, Source};
+use crate::train::Source;
 use crate::{Progress, Trainer};
 
 /// How the learner serves its actors.

@@ -43,6 +43,48 @@ pub fn gae(
     adv
 }
 
+/// The value each of `n` environments' steps bootstraps from (time-major, index `t * n + i`),
+/// as [`gae`] takes it: 0 after a terminal step (arrival or crash: nothing follows), V of the
+/// final observation after a truncation (the 512-step timeout: the episode would have gone
+/// on), V(o_{t+1}) otherwise, and V(o_H) of the observation after the last step.
+///
+/// `values` holds V(o_t) of every step, `last` V(o_H) per environment, and
+/// `truncated_values` V(final observation) of each step listed in `truncation_index`.
+pub fn next_values(
+    n: usize,
+    terminated: &[u8],
+    truncation_index: &[u32],
+    values: &[f32],
+    last: &[f32],
+    truncated_values: &[f32],
+) -> Vec<f32> {
+    let len = values.len();
+    let mut next: Vec<f32> = (0..len)
+        .map(|k| {
+            if terminated[k] == 1 {
+                0.0
+            } else if k + n < len {
+                values[k + n]
+            } else {
+                last[k % n]
+            }
+        })
+        .collect();
+    for (&k, &v) in truncation_index.iter().zip(truncated_values) {
+        next[k as usize] = v;
+    }
+    next
+}
+
+/// Steps that ended an episode, terminal or truncated: the advantage recursion stops there.
+pub fn boundaries(terminated: &[u8], truncated: &[u8]) -> Vec<bool> {
+    terminated
+        .iter()
+        .zip(truncated)
+        .map(|(a, b)| *a == 1 || *b == 1)
+        .collect()
+}
+
 /// 1 − Var(returns − values) / Var(returns): 1 is a perfect critic, ≤ 0 no better than a
 /// constant; NaN when the returns have no variance.
 pub fn explained_variance(values: &[f32], returns: &[f32]) -> f64 {
@@ -61,6 +103,53 @@ pub fn explained_variance(values: &[f32], returns: &[f32]) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Two environments × three steps. Env 0 crashes at t = 0 and times out at t = 2 (the
+    /// last step); env 1 times out at t = 1 and runs on.
+    #[test]
+    fn terminal_steps_bootstrap_zero_and_truncated_ones_their_final_observation() {
+        let n = 2;
+        let values = [10.0, 11.0, 20.0, 21.0, 30.0, 31.0];
+        let terminated = [1, 0, 0, 0, 0, 0];
+        let truncation_index = [3, 4];
+        let next = next_values(
+            n,
+            &terminated,
+            &truncation_index,
+            &values,
+            &[40.0, 41.0],
+            &[-1.0, -2.0],
+        );
+        assert_eq!(
+            next,
+            [
+                0.0,  // env 0, t 0: crashed, nothing follows
+                21.0, // env 1, t 0: V(o_1)
+                30.0, // env 0, t 1: V(o_2) — the reset state after the crash is o_1
+                -1.0, // env 1, t 1: truncated, V(final observation), not V(o_2) = 31
+                -2.0, // env 0, t 2: truncated at the last step, not V(o_H) = 40
+                41.0, // env 1, t 2: V(o_H)
+            ]
+        );
+        assert_eq!(
+            boundaries(&terminated, &[0, 0, 0, 1, 1, 0]),
+            [true, false, false, true, true, false]
+        );
+    }
+
+    #[test]
+    fn a_truncated_episode_keeps_its_bootstrapped_value_in_the_advantage() {
+        // One environment, one step that times out with reward 1: A = r + γ·V(final) − V.
+        let next = next_values(1, &[0], &[0], &[2.0], &[100.0], &[4.0]);
+        let adv = gae(1, &[1.0], &[2.0], &next, &[true], 0.5, 0.9);
+        assert_eq!(adv, [1.0 + 0.5 * 4.0 - 2.0]);
+        // The same step terminal instead: no bootstrap at all.
+        let next = next_values(1, &[1], &[], &[2.0], &[100.0], &[]);
+        assert_eq!(
+            gae(1, &[1.0], &[2.0], &next, &[true], 0.5, 0.9),
+            [1.0 - 2.0]
+        );
+    }
 
     #[test]
     fn gae_with_terminals_and_truncations_mixed() {

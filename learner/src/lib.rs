@@ -1,8 +1,7 @@
 //! # learner — PPO on burn, fed by actors
 //!
 //! PPO as SPEC §10 describes it ([`ppo`], [`gae`], [`reward_scale`]), batch assembly from
-//! many actors with a staleness bound, training runs that write a run directory
-//! ([`train`]), exact checkpoints ([`checkpoint`]), the paper's training figures
+//! many actors with a staleness bound, training runs ([`config`], [`train`], [`progress`]), exact checkpoints ([`checkpoint`]), the paper's training figures
 //! ([`report`]), hyperparameter sweeps over seeds ([`sweep`]), the throughput benchmark
 //! ([`bench`]), and the distributed side: the one ingest path every chunk takes ([`hub`]),
 //! the gRPC `Learner` service ([`grpc`]), iceoryx2 shared memory ([`shm`]), supervised actor
@@ -23,12 +22,14 @@ pub mod bench_policy;
 pub mod bench_transport;
 pub mod checkpoint;
 pub mod cluster;
+pub mod config;
 pub mod gae;
 pub mod grpc;
 pub mod hub;
 pub mod metrics;
 pub mod policy_service;
 pub mod ppo;
+pub mod progress;
 pub mod report;
 pub mod reward_scale;
 pub mod shm;
@@ -37,5 +38,7 @@ pub mod sweep;
 pub mod train;
 
 pub use checkpoint::{CHECKPOINT_VERSION, Checkpoint, CheckpointError, LearnerState};
+pub use config::{LocalTransport, TrainConfig};
 pub use ppo::{Batch, PpoConfig, UpdateStats};
-pub use train::{Iteration, LocalTransport, Progress, RunSummary, Source, TrainConfig, Trainer};
+pub use progress::{Iteration, Progress, RunSummary};
+pub use train::{Source, Trainer};

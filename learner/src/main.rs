@@ -788,7 +788,7 @@ fn report(args: ReportArgs) -> Result<()> {
             || args.run_dir.display().to_string(),
             |c| format!("Env {}, {} reward, seed {}", c.env, reward_name(&c), c.seed),
         );
-    let curves = learner::report::Curves::of(&rows, learner::report::WINDOW);
+    let curves = learner::report::Curves::of(&rows, learner::progress::WINDOW);
     let out = args.out.unwrap_or_else(|| args.run_dir.join("plots"));
     for p in learner::report::plot(&curves, &out, &label)? {
         println!("{}", p.display());

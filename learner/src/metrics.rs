@@ -16,10 +16,7 @@ use proto::{EpisodeOutcome, EpisodeReport};
 
 use crate::hub::{RejectReason, Via};
 
-use crate::train::Progress;
-
-/// Episodes in the rate windows (the paper's L100).
-pub const WINDOW: usize = 100;
+use crate::progress::{Progress, WINDOW};
 
 /// Serves the metrics at `addr/metrics` for the rest of the process.
 pub fn install(addr: SocketAddr) -> Result<(), BuildError> {

@@ -7,9 +7,6 @@
 use plotters::prelude::*;
 use std::path::{Path, PathBuf};
 
-/// The moving window of the paper's curves (episodes).
-pub const WINDOW: usize = 100;
-
 /// One row of `episodes.csv`: the fields the curves need.
 #[derive(Clone, Debug, PartialEq)]
 pub struct EpisodeRow {
@@ -529,6 +526,7 @@ pub fn study_table(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::progress::WINDOW;
 
     fn row(outcome: &str, r: f64) -> EpisodeRow {
         EpisodeRow {

@@ -53,8 +53,9 @@ use std::time::Instant;
 
 use sim_core::{Table3, Table4};
 
-use crate::report::{Curves, WINDOW, read_episodes};
-use crate::train::TrainConfig;
+use crate::config::TrainConfig;
+use crate::progress::WINDOW;
+use crate::report::{Curves, read_episodes};
 
 /// Why a sweep could not be planned, run or summarised.
 #[derive(Debug, thiserror::Error)]
@@ -610,7 +611,7 @@ fn run_trial(
     #[derive(Deserialize)]
     struct Summary {
         table3: Table3,
-        last: crate::train::Progress,
+        last: crate::progress::Progress,
         seconds: f64,
     }
     let eval: Eval = read_json(&eval_path)?;
@@ -640,7 +641,7 @@ fn finished(run: &Path, config: &TrainConfig) -> Result<bool, SweepError> {
     #[derive(Deserialize)]
     struct Summary {
         table3: Table3,
-        last: crate::train::Progress,
+        last: crate::progress::Progress,
     }
     let path = run.join("summary.json");
     if !path.exists() {

@@ -1,6 +1,7 @@
-//! A training run: the learner loop over a [`Source`] of chunks — actor threads in this
-//! process ([`Trainer::run`]) or actor processes over shared memory and gRPC
-//! ([`crate::cluster`]).
+//! The learner: the update loop over a [`Source`] of chunks — actor threads in this process
+//! ([`Trainer::run`], in `inproc`) or actor processes over shared memory and gRPC
+//! ([`crate::cluster`]) — with the PPO state, checkpoints and the run's counters. What a run
+//! is asked to do is [`crate::config`]; what it reports, [`crate::progress`].
 //!
 //! Each update: gather chunks until the batch holds `actors × envs_per_actor × horizon`
 //! transitions, from whichever actors sent them (sorted by actor id and sequence, so a
@@ -13,114 +14,26 @@
 use burn::module::Module;
 use burn::store::ModuleRecord;
 use burn::tensor::{Bytes, Tensor, TensorData};
-use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use actor::{ActorConfig, ActorLoop, ActorResume, LearnerEnd, in_process};
-use policy::{ActorCritic, Device, Encoding, ObsNormalizer, PolicyBlob, PolicyHeader, Preset};
+use actor::ActorResume;
+use policy::{ActorCritic, Device, ObsNormalizer, PolicyBlob, PolicyHeader, Preset};
 use proto::{EpisodeOutcome, EpisodeReport, PolicyUpdate, RolloutChunk};
-use sim_core::{ACTION_DIM, EnvKind, Outcome, RewardModel, STATE_DIM, SimConfig, Table3, table3};
+use sim_core::{ACTION_DIM, Outcome, STATE_DIM, table3};
 
 use crate::checkpoint::{CHECKPOINT_VERSION, Checkpoint, LearnerState};
-use crate::gae::{explained_variance, gae};
-use crate::hub::{Hub, HubConfig, RejectReason, Via};
+use crate::config::{LocalTransport, TrainConfig};
+use crate::gae::{boundaries, explained_variance, gae, next_values};
+use crate::hub::{Hub, RejectReason};
 use crate::ppo::{self, Batch, PpoConfig, UpdateStats};
+use crate::progress::{Iteration, Progress, RunSummary, last_window};
 use crate::reward_scale::RewardScaler;
 
-/// Everything a run needs; saved resolved in the run directory.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct TrainConfig {
-    /// Environment 1–4.
-    pub env: u8,
-    /// Stop after this many finished episodes (the paper counts training in episodes);
-    /// 0 or absent on the command line: no episode limit.
-    pub episodes: Option<u64>,
-    /// …or after this many environment steps, whichever comes first.
-    pub steps: Option<u64>,
-    /// Network preset: `paper`, `cpu` or comma-separated widths.
-    pub preset: String,
-    /// The network's input features, computed from the 11-value state: `egocentric` (the
-    /// state plus the bearing error's sin and cos and the goal in the robot's frame) or
-    /// `raw` (the state alone). Part of the policy: its blob names it. See docs/learner.md.
-    pub encoding: Encoding,
-    /// The actor's log-std at the start: −0.5 (σ ≈ 0.61 in action units; CleanRL starts at
-    /// 0, σ = 1, which sends a third of the samples past the ±1 action clip).
-    pub init_log_std: f32,
-    /// Local actors (threads or processes, see `transport`); the batch is
-    /// `max(actors, 1) × envs_per_actor × horizon` transitions from any actors. Default 1:
-    /// on two cores more actors do not raise env-steps/s (docs/transports.md).
-    pub actors: usize,
-    /// How `learner train` runs its local actors: `shm` (processes over iceoryx2 shared
-    /// memory), `grpc` (processes over loopback gRPC) or `inproc` (threads in the learner:
-    /// deterministic and exactly resumable). [`Trainer::run`] always uses threads.
-    pub transport: LocalTransport,
-    /// Environments per actor (N).
-    pub envs_per_actor: usize,
-    /// Steps per environment per chunk (H); the batch is actors × N × H: 64, so 16 × 64 =
-    /// 1 024 transitions per update (≈ 300–450 updates in 1 000 episodes).
-    pub horizon: usize,
-    /// Seed of everything.
-    pub seed: u64,
-    /// Chunks more than this many versions behind are dropped. 0 makes the run synchronous
-    /// (actors wait for each new policy): on-policy, deterministic and exactly resumable.
-    pub max_policy_lag: u64,
-    /// Save a checkpoint every this many updates (0: only when the run ends).
-    pub checkpoint_every: u64,
-    /// PPO hyperparameters.
-    pub ppo: PpoConfig,
-    /// World and reward.
-    pub sim: SimConfig,
-}
-
-impl Default for TrainConfig {
-    fn default() -> Self {
-        Self {
-            env: 1,
-            episodes: Some(1000),
-            steps: None,
-            preset: "cpu".into(),
-            encoding: Encoding::Egocentric,
-            init_log_std: -0.5,
-            actors: 1,
-            transport: LocalTransport::Shm,
-            envs_per_actor: 16,
-            horizon: 64,
-            seed: 1,
-            max_policy_lag: 0,
-            checkpoint_every: 25,
-            ppo: PpoConfig::default(),
-            sim: SimConfig::default(),
-        }
-    }
-}
-
-impl TrainConfig {
-    /// Whether a run with `episodes` finished episodes and `env_steps` environment steps has
-    /// spent its budget (the episode or the step limit, whichever comes first). A run that
-    /// stopped earlier, on a signal, has not, and resumes from its checkpoint.
-    pub fn budget_reached(&self, episodes: u64, env_steps: u64) -> bool {
-        self.episodes.is_some_and(|e| e > 0 && episodes >= e)
-            || self.steps.is_some_and(|s| env_steps >= s)
-    }
-}
-
-/// How local actors run and talk to the learner.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "lowercase")]
-pub enum LocalTransport {
-    /// Actor processes over iceoryx2 shared memory.
-    #[default]
-    Shm,
-    /// Actor processes over gRPC on loopback.
-    Grpc,
-    /// Actor threads in the learner's process.
-    Inproc,
-}
+mod inproc;
 
 /// Where an update's chunks come from and where its policies go.
 pub trait Source {
@@ -135,90 +48,6 @@ pub trait Source {
     fn resume_states(&self) -> Option<BTreeMap<u32, ActorResume>> {
         None
     }
-}
-
-struct Threads<'a> {
-    end: &'a LearnerEnd,
-    hub: Arc<Hub>,
-    handles: &'a [std::thread::JoinHandle<anyhow::Result<()>>],
-}
-
-impl Source for Threads<'_> {
-    fn publish(&mut self, update: PolicyUpdate) {
-        self.hub.publish(update.clone());
-        self.end.publish(update);
-    }
-
-    fn next(&mut self, timeout: Duration) -> anyhow::Result<Option<RolloutChunk>> {
-        match self.end.recv_timeout(timeout) {
-            Some(c) => Ok(self.hub.admit(c, Via::InProcess).ok()),
-            None if self.handles.iter().all(|h| h.is_finished()) => {
-                anyhow::bail!("every actor has stopped")
-            }
-            None => Ok(None),
-        }
-    }
-
-    fn hub(&self) -> &Hub {
-        &self.hub
-    }
-
-    fn resume_states(&self) -> Option<BTreeMap<u32, ActorResume>> {
-        Some(self.end.resume_states())
-    }
-}
-
-/// One update's record: counters, losses and the last-100 rates.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct Progress {
-    /// Policy version after the update.
-    pub version: u64,
-    /// Environment steps so far.
-    pub env_steps: u64,
-    /// Episodes finished so far.
-    pub episodes: u64,
-    /// Arrivals among the last 100 episodes (fraction).
-    pub arrival_rate: f64,
-    /// Crashes among the last 100 episodes (fraction).
-    pub crash_rate: f64,
-    /// S = A − C over the last 100 episodes.
-    pub score_last100: i64,
-    /// Environment steps per second of the whole loop.
-    pub steps_per_second: f64,
-    /// Chunks dropped as stale so far (at arrival or when the update used them).
-    pub stale_dropped: u64,
-    /// Chunks refused so far for any other reason (the hub's counts by reason say which).
-    pub rejected: u64,
-    /// Explained variance of the critic on this batch.
-    pub explained_variance: f64,
-    /// The update's losses and diagnostics.
-    pub update: UpdateStats,
-    /// Seconds spent in the PPO update.
-    pub update_seconds: f64,
-}
-
-/// What one [`Trainer::iterate`] did.
-#[derive(Clone, Debug, Default, PartialEq)]
-pub struct Iteration {
-    /// Losses and diagnostics of the update.
-    pub stats: UpdateStats,
-    /// Explained variance of the critic on the batch.
-    pub explained_variance: f64,
-    /// Seconds assembling the batch (normalising, critic values, GAE).
-    pub assemble_seconds: f64,
-    /// Seconds in the PPO epochs.
-    pub update_seconds: f64,
-}
-
-/// What a finished run reports.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct RunSummary {
-    /// Table 3 over the run's episodes.
-    pub table3: Table3,
-    /// Final progress record.
-    pub last: Progress,
-    /// Wall-clock seconds.
-    pub seconds: f64,
 }
 
 /// The learner: model, optimiser, normaliser snapshots, reward scaler, counters.
@@ -254,7 +83,8 @@ fn outcome(o: EpisodeOutcome) -> Outcome {
 impl Trainer {
     /// A fresh learner for `cfg`.
     pub fn new(cfg: TrainConfig) -> anyhow::Result<Self> {
-        let (preset, device) = Self::check(&cfg)?;
+        let preset = cfg.validate()?;
+        let device = Device::default().autodiff();
         let width = cfg.encoding.width(STATE_DIM);
         let mut model = ActorCritic::new(&preset, width, ACTION_DIM, cfg.seed, &device);
         model.actor = model.actor.with_log_std(cfg.init_log_std);
@@ -301,7 +131,8 @@ impl Trainer {
             .map_err(|e| anyhow::anyhow!("checkpoint policy.blob: {e}"))?
             .header
             .encoding;
-        let (preset, device) = Self::check(&s.config)?;
+        let preset = s.config.validate()?;
+        let device = Device::default().autodiff();
         let width = s.config.encoding.width(STATE_DIM);
         let fresh = ActorCritic::zeroed(&preset, width, ACTION_DIM, &device);
         let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(ckpt.model))
@@ -396,35 +227,6 @@ impl Trainer {
             self.checkpoint()?.save(dir)?;
         }
         Ok(())
-    }
-
-    fn check(cfg: &TrainConfig) -> anyhow::Result<(Preset, Device)> {
-        EnvKind::from_number(cfg.env)?;
-        let preset: Preset = cfg.preset.parse()?;
-        anyhow::ensure!(
-            cfg.envs_per_actor >= 1 && cfg.horizon >= 1,
-            "envs_per_actor and horizon must be at least 1"
-        );
-        anyhow::ensure!(
-            cfg.actors >= 1 || cfg.transport != LocalTransport::Inproc,
-            "in-process training needs at least one actor"
-        );
-        anyhow::ensure!(
-            cfg.episodes.is_some_and(|e| e > 0) || cfg.steps.is_some(),
-            "set an episode or a step budget"
-        );
-        anyhow::ensure!(
-            cfg.ppo.epochs >= 1 && cfg.ppo.minibatches >= 1,
-            "ppo.epochs and ppo.minibatches must be at least 1"
-        );
-        anyhow::ensure!(
-            cfg.init_log_std.is_finite() && (-5.0..=2.0).contains(&cfg.init_log_std),
-            "init_log_std must be in [-5, 2] (σ from 0.007 to 7.4 action units), not {}",
-            cfg.init_log_std
-        );
-        cfg.encoding.check(STATE_DIM)?;
-        cfg.sim.world.validate()?;
-        Ok((preset, Device::default().autodiff()))
     }
 
     /// The current policy as an encoded blob.
@@ -558,25 +360,15 @@ impl Trainer {
                 .expect("f32 values");
             let (values, rest) = v.split_at(len);
             let (last, trunc) = rest.split_at(n);
-            let mut next = vec![0.0f32; len];
-            for (k, slot) in next.iter_mut().enumerate() {
-                *slot = if chunk.terminated[k] == 1 {
-                    0.0
-                } else if k + n < len {
-                    values[k + n]
-                } else {
-                    last[k % n]
-                };
-            }
-            for (j, &k) in chunk.truncation_index.iter().enumerate() {
-                next[k as usize] = trunc[j];
-            }
-            let boundary: Vec<bool> = chunk
-                .terminated
-                .iter()
-                .zip(&chunk.truncated)
-                .map(|(a, b)| *a == 1 || *b == 1)
-                .collect();
+            let next = next_values(
+                n,
+                &chunk.terminated,
+                &chunk.truncation_index,
+                values,
+                last,
+                trunc,
+            );
+            let boundary = boundaries(&chunk.terminated, &chunk.truncated);
             let mut rewards = chunk.rewards.clone();
             self.scaler
                 .scale(chunk.actor_id, n, &mut rewards, &boundary);
@@ -617,16 +409,14 @@ impl Trainer {
         update: UpdateStats,
         update_seconds: f64,
     ) -> Progress {
-        let last = &self.outcomes[self.outcomes.len().saturating_sub(100)..];
-        let c = sim_core::Counts::of(last);
-        let n = last.len().max(1) as f64;
+        let (arrival_rate, crash_rate, score_last100) = last_window(&self.outcomes);
         Progress {
             version: self.version,
             env_steps: self.env_steps,
             episodes: self.outcomes.len() as u64,
-            arrival_rate: c.arrivals as f64 / n,
-            crash_rate: c.crashes as f64 / n,
-            score_last100: c.score,
+            arrival_rate,
+            crash_rate,
+            score_last100,
             steps_per_second: self.env_steps as f64 / start.elapsed().as_secs_f64().max(1e-9),
             stale_dropped: self.stale_dropped,
             rejected: self.rejected,
@@ -672,75 +462,6 @@ impl Trainer {
             version: self.version,
             blob: Arc::new(self.policy_blob()),
         }
-    }
-
-    /// Trains until the episode or step budget is spent or `stop` is set, calling
-    /// `on_update` after every update. Actors run as threads over the in-process transport.
-    pub fn run(
-        &mut self,
-        stop: &AtomicBool,
-        on_update: impl FnMut(&Progress),
-    ) -> anyhow::Result<RunSummary> {
-        anyhow::ensure!(
-            self.cfg.actors >= 1,
-            "in-process training needs at least one actor"
-        );
-        if self.done() {
-            // A resumed run that has spent its budget: nothing to collect, and actors
-            // started only to be disconnected would fail.
-            let start = Instant::now();
-            let last = self.progress(start, 0.0, UpdateStats::default(), 0.0);
-            return Ok(self.summary(start, last));
-        }
-        let world = Arc::new(self.cfg.sim.world.clone());
-        let rewards = Arc::new(RewardModel::new(self.cfg.sim.reward.clone())?);
-        let env = EnvKind::from_number(self.cfg.env)?;
-        let end = in_process(self.cfg.actors * 2);
-        let hub = Hub::new(HubConfig::for_run(&self.cfg, self.cfg.actors as u32)?);
-        let mut handles = Vec::new();
-        for id in 0..self.cfg.actors {
-            let cfg = ActorConfig {
-                actor_id: id as u32,
-                env,
-                envs: self.cfg.envs_per_actor,
-                horizon: self.cfg.horizon,
-                seed: sim_core::derive_seed(self.cfg.seed, 1 + id as u64),
-                synchronous: self.cfg.max_policy_lag == 0,
-            };
-            let mut transport = end.connect();
-            let (world, rewards) = (world.clone(), rewards.clone());
-            let resume = self.actor_states.get(&(id as u32)).cloned();
-            hub.register_in_process(id as u32);
-            handles.push(std::thread::spawn(move || -> anyhow::Result<()> {
-                let mut actor = match resume {
-                    Some(state) => ActorLoop::resume(
-                        cfg,
-                        world,
-                        rewards,
-                        state,
-                        &mut transport,
-                        Device::default(),
-                    )?,
-                    None => ActorLoop::new(cfg, world, rewards, &mut transport, Device::default())?,
-                };
-                actor.run(&mut transport)?;
-                Ok(())
-            }));
-        }
-        let mut source = Threads {
-            end: &end,
-            hub,
-            handles: &handles,
-        };
-        let result = self.run_on(&mut source, stop, on_update);
-        end.close();
-        for h in handles {
-            match h.join() {
-                Ok(r) => r?,
-                Err(_) => anyhow::bail!("an actor thread panicked"),
-            }
-        }
-        result
     }
 
     /// The training loop over any [`Source`]; checkpoints as configured and once more at the
@@ -822,5 +543,87 @@ impl Trainer {
     /// The trained actor-critic (inference copy).
     pub fn model(&self) -> ActorCritic {
         self.model.as_ref().expect("model").valid()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proto::FORMAT_VERSION;
+
+    fn trainer(episodes: u64) -> Trainer {
+        Trainer::new(TrainConfig {
+            preset: "8".into(),
+            episodes: Some(episodes),
+            ppo: PpoConfig {
+                epochs: 1,
+                minibatches: 1,
+                ..PpoConfig::default()
+            },
+            ..TrainConfig::default()
+        })
+        .unwrap()
+    }
+
+    /// Two environments × two steps of version 0; env 1 crashes at its second step.
+    fn chunk() -> RolloutChunk {
+        let state = [1.0, -0.5, 1.118, -0.46, 0.3, 0.1, 0.05, 0.5, 0.5, 0.4, 0.5];
+        RolloutChunk {
+            format_version: FORMAT_VERSION,
+            actor_id: 0,
+            sequence: 0,
+            policy_version: 0,
+            num_envs: 2,
+            horizon: 2,
+            obs_dim: STATE_DIM as u32,
+            action_dim: ACTION_DIM as u32,
+            observations: state.repeat(4),
+            actions: vec![0.1; 4 * ACTION_DIM],
+            log_probs: vec![-1.0; 4],
+            rewards: vec![0.5, 0.5, 0.5, -1000.0],
+            terminated: vec![0, 0, 0, 1],
+            truncated: vec![0; 4],
+            truncation_index: vec![],
+            truncation_observations: vec![],
+            last_observations: state.repeat(2),
+            episodes: vec![EpisodeReport {
+                env: 1,
+                outcome: EpisodeOutcome::Crashed,
+                crash_cause: Some("contact".into()),
+                episode_return: -999.5,
+                length: 2,
+                arrival_time: None,
+                distance_travelled: 0.05,
+            }],
+        }
+    }
+
+    #[test]
+    fn an_iteration_trains_on_the_chunk_and_counts_its_steps_and_episodes() {
+        let mut t = trainer(10);
+        let before = t.policy_blob();
+        let it = t.iterate(&mut [chunk()]);
+        assert_eq!(t.version(), 1);
+        assert_eq!(t.env_steps, 4);
+        assert_eq!(t.outcomes, [Outcome::Crashed]);
+        assert_eq!(t.episodes().len(), 1);
+        assert!(it.stats.policy_loss.is_finite() && it.stats.value_loss.is_finite());
+        assert_ne!(t.policy_blob(), before, "the update changed the policy");
+        // Actors of the new version normalise with the statistics as of this update.
+        assert_eq!(t.snapshots.keys().copied().collect::<Vec<_>>(), [1]);
+    }
+
+    #[test]
+    fn the_learning_rate_anneals_over_the_episode_budget() {
+        let mut t = trainer(4);
+        let lr = t.cfg.ppo.learning_rate;
+        assert_eq!(t.ppo_now().learning_rate, lr);
+        t.outcomes = vec![Outcome::Timeout; 2];
+        assert!((t.ppo_now().learning_rate - lr / 2.0).abs() < 1e-12);
+        t.outcomes = vec![Outcome::Timeout; 4];
+        assert!((t.ppo_now().learning_rate - lr * 0.01).abs() < 1e-12);
+        assert!(t.done());
+        t.cfg.ppo.anneal_lr = false;
+        assert_eq!(t.ppo_now().learning_rate, lr);
     }
 }

@@ -127,7 +127,7 @@ fn the_compose_and_kubernetes_runs_are_one_valid_config() {
         .collect();
     let k8s: toml::Table = toml::from_str(&embedded).unwrap();
     assert_eq!(compose, k8s, "deploy/run.toml and the ConfigMap differ");
-    let parsed: Result<learner::train::TrainConfig, _> =
+    let parsed: Result<learner::TrainConfig, _> =
         toml::from_str(&std::fs::read_to_string(deploy("run.toml")).unwrap());
     let cfg = parsed.expect("deploy/run.toml is a TrainConfig");
     assert_eq!(cfg.episodes, Some(0));

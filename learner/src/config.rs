@@ -1,0 +1,198 @@
+//! What a training run is asked to do: [`TrainConfig`], saved resolved in the run
+//! directory and in every checkpoint, with the checks a run makes before it starts.
+
+use serde::{Deserialize, Serialize};
+
+use policy::{Encoding, Preset};
+use sim_core::{EnvKind, STATE_DIM, SimConfig};
+
+use crate::ppo::PpoConfig;
+
+/// Everything a run needs; saved resolved in the run directory.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Environment 1–4.
+    pub env: u8,
+    /// Stop after this many finished episodes (the paper counts training in episodes);
+    /// 0 or absent on the command line: no episode limit.
+    pub episodes: Option<u64>,
+    /// …or after this many environment steps, whichever comes first.
+    pub steps: Option<u64>,
+    /// Network preset: `paper`, `cpu` or comma-separated widths.
+    pub preset: String,
+    /// The network's input features, computed from the 11-value state: `egocentric` (the
+    /// state plus the bearing error's sin and cos and the goal in the robot's frame) or
+    /// `raw` (the state alone). Part of the policy: its blob names it. See docs/learner.md.
+    pub encoding: Encoding,
+    /// The actor's log-std at the start: −0.5 (σ ≈ 0.61 in action units; CleanRL starts at
+    /// 0, σ = 1, which sends a third of the samples past the ±1 action clip).
+    pub init_log_std: f32,
+    /// Local actors (threads or processes, see `transport`); the batch is
+    /// `max(actors, 1) × envs_per_actor × horizon` transitions from any actors. Default 1:
+    /// on two cores more actors do not raise env-steps/s (docs/transports.md).
+    pub actors: usize,
+    /// How `learner train` runs its local actors: `shm` (processes over iceoryx2 shared
+    /// memory), `grpc` (processes over loopback gRPC) or `inproc` (threads in the learner:
+    /// deterministic and exactly resumable). [`Trainer::run`] always uses threads.
+    pub transport: LocalTransport,
+    /// Environments per actor (N).
+    pub envs_per_actor: usize,
+    /// Steps per environment per chunk (H); the batch is actors × N × H: 64, so 16 × 64 =
+    /// 1 024 transitions per update (≈ 300–450 updates in 1 000 episodes).
+    pub horizon: usize,
+    /// Seed of everything.
+    pub seed: u64,
+    /// Chunks more than this many versions behind are dropped. 0 makes the run synchronous
+    /// (actors wait for each new policy): on-policy, deterministic and exactly resumable.
+    pub max_policy_lag: u64,
+    /// Save a checkpoint every this many updates (0: only when the run ends).
+    pub checkpoint_every: u64,
+    /// PPO hyperparameters.
+    pub ppo: PpoConfig,
+    /// World and reward.
+    pub sim: SimConfig,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            env: 1,
+            episodes: Some(1000),
+            steps: None,
+            preset: "cpu".into(),
+            encoding: Encoding::Egocentric,
+            init_log_std: -0.5,
+            actors: 1,
+            transport: LocalTransport::Shm,
+            envs_per_actor: 16,
+            horizon: 64,
+            seed: 1,
+            max_policy_lag: 0,
+            checkpoint_every: 25,
+            ppo: PpoConfig::default(),
+            sim: SimConfig::default(),
+        }
+    }
+}
+
+impl TrainConfig {
+    /// Checks everything a run needs before it starts; returns the network preset.
+    pub fn validate(&self) -> anyhow::Result<Preset> {
+        EnvKind::from_number(self.env)?;
+        let preset: Preset = self.preset.parse()?;
+        anyhow::ensure!(
+            self.envs_per_actor >= 1 && self.horizon >= 1,
+            "envs_per_actor and horizon must be at least 1"
+        );
+        anyhow::ensure!(
+            self.actors >= 1 || self.transport != LocalTransport::Inproc,
+            "in-process training needs at least one actor"
+        );
+        anyhow::ensure!(
+            self.episodes.is_some_and(|e| e > 0) || self.steps.is_some(),
+            "set an episode or a step budget"
+        );
+        anyhow::ensure!(
+            self.ppo.epochs >= 1 && self.ppo.minibatches >= 1,
+            "ppo.epochs and ppo.minibatches must be at least 1"
+        );
+        anyhow::ensure!(
+            self.init_log_std.is_finite() && (-5.0..=2.0).contains(&self.init_log_std),
+            "init_log_std must be in [-5, 2] (σ from 0.007 to 7.4 action units), not {}",
+            self.init_log_std
+        );
+        self.encoding.check(STATE_DIM)?;
+        self.sim.world.validate()?;
+        Ok(preset)
+    }
+
+    /// Whether a run with `episodes` finished episodes and `env_steps` environment steps has
+    /// spent its budget (the episode or the step limit, whichever comes first). A run that
+    /// stopped earlier, on a signal, has not, and resumes from its checkpoint.
+    pub fn budget_reached(&self, episodes: u64, env_steps: u64) -> bool {
+        self.episodes.is_some_and(|e| e > 0 && episodes >= e)
+            || self.steps.is_some_and(|s| env_steps >= s)
+    }
+}
+
+/// How local actors run and talk to the learner.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum LocalTransport {
+    /// Actor processes over iceoryx2 shared memory.
+    #[default]
+    Shm,
+    /// Actor processes over gRPC on loopback.
+    Grpc,
+    /// Actor threads in the learner's process.
+    Inproc,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_defaults_validate_and_name_the_cpu_preset() {
+        let preset = TrainConfig::default().validate().unwrap();
+        assert_eq!(preset, Preset::cpu());
+    }
+
+    #[test]
+    fn each_bad_setting_is_refused_with_its_name() {
+        type Spoil = fn(&mut TrainConfig);
+        let bad: [(&str, Spoil); 7] = [
+            ("env", |c| c.env = 5),
+            ("horizon", |c| c.horizon = 0),
+            ("budget", |c| {
+                c.episodes = None;
+                c.steps = None;
+            }),
+            ("ppo.epochs", |c| c.ppo.epochs = 0),
+            ("init_log_std", |c| c.init_log_std = f32::NAN),
+            ("in-process", |c| {
+                c.actors = 0;
+                c.transport = LocalTransport::Inproc;
+            }),
+            ("`wide`", |c| c.preset = "wide".into()),
+        ];
+        for (name, spoil) in bad {
+            let mut cfg = TrainConfig::default();
+            spoil(&mut cfg);
+            let e = cfg.validate().unwrap_err().to_string();
+            assert!(e.contains(name), "{name}: {e}");
+        }
+    }
+
+    #[test]
+    fn the_budget_is_whichever_limit_comes_first() {
+        let cfg = TrainConfig {
+            episodes: Some(10),
+            steps: Some(1_000),
+            ..TrainConfig::default()
+        };
+        assert!(!cfg.budget_reached(9, 999));
+        assert!(cfg.budget_reached(10, 0));
+        assert!(cfg.budget_reached(0, 1_000));
+        let steps_only = TrainConfig {
+            episodes: Some(0),
+            steps: Some(5),
+            ..TrainConfig::default()
+        };
+        assert!(!steps_only.budget_reached(1_000, 4));
+    }
+
+    #[test]
+    fn a_config_round_trips_through_toml_and_unknown_keys_are_refused() {
+        let cfg = TrainConfig {
+            env: 3,
+            seed: 9,
+            ..TrainConfig::default()
+        };
+        let text = toml::to_string(&cfg).unwrap();
+        assert_eq!(toml::from_str::<TrainConfig>(&text).unwrap(), cfg);
+        let e = toml::from_str::<TrainConfig>("envs = 3\n").unwrap_err();
+        assert!(e.to_string().contains("envs"), "{e}");
+    }
+}

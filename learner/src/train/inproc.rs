@@ -1,0 +1,121 @@
+//! The in-process runner: the run's actors as threads of the learner's process, talking over
+//! the in-process channel. Deterministic for a seeded synchronous run, and exactly
+//! resumable: each actor saves its state with every chunk, and a checkpoint holds them.
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+use std::time::{Duration, Instant};
+
+use actor::{ActorConfig, ActorLoop, ActorResume, LearnerEnd, in_process};
+use policy::Device;
+use proto::{PolicyUpdate, RolloutChunk};
+use sim_core::{EnvKind, RewardModel};
+
+use super::{Source, Trainer};
+use crate::hub::{Hub, HubConfig, Via};
+use crate::ppo::UpdateStats;
+use crate::progress::{Progress, RunSummary};
+
+/// The actor threads' end of the channel, every chunk admitted by the run's hub.
+struct Threads<'a> {
+    end: &'a LearnerEnd,
+    hub: Arc<Hub>,
+    handles: &'a [std::thread::JoinHandle<anyhow::Result<()>>],
+}
+
+impl Source for Threads<'_> {
+    fn publish(&mut self, update: PolicyUpdate) {
+        self.hub.publish(update.clone());
+        self.end.publish(update);
+    }
+
+    fn next(&mut self, timeout: Duration) -> anyhow::Result<Option<RolloutChunk>> {
+        match self.end.recv_timeout(timeout) {
+            Some(c) => Ok(self.hub.admit(c, Via::InProcess).ok()),
+            None if self.handles.iter().all(|h| h.is_finished()) => {
+                anyhow::bail!("every actor has stopped")
+            }
+            None => Ok(None),
+        }
+    }
+
+    fn hub(&self) -> &Hub {
+        &self.hub
+    }
+
+    fn resume_states(&self) -> Option<BTreeMap<u32, ActorResume>> {
+        Some(self.end.resume_states())
+    }
+}
+
+impl Trainer {
+    /// Trains until the episode or step budget is spent or `stop` is set, calling
+    /// `on_update` after every update. Actors run as threads over the in-process transport.
+    pub fn run(
+        &mut self,
+        stop: &AtomicBool,
+        on_update: impl FnMut(&Progress),
+    ) -> anyhow::Result<RunSummary> {
+        anyhow::ensure!(
+            self.cfg.actors >= 1,
+            "in-process training needs at least one actor"
+        );
+        if self.done() {
+            // A resumed run that has spent its budget: nothing to collect, and actors
+            // started only to be disconnected would fail.
+            let start = Instant::now();
+            let last = self.progress(start, 0.0, UpdateStats::default(), 0.0);
+            return Ok(self.summary(start, last));
+        }
+        let world = Arc::new(self.cfg.sim.world.clone());
+        let rewards = Arc::new(RewardModel::new(self.cfg.sim.reward.clone())?);
+        let env = EnvKind::from_number(self.cfg.env)?;
+        let end = in_process(self.cfg.actors * 2);
+        let hub = Hub::new(HubConfig::for_run(&self.cfg, self.cfg.actors as u32)?);
+        let mut handles = Vec::new();
+        for id in 0..self.cfg.actors {
+            let cfg = ActorConfig {
+                actor_id: id as u32,
+                env,
+                envs: self.cfg.envs_per_actor,
+                horizon: self.cfg.horizon,
+                seed: sim_core::derive_seed(self.cfg.seed, 1 + id as u64),
+                synchronous: self.cfg.max_policy_lag == 0,
+            };
+            let mut transport = end.connect();
+            let (world, rewards) = (world.clone(), rewards.clone());
+            let resume = self.actor_states.get(&(id as u32)).cloned();
+            hub.register_in_process(id as u32);
+            handles.push(std::thread::spawn(move || -> anyhow::Result<()> {
+                let mut actor = match resume {
+                    Some(state) => ActorLoop::resume(
+                        cfg,
+                        world,
+                        rewards,
+                        state,
+                        &mut transport,
+                        Device::default(),
+                    )?,
+                    None => ActorLoop::new(cfg, world, rewards, &mut transport, Device::default())?,
+                };
+                actor.run(&mut transport)?;
+                Ok(())
+            }));
+        }
+        let mut source = Threads {
+            end: &end,
+            hub,
+            handles: &handles,
+        };
+        let result = self.run_on(&mut source, stop, on_update);
+        end.close();
+        for h in handles {
+            match h.join() {
+                Ok(r) => r?,
+                Err(_) => anyhow::bail!("an actor thread panicked"),
+            }
+        }
+        result
+    }
+}
