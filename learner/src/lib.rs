@@ -1,7 +1,8 @@
 //! # learner — PPO on burn, fed by actors
 //!
 //! PPO as SPEC §10 describes it ([`ppo`], [`gae`], [`reward_scale`]), batch assembly from
-//! many actors with a staleness bound, training runs ([`config`], [`train`], [`progress`]), exact checkpoints ([`checkpoint`]), the paper's training figures
+//! many actors with a staleness bound, training runs ([`config`], [`train`], [`progress`])
+//! and the directory they write ([`run_dir`]), exact checkpoints ([`checkpoint`]), the paper's training figures
 //! ([`report`]), hyperparameter sweeps over seeds ([`sweep`]), the throughput benchmark
 //! ([`bench`]), and the distributed side: the one ingest path every chunk takes ([`hub`]),
 //! the gRPC `Learner` service ([`grpc`]), iceoryx2 shared memory ([`shm`]), supervised actor
@@ -32,6 +33,7 @@ pub mod ppo;
 pub mod progress;
 pub mod report;
 pub mod reward_scale;
+pub mod run_dir;
 pub mod shm;
 pub mod supervise;
 pub mod sweep;

@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
+use learner::run_dir::RunDir;
 use learner::{Checkpoint, TrainConfig, Trainer};
 use policy::{Device, LoadedPolicy};
 use sim_core::{
@@ -202,46 +203,62 @@ struct RenderArgs {
     out: PathBuf,
 }
 
+/// What shapes a run; fixed once it has started, so none of it may be given with `--resume`.
 #[derive(Args)]
-struct TrainArgs {
+struct RunSettings {
     /// Run config (TOML: the keys of `TrainConfig`, with [ppo] and [sim.world]/[sim.reward]).
-    #[arg(long, value_name = "FILE")]
+    #[arg(long, conflicts_with = "resume", value_name = "FILE")]
     config: Option<PathBuf>,
     /// Environment 1–4.
-    #[arg(long, value_parser = clap::value_parser!(u8).range(1..=4))]
+    #[arg(long, conflicts_with = "resume", value_parser = clap::value_parser!(u8).range(1..=4))]
     env: Option<u8>,
     /// Training reward.
-    #[arg(long, value_parser = ["fuzzy", "classic"])]
+    #[arg(long, conflicts_with = "resume", value_parser = ["fuzzy", "classic"])]
     reward: Option<String>,
     /// Classic reward coefficients α1,α2,α3.
-    #[arg(long, value_name = "A1,A2,A3")]
+    #[arg(long, conflicts_with = "resume", value_name = "A1,A2,A3")]
     alpha: Option<String>,
-    /// Fuzzy spec: `paper`, `strict` or a TOML file.
-    #[arg(long)]
+    /// Fuzzy spec: `progress`, `paper`, `strict` or a TOML file.
+    #[arg(long, conflicts_with = "resume")]
     fuzzy: Option<String>,
+    /// Network preset: `cpu`, `paper` or widths like `128,128`.
+    #[arg(long, conflicts_with = "resume")]
+    preset: Option<String>,
+    /// The network's input features: `egocentric` (the state plus the goal in the robot's
+    /// frame) or `raw` (the 11 values alone).
+    #[arg(long, conflicts_with = "resume")]
+    encoding: Option<policy::Encoding>,
+    /// Local actors (processes, or threads with --transport inproc).
+    #[arg(long, conflicts_with = "resume")]
+    actors: Option<usize>,
+    /// How local actors talk to the learner: shm (processes, iceoryx2), grpc (processes,
+    /// loopback gRPC) or inproc (threads: deterministic, exactly resumable).
+    #[arg(long, conflicts_with = "resume", value_enum)]
+    transport: Option<learner::LocalTransport>,
+    /// Chunks more than this many policy versions old are dropped; 0: synchronous.
+    #[arg(long, conflicts_with = "resume")]
+    max_policy_lag: Option<u64>,
+    /// Environments per actor.
+    #[arg(long, conflicts_with = "resume")]
+    envs_per_actor: Option<usize>,
+    /// Steps per environment per update.
+    #[arg(long, conflicts_with = "resume")]
+    horizon: Option<usize>,
+    /// Seed.
+    #[arg(long, conflicts_with = "resume")]
+    seed: Option<u64>,
+}
+
+#[derive(Args)]
+struct TrainArgs {
+    #[command(flatten)]
+    settings: RunSettings,
     /// Stop after this many episodes.
     #[arg(long)]
     episodes: Option<u64>,
     /// Stop after this many environment steps.
     #[arg(long)]
     steps: Option<u64>,
-    /// Network preset: `cpu`, `paper` or widths like `128,128`.
-    #[arg(long)]
-    preset: Option<String>,
-    /// The network's input features: `egocentric` (the state plus the goal in the robot's
-    /// frame) or `raw` (the 11 values alone).
-    #[arg(long)]
-    encoding: Option<policy::Encoding>,
-    /// Local actors (processes, or threads with --transport inproc).
-    #[arg(long)]
-    actors: Option<usize>,
-    /// How local actors talk to the learner: shm (processes, iceoryx2), grpc (processes,
-    /// loopback gRPC) or inproc (threads: deterministic, exactly resumable).
-    #[arg(long, value_enum)]
-    transport: Option<learner::LocalTransport>,
-    /// Chunks more than this many policy versions old are dropped; 0: synchronous.
-    #[arg(long)]
-    max_policy_lag: Option<u64>,
     /// Where the gRPC server for actors listens. Loopback by default; give a routable
     /// address (e.g. 0.0.0.0:50051) to let actors on other hosts join.
     #[arg(long, value_name = "ADDR", default_value = "127.0.0.1:0")]
@@ -252,15 +269,6 @@ struct TrainArgs {
     /// Serve Prometheus metrics at ADDR/metrics.
     #[arg(long, value_name = "ADDR")]
     metrics: Option<std::net::SocketAddr>,
-    /// Environments per actor.
-    #[arg(long)]
-    envs_per_actor: Option<usize>,
-    /// Steps per environment per update.
-    #[arg(long)]
-    horizon: Option<usize>,
-    /// Seed.
-    #[arg(long)]
-    seed: Option<u64>,
     /// Run directory (default: runs/env<E>-<reward>-seed<S>).
     #[arg(long)]
     run_dir: Option<PathBuf>,
@@ -295,7 +303,7 @@ struct EvalArgs {
     json: bool,
 }
 
-fn resolve(args: &TrainArgs) -> Result<TrainConfig> {
+fn resolve(args: &RunSettings, episodes: Option<u64>, steps: Option<u64>) -> Result<TrainConfig> {
     let mut cfg = match &args.config {
         Some(p) => {
             let text =
@@ -328,9 +336,9 @@ fn resolve(args: &TrainArgs) -> Result<TrainConfig> {
     if let Some(f) = &args.fuzzy {
         cfg.sim.reward.fuzzy = f.clone();
     }
-    if args.episodes.is_some() || args.steps.is_some() {
-        cfg.episodes = args.episodes;
-        cfg.steps = args.steps;
+    if episodes.is_some() || steps.is_some() {
+        cfg.episodes = episodes;
+        cfg.steps = steps;
     }
     macro_rules! set {
         ($($f:ident),*) => { $(if let Some(v) = &args.$f { cfg.$f = v.clone(); })* };
@@ -348,54 +356,23 @@ fn resolve(args: &TrainArgs) -> Result<TrainConfig> {
     Ok(cfg)
 }
 
-fn reward_name(cfg: &TrainConfig) -> &'static str {
-    match cfg.sim.reward.kind {
-        RewardKind::Fuzzy => "fuzzy",
-        RewardKind::Classic => "classic",
-    }
-}
-
 /// The trainer of a fresh run, or of the resumed one, and its run directory.
-fn start(args: &TrainArgs) -> Result<(Trainer, PathBuf)> {
-    if let Some(dir) = &args.resume {
-        let fixed = [
-            ("--config", args.config.is_some()),
-            ("--env", args.env.is_some()),
-            ("--reward", args.reward.is_some()),
-            ("--alpha", args.alpha.is_some()),
-            ("--fuzzy", args.fuzzy.is_some()),
-            ("--preset", args.preset.is_some()),
-            ("--encoding", args.encoding.is_some()),
-            ("--actors", args.actors.is_some()),
-            ("--transport", args.transport.is_some()),
-            ("--max-policy-lag", args.max_policy_lag.is_some()),
-            ("--envs-per-actor", args.envs_per_actor.is_some()),
-            ("--horizon", args.horizon.is_some()),
-            ("--seed", args.seed.is_some()),
-        ];
-        if let Some((flag, _)) = fixed.iter().find(|(_, set)| *set) {
-            bail!(
-                "{flag} cannot change when resuming: the run's config is in {}",
-                dir.join("checkpoint/learner.json").display()
-            );
-        }
-        let ckpt = Checkpoint::load(&dir.join("checkpoint"))?;
+fn start(args: &TrainArgs) -> Result<(Trainer, RunDir)> {
+    if let Some(path) = &args.resume {
+        let dir = RunDir::new(path);
+        let ckpt = Checkpoint::load(&dir.checkpoint())?;
         let trainer = Trainer::resume(ckpt, args.episodes, args.steps)?;
-        return Ok((trainer, dir.clone()));
+        return Ok((trainer, dir));
     }
-    let cfg = resolve(args)?;
-    let dir = args.run_dir.clone().unwrap_or_else(|| {
-        PathBuf::from(format!(
-            "runs/env{}-{}-seed{}",
-            cfg.env,
-            reward_name(&cfg),
-            cfg.seed
-        ))
-    });
-    if dir.join("checkpoint").exists() {
+    let cfg = resolve(&args.settings, args.episodes, args.steps)?;
+    let dir = args
+        .run_dir
+        .clone()
+        .map_or_else(|| RunDir::default_for(&cfg), RunDir::new);
+    if dir.holds_run() {
         bail!(
             "{} already holds a run; continue it with --resume {0} or choose another --run-dir",
-            dir.display()
+            dir.path().display()
         );
     }
     Ok((Trainer::new(cfg)?, dir))
@@ -408,9 +385,8 @@ fn train(args: TrainArgs) -> Result<()> {
     }
     let (mut trainer, dir) = start(&args)?;
     let cfg = trainer.config().clone();
-    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-    std::fs::write(dir.join("config.toml"), toml::to_string(&cfg)?)?;
-    trainer.checkpoint_to(dir.join("checkpoint"));
+    dir.create(&cfg)?;
+    trainer.checkpoint_to(dir.checkpoint());
     let stop = Arc::new(AtomicBool::new(false));
     {
         let stop = stop.clone();
@@ -427,11 +403,7 @@ fn train(args: TrainArgs) -> Result<()> {
         ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} episodes  {msg}")?
             .progress_chars("=> "),
     );
-    let updates = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(dir.join("updates.jsonl"))?;
-    let mut updates = std::io::BufWriter::new(updates);
+    let mut updates = dir.append_updates()?;
     let quiet = args.quiet;
     let on_update = |p: &learner::Progress| {
         let msg = format!(
@@ -453,10 +425,10 @@ fn train(args: TrainArgs) -> Result<()> {
         trainer.run(&stop, on_update)?
     } else {
         let listening = {
-            let (bar, dir) = (bar.clone(), dir.clone());
+            let (bar, addr_file) = (bar.clone(), dir.learner_addr());
             move |addr: std::net::SocketAddr| {
                 bar.println(format!("learner listening on {addr} (gRPC)"));
-                let _ = std::fs::write(dir.join("learner.addr"), addr.to_string());
+                let _ = std::fs::write(&addr_file, addr.to_string());
             }
         };
         let opts = learner::cluster::ClusterOptions {
@@ -472,38 +444,15 @@ fn train(args: TrainArgs) -> Result<()> {
     };
     bar.finish();
     updates.flush()?;
-    let mut csv = std::io::BufWriter::new(std::fs::File::create(dir.join("episodes.csv"))?);
-    writeln!(
-        csv,
-        "episode,env,outcome,crash_cause,return,length,arrival_time,distance"
-    )?;
-    for (i, e) in trainer.episodes().iter().enumerate() {
-        let outcome = serde_json::to_value(e.outcome)?;
-        writeln!(
-            csv,
-            "{},{},{},{},{},{},{},{}",
-            i + 1,
-            e.env,
-            outcome.as_str().unwrap_or(""),
-            e.crash_cause.as_deref().unwrap_or(""),
-            e.episode_return,
-            e.length,
-            e.arrival_time.map_or(String::new(), |t| t.to_string()),
-            e.distance_travelled
-        )?;
-    }
-    csv.flush()?;
-    std::fs::write(dir.join("policy.blob"), trainer.policy_blob())?;
-    std::fs::write(
-        dir.join("summary.json"),
-        serde_json::to_string_pretty(&summary)?,
-    )?;
+    dir.write_episodes(trainer.episodes())?;
+    dir.write_policy(&trainer.policy_blob())?;
+    dir.write_summary(&summary)?;
     let t = &summary.table3;
     println!(
         "run {} — Env {}, {} reward, {} episodes, {} env steps in {:.0} s",
-        dir.display(),
+        dir.path().display(),
         cfg.env,
-        reward_name(&cfg),
+        cfg.sim.reward.kind.name(),
         t.episodes,
         summary.last.env_steps,
         summary.seconds
@@ -527,31 +476,17 @@ fn train(args: TrainArgs) -> Result<()> {
             t.window_score.sd
         );
     }
-    println!("policy: {}", dir.join("policy.blob").display());
+    println!("policy: {}", dir.policy().display());
     println!(
         "checkpoint: {} (continue with --resume {})",
-        dir.join("checkpoint").display(),
-        dir.display()
+        dir.checkpoint().display(),
+        dir.path().display()
     );
     Ok(())
 }
 
 fn load_policy(path: &Path) -> Result<(LoadedPolicy, Option<TrainConfig>)> {
-    let (blob, cfg) = if path.is_dir() {
-        let file = path.join("config.toml");
-        // A run directory's config decides the world the policy is tested in: a damaged one
-        // is an error, not a silent fall-back to the defaults.
-        let cfg = match std::fs::read_to_string(&file) {
-            Ok(text) => {
-                Some(toml::from_str(&text).with_context(|| format!("config {}", file.display()))?)
-            }
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
-            Err(e) => return Err(e).with_context(|| format!("reading {}", file.display())),
-        };
-        (path.join("policy.blob"), cfg)
-    } else {
-        (path.to_path_buf(), None)
-    };
+    let (blob, cfg) = learner::run_dir::policy_source(path)?;
     let bytes = std::fs::read(&blob).with_context(|| format!("reading {}", blob.display()))?;
     Ok((
         LoadedPolicy::from_blob(&bytes, STATE_DIM, ACTION_DIM, &Device::default())
@@ -646,11 +581,7 @@ fn serve(args: ServeArgs) -> Result<()> {
     if let Some(addr) = args.metrics {
         learner::metrics::install(addr).with_context(|| format!("serving metrics on {addr}"))?;
     }
-    let blob = if args.checkpoint.is_dir() {
-        args.checkpoint.join("policy.blob")
-    } else {
-        args.checkpoint.clone()
-    };
+    let (blob, _) = learner::run_dir::policy_source(&args.checkpoint)?;
     let bytes = std::fs::read(&blob).with_context(|| format!("reading {}", blob.display()))?;
     let version = LoadedPolicy::from_blob(&bytes, STATE_DIM, ACTION_DIM, &Device::default())
         .with_context(|| format!("loading {}", blob.display()))?
@@ -786,7 +717,14 @@ fn report(args: ReportArgs) -> Result<()> {
         .and_then(|t| toml::from_str::<TrainConfig>(&t).ok())
         .map_or_else(
             || args.run_dir.display().to_string(),
-            |c| format!("Env {}, {} reward, seed {}", c.env, reward_name(&c), c.seed),
+            |c| {
+                format!(
+                    "Env {}, {} reward, seed {}",
+                    c.env,
+                    c.sim.reward.kind.name(),
+                    c.seed
+                )
+            },
         );
     let curves = learner::report::Curves::of(&rows, learner::progress::WINDOW);
     let out = args.out.unwrap_or_else(|| args.run_dir.join("plots"));

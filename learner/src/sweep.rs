@@ -56,6 +56,7 @@ use sim_core::{Table3, Table4};
 use crate::config::TrainConfig;
 use crate::progress::WINDOW;
 use crate::report::{Curves, read_episodes};
+use crate::run_dir::{RunDir, RunDirError};
 
 /// Why a sweep could not be planned, run or summarised.
 #[derive(Debug, thiserror::Error)]
@@ -561,11 +562,11 @@ fn run_trial(
     std::fs::create_dir_all(dir).map_err(io(dir))?;
     let trial_json = serde_json::to_vec_pretty(trial).expect("trials serialise");
     write_atomic(&dir.join("trial.json"), &trial_json)?;
-    let run = dir.join("run");
+    let run = RunDir::new(dir.join("run"));
     if !finished(&run, &trial.config)? {
         let mut cmd = Command::new(learner);
-        if run.join("checkpoint").exists() {
-            cmd.arg("train").arg("--resume").arg(&run);
+        if run.holds_run() {
+            cmd.arg("train").arg("--resume").arg(run.path());
         } else {
             let config = dir.join("config.toml");
             let text = toml::to_string(&trial.config).map_err(|e| SweepError::Trial {
@@ -573,12 +574,12 @@ fn run_trial(
                 reason: e.to_string(),
             })?;
             write_atomic(&config, text.as_bytes())?;
-            let _ = std::fs::remove_dir_all(&run);
+            let _ = std::fs::remove_dir_all(run.path());
             cmd.arg("train")
                 .arg("--config")
                 .arg(&config)
                 .arg("--run-dir")
-                .arg(&run);
+                .arg(run.path());
         }
         cmd.arg("--quiet");
         run_step(
@@ -595,7 +596,7 @@ fn run_trial(
     let mut cmd = Command::new(learner);
     cmd.arg("eval")
         .arg("--checkpoint")
-        .arg(&run)
+        .arg(run.path())
         .arg("--env")
         .arg(trial.config.env.to_string())
         .arg("--episodes")
@@ -608,14 +609,8 @@ fn run_trial(
     struct Eval {
         table4: Table4,
     }
-    #[derive(Deserialize)]
-    struct Summary {
-        table3: Table3,
-        last: crate::progress::Progress,
-        seconds: f64,
-    }
     let eval: Eval = read_json(&eval_path)?;
-    let summary: Summary = read_json(&run.join("summary.json"))?;
+    let summary = run.read_summary().map_err(output(&run))?;
     let result = TrialResult {
         id: trial.id.clone(),
         setting: trial.setting.clone(),
@@ -637,18 +632,20 @@ fn run_trial(
 /// Whether the run in `run` has spent the budget of `config`. A run stopped by a signal
 /// also writes its `summary.json` (and a checkpoint to resume from), so the summary alone
 /// does not say it finished.
-fn finished(run: &Path, config: &TrainConfig) -> Result<bool, SweepError> {
-    #[derive(Deserialize)]
-    struct Summary {
-        table3: Table3,
-        last: crate::progress::Progress,
-    }
-    let path = run.join("summary.json");
-    if !path.exists() {
+fn finished(run: &RunDir, config: &TrainConfig) -> Result<bool, SweepError> {
+    if !run.summary().exists() {
         return Ok(false);
     }
-    let s: Summary = read_json(&path)?;
+    let s = run.read_summary().map_err(output(run))?;
     Ok(config.budget_reached(s.table3.episodes as u64, s.last.env_steps))
+}
+
+/// A run directory's error as the sweep reports it: the file and what is wrong.
+fn output(run: &RunDir) -> impl FnOnce(RunDirError) -> SweepError + '_ {
+    move |e| SweepError::Output {
+        path: run.summary(),
+        reason: e.to_string(),
+    }
 }
 
 /// Mean and sample SD (0 for one value).
@@ -903,11 +900,7 @@ pub fn arrival_band(curves: &[Vec<f64>]) -> Band {
 fn plot_curves(out: &Path, results: &[TrialResult]) -> Result<(), SweepError> {
     let mut groups: Vec<(String, Vec<Vec<f64>>)> = Vec::new();
     for r in results {
-        let path = out
-            .join("trials")
-            .join(&r.id)
-            .join("run")
-            .join("episodes.csv");
+        let path = RunDir::new(out.join("trials").join(&r.id).join("run")).episodes();
         let rows = read_episodes(&path).map_err(|e| SweepError::Output {
             path: path.clone(),
             reason: e.to_string(),

@@ -85,7 +85,10 @@ fn train_writes_a_run_directory_and_eval_reads_it() {
     let o = learner(&["train", "--resume", run, "--env", "3", "--steps", "9000"]);
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("--env cannot change"), "{err}");
+    assert!(
+        err.contains("'--resume <RUN_DIR>' cannot be used with '--env <ENV>'"),
+        "{err}"
+    );
     let o = learner(&["train", "--run-dir", run, "--steps", "512"]);
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);

@@ -95,6 +95,9 @@ pub struct RolloutChunk {
     pub episodes: Vec<EpisodeReport>,
 }
 
+/// Longest crash cause an episode report may name (bytes).
+pub const MAX_CRASH_CAUSE: usize = 32;
+
 /// A new policy as every transport delivers it, learner → actors: the version and the
 /// encoded policy blob (the `policy` crate's `PolicyBlob`), shared rather than copied
 /// between the transports that broadcast it.
@@ -238,6 +241,17 @@ impl RolloutChunk {
             if e.length == 0 {
                 return Err(ChunkError::Episodes("an episode of 0 steps".into()));
             }
+            // A cause is a word like `contact` or `gamma`: it ends up in CSV files and logs.
+            if let Some(cause) = &e.crash_cause
+                && (cause.is_empty()
+                    || cause.len() > MAX_CRASH_CAUSE
+                    || !cause.bytes().all(|b| b.is_ascii_lowercase() || b == b'_'))
+            {
+                return Err(ChunkError::Episodes(format!(
+                    "crash cause of {} bytes is not a lowercase word of at most {MAX_CRASH_CAUSE}",
+                    cause.len()
+                )));
+            }
             if !e.episode_return.is_finite()
                 || !e.distance_travelled.is_finite()
                 || e.arrival_time.is_some_and(|t| !t.is_finite())
@@ -368,6 +382,15 @@ mod tests {
         let mut c = good.clone();
         c.episodes[0].episode_return = f32::NAN;
         assert_eq!(c.validate().unwrap_err(), ChunkError::NonFinite("episodes"));
+        let mut c = good.clone();
+        c.episodes[0].crash_cause = Some("contact, then \"quoted\"\nnewline".into());
+        assert!(matches!(c.validate().unwrap_err(), ChunkError::Episodes(_)));
+        let mut c = good.clone();
+        c.episodes[0].crash_cause = Some("x".repeat(MAX_CRASH_CAUSE + 1));
+        assert!(matches!(c.validate().unwrap_err(), ChunkError::Episodes(_)));
+        let mut c = good.clone();
+        c.episodes[0].crash_cause = Some("gamma_and_contact".into());
+        c.validate().unwrap();
         let mut c = good;
         c.episodes[0].arrival_time = Some(f32::INFINITY);
         assert_eq!(c.validate().unwrap_err(), ChunkError::NonFinite("episodes"));

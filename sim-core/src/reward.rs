@@ -27,6 +27,16 @@ pub enum RewardKind {
     Classic,
 }
 
+impl RewardKind {
+    /// The name in configs and on the command line: `fuzzy` or `classic`.
+    pub fn name(self) -> &'static str {
+        match self {
+            RewardKind::Fuzzy => "fuzzy",
+            RewardKind::Classic => "classic",
+        }
+    }
+}
+
 /// Reward settings (SPEC §8).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
