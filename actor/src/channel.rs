@@ -148,3 +148,61 @@ impl Transport for InProcess {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::Arc;
+
+    fn update(version: u64) -> PolicyUpdate {
+        PolicyUpdate {
+            version,
+            blob: Arc::new(vec![version as u8]),
+        }
+    }
+
+    #[test]
+    fn actors_see_only_policies_newer_than_the_last_they_took() {
+        let end = in_process(2);
+        let mut actor = end.connect();
+        assert_eq!(actor.try_policy(), None);
+        end.publish(update(1));
+        assert_eq!(actor.try_policy(), Some(update(1)));
+        assert_eq!(actor.try_policy(), None, "already taken");
+        end.publish(update(2));
+        assert_eq!(actor.wait_policy(Some(1)).unwrap(), update(2));
+    }
+
+    #[test]
+    fn a_closed_learner_disconnects_waiting_and_sending_actors() {
+        let end = in_process(1);
+        let mut actor = end.connect();
+        let waiter = {
+            let mut other = end.connect();
+            std::thread::spawn(move || other.wait_policy(None))
+        };
+        end.close();
+        assert_eq!(waiter.join().unwrap(), Err(TransportError::Disconnected));
+        let chunk = proto::RolloutChunk {
+            format_version: proto::FORMAT_VERSION,
+            actor_id: 0,
+            sequence: 0,
+            policy_version: 0,
+            num_envs: 0,
+            horizon: 0,
+            obs_dim: 0,
+            action_dim: 0,
+            observations: vec![],
+            actions: vec![],
+            log_probs: vec![],
+            rewards: vec![],
+            terminated: vec![],
+            truncated: vec![],
+            truncation_index: vec![],
+            truncation_observations: vec![],
+            last_observations: vec![],
+            episodes: vec![],
+        };
+        assert_eq!(actor.send(chunk), Err(TransportError::Disconnected));
+    }
+}

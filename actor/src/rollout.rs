@@ -313,3 +313,128 @@ impl ActorLoop {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::in_process;
+    use policy::{ActorCritic, Encoding, ObsNormalizer, PolicyBlob, PolicyHeader, Preset};
+    use sim_core::RewardConfig;
+
+    fn blob(version: u64, seed: u64) -> PolicyUpdate {
+        let width = Encoding::Egocentric.width(STATE_DIM);
+        let model = ActorCritic::new(&Preset::cpu(), width, ACTION_DIM, seed, &Device::default());
+        let header = PolicyHeader {
+            preset: Preset::cpu(),
+            encoding: Encoding::Egocentric,
+            obs_dim: STATE_DIM,
+            action_dim: ACTION_DIM,
+            version,
+            normalizer: ObsNormalizer::new(width),
+        };
+        PolicyUpdate {
+            version,
+            blob: Arc::new(PolicyBlob::new(&model.actor, header).unwrap().encode()),
+        }
+    }
+
+    fn config(seed: u64) -> ActorConfig {
+        ActorConfig {
+            actor_id: 3,
+            env: EnvKind::Env4,
+            envs: 4,
+            horizon: 64,
+            seed,
+            synchronous: true,
+        }
+    }
+
+    /// An actor of `config(seed)` with the version-0 policy published.
+    fn actor(seed: u64, resume: Option<ActorResume>) -> ActorLoop {
+        let end = in_process(4);
+        end.publish(blob(0, 1));
+        let (world, rewards) = (
+            Arc::new(WorldConfig::default()),
+            Arc::new(RewardModel::new(RewardConfig::default()).unwrap()),
+        );
+        let mut t = end.connect();
+        match resume {
+            Some(state) => ActorLoop::resume(
+                config(seed),
+                world,
+                rewards,
+                state,
+                &mut t,
+                Device::default(),
+            ),
+            None => ActorLoop::new(config(seed), world, rewards, &mut t, Device::default()),
+        }
+        .unwrap()
+    }
+
+    #[test]
+    fn chunks_are_valid_plausible_and_report_every_ended_episode() {
+        let mut a = actor(7, None);
+        let bounds = WorldConfig::default().state_bounds();
+        let mut episodes = 0;
+        for sequence in 0..12 {
+            let c = a.collect().unwrap();
+            c.validate().unwrap();
+            assert_eq!((c.sequence, c.actor_id, c.policy_version), (sequence, 3, 0));
+            for state in c.observations.chunks_exact(STATE_DIM) {
+                for (x, [lo, hi]) in state.iter().zip(bounds) {
+                    assert!(
+                        *x >= lo - 1e-4 && *x <= hi + 1e-4,
+                        "{x} outside [{lo}, {hi}]"
+                    );
+                }
+            }
+            episodes += c.episodes.len();
+        }
+        // 12 × 64 steps of 4 environments under a random policy: some episodes end.
+        assert!(episodes > 0);
+        assert_eq!(a.timings().env_steps, 12 * 64 * 4);
+    }
+
+    #[test]
+    fn the_same_seed_collects_the_same_chunks_and_another_seed_does_not() {
+        let (mut a, mut b, mut c) = (actor(7, None), actor(7, None), actor(8, None));
+        for _ in 0..3 {
+            let (x, y, z) = (
+                a.collect().unwrap(),
+                b.collect().unwrap(),
+                c.collect().unwrap(),
+            );
+            assert_eq!(x, y);
+            assert_ne!(x.observations, z.observations);
+        }
+    }
+
+    #[test]
+    fn a_snapshot_resumes_the_very_same_stream() {
+        let mut a = actor(7, None);
+        a.collect().unwrap();
+        let state = a.snapshot();
+        let next = a.collect().unwrap();
+        let mut resumed = actor(7, Some(state));
+        assert_eq!(resumed.collect().unwrap(), next);
+    }
+
+    #[test]
+    fn a_new_policy_is_adopted_and_the_same_version_is_kept() {
+        let mut a = actor(7, None);
+        let before = a.collect().unwrap();
+        a.adopt(blob(5, 2)).unwrap();
+        assert_eq!(a.policy_version(), 5);
+        let after = a.collect().unwrap();
+        assert_eq!(after.policy_version, 5);
+        assert_ne!(before.actions, after.actions);
+        // A broken blob is an error, and the actor keeps the policy it had.
+        let broken = PolicyUpdate {
+            version: 6,
+            blob: Arc::new(vec![1, 2, 3]),
+        };
+        assert!(a.adopt(broken).is_err());
+        assert_eq!(a.policy_version(), 5);
+    }
+}

@@ -7,8 +7,8 @@
 //! ([`bench`]), and the distributed side: the one ingest path every chunk takes ([`hub`]),
 //! the gRPC `Learner` service ([`grpc`]), iceoryx2 shared memory ([`shm`]), supervised actor
 //! processes ([`supervise`]) tied together by [`cluster`], with Prometheus metrics
-//! ([`metrics`]). The `learner` binary's `train` spawns and supervises actors and shows
-//! progress; `eval` tests a trained policy with the paper's Table 4.
+//! ([`metrics`]). The `learner` command line ([`cli`]): `train` spawns and supervises actors
+//! and shows progress; `eval` tests a trained policy with the paper's Table 4.
 //!
 //! It knows nothing of the simulator's internals beyond `sim-core`'s public API.
 //!
@@ -22,6 +22,7 @@ pub mod bench;
 pub mod bench_policy;
 pub mod bench_transport;
 pub mod checkpoint;
+pub mod cli;
 pub mod cluster;
 pub mod config;
 pub mod gae;

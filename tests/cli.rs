@@ -4,7 +4,7 @@
 use std::process::Command;
 
 fn learner(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_learner"))
+    Command::new(env!("CARGO_BIN_EXE_fuzzynav-learner"))
         .args(args)
         .output()
         .expect("learner runs")
@@ -199,7 +199,7 @@ fn bad_flags_and_configs_are_refused() {
 fn ctrl_c_stops_cleanly_with_a_final_checkpoint() {
     let dir = std::env::temp_dir().join(format!("learner-sigint-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    let child = Command::new(env!("CARGO_BIN_EXE_learner"))
+    let child = Command::new(env!("CARGO_BIN_EXE_fuzzynav-learner"))
         .args([
             "train",
             "--env",

@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 mod common;
 use common::{Proc, free_port, http_get};
 
-const BIN: &str = env!("CARGO_BIN_EXE_learner");
+const BIN: &str = env!("CARGO_BIN_EXE_fuzzynav-learner");
 
 fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))

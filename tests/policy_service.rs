@@ -17,7 +17,7 @@ use tonic::transport::Channel;
 mod common;
 use common::{Proc, free_port};
 
-const BIN: &str = env!("CARGO_BIN_EXE_learner");
+const BIN: &str = env!("CARGO_BIN_EXE_fuzzynav-learner");
 
 /// A policy blob with non-trivial weights and normaliser (a fresh orthogonal init).
 fn blob(dir: &std::path::Path) -> (std::path::PathBuf, Vec<u8>) {

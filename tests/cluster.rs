@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 mod common;
 use common::{Proc, free_port, scrape};
 
-const BIN: &str = env!("CARGO_BIN_EXE_learner");
+const BIN: &str = env!("CARGO_BIN_EXE_fuzzynav-learner");
 
 fn learner(dir: &Path, grpc: u16, metrics: u16, actors: usize, extra: &[&str]) -> Proc {
     let mut cmd = Command::new(BIN);
