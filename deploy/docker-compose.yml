@@ -29,7 +29,7 @@ services:
     entrypoint: ["/bin/sh", "-c"]
     command:
       - >-
-        if [ -f /data/run/checkpoint/learner.json ];
+        if [ -f /data/run/checkpoint/learner.json ] || [ -f /data/run/checkpoint.old/learner.json ];
         then exec learner train --resume /data/run --grpc 0.0.0.0:50051 --metrics 0.0.0.0:9464 --quiet;
         else exec learner train --config /etc/fuzzynav/run.toml --run-dir /data/run --grpc 0.0.0.0:50051 --metrics 0.0.0.0:9464 --quiet;
         fi

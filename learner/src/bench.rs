@@ -122,7 +122,7 @@ pub fn throughput(
     let start = Instant::now();
     for _ in 0..updates {
         let mut chunk = actor.collect()?;
-        let it = trainer.iterate(std::slice::from_mut(&mut chunk));
+        let it = trainer.iterate(std::slice::from_mut(&mut chunk))?;
         seconds.assemble += it.assemble_seconds;
         seconds.update += it.update_seconds;
         let t = Instant::now();

@@ -9,8 +9,9 @@
 //! | `optimizer.bpk` | Adam's moments and step counts, keyed by those ids (burnpack) |
 //! | `policy.blob` | the current policy, loadable by `learner eval` and actors |
 //!
-//! It is written to `<dir>.tmp` and renamed over `<dir>` only once complete, so a crash
-//! while saving leaves the previous checkpoint intact.
+//! It is written to `<dir>.tmp`, synced, and swapped in only once complete; the one it
+//! replaces stays as `<dir>.old`, the last good checkpoint, which `load` falls back to when
+//! `<dir>` is missing or damaged. A crash at any moment of a save leaves one that loads.
 
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -100,6 +101,26 @@ pub enum CheckpointError {
     },
 }
 
+/// `<dir>.old`: the checkpoint before the one in `dir`.
+fn previous(dir: &Path) -> PathBuf {
+    dir.with_extension("old")
+}
+
+/// Writes `bytes` to `path` and waits until they are on disk.
+fn write_synced(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
+    use std::io::Write;
+    let mut f = std::fs::File::create(path).map_err(io(path))?;
+    f.write_all(bytes).map_err(io(path))?;
+    f.sync_all().map_err(io(path))
+}
+
+/// Syncs a directory, so that the names in it (a rename) are on disk.
+fn sync_dir(dir: &Path) -> Result<(), CheckpointError> {
+    std::fs::File::open(dir)
+        .and_then(|d| d.sync_all())
+        .map_err(io(dir))
+}
+
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
     move |source| CheckpointError::Io {
         path: path.to_path_buf(),
@@ -108,7 +129,11 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
 }
 
 impl Checkpoint {
-    /// Writes the checkpoint to `dir` atomically (via `<dir>.tmp`, then a rename).
+    /// Writes the checkpoint to `dir` so that a crash at any moment leaves a loadable one:
+    /// the files go to `<dir>.tmp` and are synced; the checkpoint in `dir` becomes
+    /// `<dir>.old`, the new one `dir`, and the parent directory is synced. `<dir>.old`
+    /// stays as the last good checkpoint before this one, for [`Checkpoint::load`] to fall
+    /// back to.
     pub fn save(&self, dir: &Path) -> Result<(), CheckpointError> {
         let tmp = dir.with_extension("tmp");
         if tmp.exists() {
@@ -126,9 +151,10 @@ impl Checkpoint {
             ("policy.blob", &self.policy),
         ] {
             let path = tmp.join(name);
-            std::fs::write(&path, bytes).map_err(io(&path))?;
+            write_synced(&path, bytes)?;
         }
-        let old = dir.with_extension("old");
+        sync_dir(&tmp)?;
+        let old = previous(dir);
         if dir.exists() {
             if old.exists() {
                 std::fs::remove_dir_all(&old).map_err(io(&old))?;
@@ -136,15 +162,44 @@ impl Checkpoint {
             std::fs::rename(dir, &old).map_err(io(dir))?;
         }
         std::fs::rename(&tmp, dir).map_err(io(&tmp))?;
-        if old.exists() {
-            std::fs::remove_dir_all(&old).map_err(io(&old))?;
+        if let Some(parent) = dir.parent().filter(|p| !p.as_os_str().is_empty()) {
+            sync_dir(parent)?;
         }
         Ok(())
     }
 
-    /// Reads a checkpoint directory; refuses other format versions and corrupt state. The
-    /// binary parts are checked when they are loaded into a model.
+    /// Reads the checkpoint in `dir`, or — when it is missing or does not load (a crash
+    /// between the two renames of [`Checkpoint::save`], a damaged file) — the last good one
+    /// before it, `<dir>.old`, with a warning. The error is the one of `dir` when neither
+    /// loads.
     pub fn load(dir: &Path) -> Result<Self, CheckpointError> {
+        match Self::load_exact(dir) {
+            Ok(c) => Ok(c),
+            Err(e) => {
+                let old = previous(dir);
+                match Self::load_exact(&old) {
+                    Ok(c) if old.exists() => {
+                        tracing::warn!(
+                            error = %e,
+                            fallback = %old.display(),
+                            "the checkpoint does not load; continuing from the one before it"
+                        );
+                        Ok(c)
+                    }
+                    _ => Err(e),
+                }
+            }
+        }
+    }
+
+    /// Whether `dir` or the last good checkpoint before it exists: a run lives there.
+    pub fn exists(dir: &Path) -> bool {
+        dir.exists() || previous(dir).exists()
+    }
+
+    /// Reads exactly the checkpoint in `dir`; refuses other format versions and corrupt
+    /// state. The binary parts are checked when they are loaded into a model.
+    fn load_exact(dir: &Path) -> Result<Self, CheckpointError> {
         let read = |name: &str| {
             let path = dir.join(name);
             std::fs::read(&path).map_err(|source| CheckpointError::Io { path, source })
@@ -180,5 +235,52 @@ impl Checkpoint {
             optimizer: read("optimizer.bpk")?,
             policy: read("policy.blob")?,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn checkpoint(version: u64) -> Checkpoint {
+        let trainer = crate::Trainer::new(TrainConfig {
+            preset: "8".into(),
+            ..TrainConfig::default()
+        })
+        .unwrap();
+        let mut c = trainer.checkpoint().unwrap();
+        c.state.version = version;
+        c
+    }
+
+    #[test]
+    fn a_crash_between_the_renames_leaves_the_previous_checkpoint_loadable() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("checkpoint");
+        checkpoint(1).save(&dir).unwrap();
+        assert!(Checkpoint::exists(&dir));
+        // The moment after `dir` became `<dir>.old` and before the new one took its name.
+        std::fs::rename(&dir, previous(&dir)).unwrap();
+        assert!(Checkpoint::exists(&dir), "a run still lives here");
+        assert_eq!(Checkpoint::load(&dir).unwrap().state.version, 1);
+        // The next save takes over from there.
+        checkpoint(2).save(&dir).unwrap();
+        assert_eq!(Checkpoint::load(&dir).unwrap().state.version, 2);
+    }
+
+    #[test]
+    fn a_damaged_checkpoint_falls_back_to_the_last_good_one() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("checkpoint");
+        checkpoint(1).save(&dir).unwrap();
+        checkpoint(2).save(&dir).unwrap();
+        assert_eq!(Checkpoint::load(&dir).unwrap().state.version, 2);
+        std::fs::write(dir.join("learner.json"), b"{ torn").unwrap();
+        assert_eq!(Checkpoint::load(&dir).unwrap().state.version, 1);
+        // Without a good one before it, the error names the damaged file.
+        std::fs::remove_dir_all(previous(&dir)).unwrap();
+        let e = Checkpoint::load(&dir).err().unwrap().to_string();
+        assert!(e.contains("learner.json"), "{e}");
+        assert!(!Checkpoint::exists(&tmp.path().join("none")));
     }
 }

@@ -48,6 +48,8 @@ pub fn install(addr: SocketAddr) -> Result<(), BuildError> {
         gauge!(names::ACTORS_CONNECTED, "transport" => via.label()).set(0.0);
     }
     counter!(names::ACTOR_RESTARTS).increment(0);
+    counter!(names::CHECKPOINT_FAILURES).increment(0);
+    counter!(names::SKIPPED_STEPS).increment(0);
     counter!(names::ENV_STEPS).increment(0);
     gauge!(names::POLICY_VERSION).set(0.0);
     Ok(())

@@ -201,6 +201,10 @@ pub struct UpdateStats {
     pub grad_norm: f64,
     /// Epochs run (fewer than configured when the KL target stopped it).
     pub epochs: usize,
+    /// Minibatch steps skipped because their loss or gradient was not finite (the weights
+    /// were left as they were); the means above are over the steps taken.
+    #[serde(default)]
+    pub skipped_steps: usize,
 }
 
 fn gather(src: &[f32], width: usize, idx: &[usize]) -> Vec<f32> {
@@ -286,10 +290,20 @@ pub fn update(
                 .into_scalar::<f32>() as f64;
             let mut grads = GradientsParams::from_grads(loss.backward(), &model);
             let norm = clip_global_grad_norm(&model, &mut grads, cfg.max_grad_norm);
+            let (pg, v) = (
+                pg.into_scalar::<f32>() as f64,
+                v.into_scalar::<f32>() as f64,
+            );
+            if !(norm.is_finite() && pg.is_finite() && v.is_finite() && kl.is_finite()) {
+                // One NaN step would poison the weights, every policy published after it and
+                // every chunk collected with them: leave the weights, count the step.
+                stats.skipped_steps += 1;
+                continue;
+            }
             model = optim.step(cfg.learning_rate, model, grads);
 
-            stats.policy_loss += pg.into_scalar::<f32>() as f64;
-            stats.value_loss += v.into_scalar::<f32>() as f64;
+            stats.policy_loss += pg;
+            stats.value_loss += v;
             stats.entropy += ent.into_scalar::<f32>() as f64;
             stats.approx_kl += kl;
             stats.clip_fraction += clipped;
@@ -413,5 +427,46 @@ mod tests {
             (again - 0.5).abs() < 1e-4 && (global_grad_norm(&model, &grads) - 0.5).abs() < 1e-4
         );
         let _ = model.valid();
+    }
+
+    #[test]
+    fn a_step_with_a_non_finite_loss_is_skipped_and_the_weights_stay() {
+        let device = dev().autodiff();
+        let preset = Preset {
+            name: "custom".into(),
+            hidden: vec![4],
+        };
+        let model = ActorCritic::new(&preset, 3, 2, 1, &device);
+        let before = policy::flat_parameters(&model);
+        let b = 8;
+        let batch = |old_log_prob: f32| Batch {
+            obs_dim: 3,
+            action_dim: 2,
+            observations: (0..b * 3).map(|i| (i as f32 * 0.3).sin()).collect(),
+            actions: vec![0.2; b * 2],
+            // A log-prob of −1e30 behind a chunk: ρ = e^(1e30) = ∞ and the loss is NaN.
+            log_probs: vec![old_log_prob; b],
+            advantages: (0..b).map(|i| i as f32 - 3.5).collect(),
+            returns: vec![1.0; b],
+            values: vec![0.0; b],
+        };
+        let cfg = PpoConfig {
+            epochs: 2,
+            minibatches: 2,
+            ..PpoConfig::default()
+        };
+        let mut optim = adam(&cfg);
+        let mut rng = shuffle_rng(3);
+        let (model, stats) = update(model, &mut optim, &batch(-1e30), &cfg, &mut rng, &device);
+        assert_eq!(stats.skipped_steps, 4);
+        assert_eq!(policy::flat_parameters(&model), before);
+        assert!(
+            stats.policy_loss.is_finite(),
+            "means over the steps taken only"
+        );
+        // A sane batch trains as before.
+        let (model, stats) = update(model, &mut optim, &batch(-2.0), &cfg, &mut rng, &device);
+        assert_eq!(stats.skipped_steps, 0);
+        assert_ne!(policy::flat_parameters(&model), before);
     }
 }

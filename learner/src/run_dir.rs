@@ -121,9 +121,10 @@ impl RunDir {
         self.path.join("learner.addr")
     }
 
-    /// Whether a run lives here already (it has a checkpoint).
+    /// Whether a run lives here already (it has a checkpoint, or the last good one of a
+    /// save that crashed).
     pub fn holds_run(&self) -> bool {
-        self.checkpoint().exists()
+        crate::Checkpoint::exists(&self.checkpoint())
     }
 
     /// Creates the directory and writes the run's resolved config.

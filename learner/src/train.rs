@@ -21,7 +21,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use actor::ActorResume;
-use policy::{ActorCritic, Device, ObsNormalizer, PolicyBlob, PolicyHeader, Preset};
+use policy::{
+    ActorCritic, Device, ObsNormalizer, PolicyBlob, PolicyHeader, Preset, flat_parameters,
+};
 use proto::{EpisodeOutcome, EpisodeReport, PolicyUpdate, RolloutChunk};
 use sim_core::{ACTION_DIM, Outcome, STATE_DIM, table3};
 
@@ -428,7 +430,8 @@ impl Trainer {
 
     /// One PPO iteration on accepted chunks (sorted by actor id): assemble the batch, run the
     /// update, advance the version and keep the normaliser snapshot actors will use.
-    pub fn iterate(&mut self, chunks: &mut [RolloutChunk]) -> Iteration {
+    /// An error, and nothing published, when the update left non-finite weights.
+    pub fn iterate(&mut self, chunks: &mut [RolloutChunk]) -> anyhow::Result<Iteration> {
         let t0 = Instant::now();
         let (batch, explained_variance) = self.assemble(chunks);
         let t1 = Instant::now();
@@ -442,18 +445,32 @@ impl Trainer {
             &mut self.rng,
             &self.device,
         );
+        anyhow::ensure!(
+            flat_parameters(&model).iter().all(|w| w.is_finite()),
+            "update {} left non-finite weights; nothing was published, and the last good \
+             checkpoint is the one to resume from",
+            self.version + 1
+        );
+        if stats.skipped_steps > 0 {
+            tracing::warn!(
+                skipped = stats.skipped_steps,
+                version = self.version + 1,
+                "minibatch steps with a non-finite loss or gradient skipped"
+            );
+            metrics::counter!(proto::metrics::SKIPPED_STEPS).increment(stats.skipped_steps as u64);
+        }
         self.model = Some(model);
         let t2 = Instant::now();
         self.version += 1;
         self.snapshots.insert(self.version, self.normalizer.clone());
         let keep_from = self.version.saturating_sub(self.cfg.max_policy_lag);
         self.snapshots.retain(|v, _| *v >= keep_from);
-        Iteration {
+        Ok(Iteration {
             stats,
             explained_variance,
             assemble_seconds: (t1 - t0).as_secs_f64(),
             update_seconds: (t2 - t1).as_secs_f64(),
-        }
+        })
     }
 
     /// The current policy, ready to publish.
@@ -500,10 +517,17 @@ impl Trainer {
                 self.take_resume_states(source, &chunks);
                 let (episodes_before, steps_before) = (self.episodes.len(), self.env_steps);
                 self.count_refusals(source.hub(), base);
-                let it = self.iterate(&mut chunks);
+                let it = self.iterate(&mut chunks)?;
                 let every = self.cfg.checkpoint_every;
-                if every > 0 && self.version.is_multiple_of(every) && !self.done() {
-                    self.save_checkpoint()?;
+                if every > 0
+                    && self.version.is_multiple_of(every)
+                    && !self.done()
+                    && let Err(e) = self.save_checkpoint()
+                {
+                    // A full disk or a hiccup must not end a run of days: the last good
+                    // checkpoint stays, and the next period tries again.
+                    tracing::warn!(error = %e, version = self.version, "periodic checkpoint failed");
+                    metrics::counter!(proto::metrics::CHECKPOINT_FAILURES).increment(1);
                 }
                 source.publish(self.policy_update());
                 last = self.progress(start, it.explained_variance, it.stats, it.update_seconds);
@@ -602,7 +626,7 @@ mod tests {
     fn an_iteration_trains_on_the_chunk_and_counts_its_steps_and_episodes() {
         let mut t = trainer(10);
         let before = t.policy_blob();
-        let it = t.iterate(&mut [chunk()]);
+        let it = t.iterate(&mut [chunk()]).unwrap();
         assert_eq!(t.version(), 1);
         assert_eq!(t.env_steps, 4);
         assert_eq!(t.outcomes, [Outcome::Crashed]);

@@ -71,6 +71,10 @@ metrics! {
     /// Label: transport.
     ACTORS_LAG_MAX = "fuzzynav_actors_policy_lag_max", Gauge,
         "Versions the furthest-behind registered actor of the transport is behind the newest policy.";
+    SKIPPED_STEPS = "fuzzynav_ppo_skipped_steps_total", Counter,
+        "PPO minibatch steps skipped because their loss or gradient was not finite.";
+    CHECKPOINT_FAILURES = "fuzzynav_checkpoint_failures_total", Counter,
+        "Periodic checkpoints that could not be written (the run goes on from the last good one).";
     ACTOR_RESTARTS = "fuzzynav_actor_restarts_total", Counter,
         "Local actor processes the supervisor restarted.";
     PPO_POLICY_LOSS = "fuzzynav_ppo_policy_loss", Gauge,
