@@ -356,3 +356,44 @@ fn actors_find_a_restarted_learner_and_a_wrong_token_is_refused() {
         },
     );
 }
+
+#[test]
+fn the_next_learner_removes_what_a_killed_learner_left_in_shared_memory() {
+    let tmp = tempfile::tempdir().unwrap();
+    let limit = Duration::from_secs(60);
+    let (grpc, metrics) = (free_port(), free_port());
+    let mut killed = learner(&tmp.path().join("killed"), grpc, metrics, 1, &[]);
+    let pid = killed.0.id();
+    wait_for(
+        metrics,
+        limit,
+        "a shared-memory actor with accepted chunks",
+        |e| value(e, "fuzzynav_rollouts_received_total{transport=\"shm\"}") > 0.0,
+    );
+    let kids = children(pid);
+    signal(pid, libc::SIGKILL);
+    killed.0.wait().unwrap();
+    // Its actor sees its parent gone and exits (without cleaning up) within a few seconds.
+    let start = Instant::now();
+    while kids
+        .iter()
+        .any(|k| Path::new(&format!("/proc/{k}/cmdline")).exists())
+    {
+        assert!(start.elapsed() < limit, "the orphaned actor did not exit");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    assert!(
+        !shm_leftovers(pid).is_empty(),
+        "a SIGKILLed learner leaves its shared memory behind"
+    );
+    let (grpc, metrics) = (free_port(), free_port());
+    let mut next = learner(&tmp.path().join("next"), grpc, metrics, 1, &[]);
+    wait_for(metrics, limit, "the next learner's actor", |e| {
+        value(e, "fuzzynav_rollouts_received_total{transport=\"shm\"}") > 0.0
+    });
+    assert_eq!(shm_leftovers(pid), Vec::<String>::new());
+    let next_pid = next.0.id();
+    signal(next_pid, libc::SIGINT);
+    assert!(next.0.wait().unwrap().success());
+    assert_eq!(shm_leftovers(next_pid), Vec::<String>::new());
+}

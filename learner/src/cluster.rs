@@ -125,6 +125,10 @@ pub fn run(
         .context("starting the I/O runtime")?;
     let queue = (2 * cfg.actors).max(4);
     let (hub, chunks) = Hub::with_queue(HubConfig::for_run(&cfg, 0)?, queue);
+    let stale = crate::shm::remove_dead_learners();
+    if !stale.is_empty() {
+        info!(namespaces = ?stale, "removed shared memory of learners that died");
+    }
     let namespace = fresh_namespace();
     let shm = match ShmHub::start(&namespace, hub.clone()) {
         Ok(s) => Some(s),

@@ -48,6 +48,79 @@ pub fn fresh_namespace() -> String {
     format!("{:x}{:08x}", std::process::id(), nanos)
 }
 
+/// Where iceoryx2 keeps a run's files: shared-memory segments and its node and service
+/// records.
+const SHM_DIRS: [&str; 4] = [
+    "/dev/shm",
+    "/tmp/iceoryx2",
+    "/tmp/iceoryx2/nodes",
+    "/tmp/iceoryx2/services",
+];
+
+/// The learner process that made `namespace` ([`fresh_namespace`]: its pid in hex, then 8
+/// hex digits of the start time), when it is one of ours.
+fn namespace_pid(namespace: &str) -> Option<u32> {
+    let digits = namespace.len().checked_sub(8).filter(|&n| n > 0)?;
+    if !namespace.bytes().all(|b| b.is_ascii_hexdigit()) {
+        return None;
+    }
+    u32::from_str_radix(&namespace[..digits], 16).ok()
+}
+
+/// Removes what learners killed without a chance to clean up (SIGKILL, OOM) left in shared
+/// memory: every namespace whose learner process is gone and none of whose nodes is alive.
+/// A `paper`-preset run leaves ≈ 200 MB in /dev/shm that would otherwise stay until reboot.
+/// Returns the namespaces removed.
+pub fn remove_dead_learners() -> Vec<String> {
+    let mut namespaces = std::collections::BTreeSet::new();
+    for dir in SHM_DIRS {
+        let Ok(entries) = std::fs::read_dir(dir) else {
+            continue;
+        };
+        for e in entries.flatten() {
+            let name = e.file_name().to_string_lossy().into_owned();
+            if let Some(ns) = name
+                .strip_prefix("fuzzynav_")
+                .and_then(|rest| rest.split('_').next())
+                .filter(|ns| namespace_pid(ns).is_some())
+            {
+                namespaces.insert(ns.to_string());
+            }
+        }
+    }
+    let mut removed = Vec::new();
+    for ns in namespaces {
+        let pid = namespace_pid(&ns).expect("filtered above");
+        if pid == std::process::id() || std::path::Path::new(&format!("/proc/{pid}")).exists() {
+            continue;
+        }
+        match proto::shm::remove_namespace_if_unused(&ns) {
+            Ok(0) => {
+                // iceoryx2 removes what its records know of; a segment whose record went
+                // first is removed by name.
+                for dir in SHM_DIRS {
+                    remove_files_with_prefix(dir, &proto::shm::file_prefix(&ns));
+                }
+                removed.push(ns);
+            }
+            Ok(alive) => debug!(namespace = %ns, alive, "a dead learner's actors still run"),
+            Err(e) => warn!(namespace = %ns, error = %e, "cleaning up a dead learner"),
+        }
+    }
+    removed
+}
+
+fn remove_files_with_prefix(dir: &str, prefix: &str) {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for e in entries.flatten() {
+        if e.file_name().to_string_lossy().starts_with(prefix) && e.path().is_file() {
+            let _ = std::fs::remove_file(e.path());
+        }
+    }
+}
+
 impl ShmHub {
     /// Creates the run's services under `namespace` and starts taking rollouts into `hub`;
     /// actors that register from now on are told the namespace.
@@ -210,4 +283,18 @@ fn ingest_loop(
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_namespace_names_the_learner_process_that_made_it() {
+        assert_eq!(namespace_pid(&fresh_namespace()), Some(std::process::id()));
+        assert_eq!(namespace_pid("1f3b9aca00"), Some(0x1f));
+        for other in ["3b9aca00", "", "xyz3b9aca00", "1f3b9aca0g"] {
+            assert_eq!(namespace_pid(other), None, "{other:?}");
+        }
+    }
 }
