@@ -101,15 +101,9 @@ struct State {
 
 type Shared = Arc<(Mutex<State>, Condvar)>;
 
-/// Counters a session keeps for the actor's metrics.
+/// What the actor loop hands a session for its heartbeats.
 #[derive(Debug, Default)]
 pub struct RemoteCounters {
-    /// Sessions lost and retried.
-    pub reconnects: AtomicU64,
-    /// Chunks the learner accepted.
-    pub accepted: AtomicU64,
-    /// Chunks the learner refused.
-    pub rejected: AtomicU64,
     /// Environment steps per second to report in heartbeats (f64 bits).
     pub steps_per_second_bits: AtomicU64,
 }
@@ -154,11 +148,6 @@ impl Remote {
             stopped,
             counters,
         })
-    }
-
-    /// The session's counters.
-    pub fn counters(&self) -> &RemoteCounters {
-        &self.counters
     }
 
     fn is_stopped(&self) -> bool {
@@ -339,7 +328,6 @@ async fn session_loop(
             }
             Err(e) => {
                 if registered {
-                    counters.reconnects.fetch_add(1, Ordering::Relaxed);
                     metrics::counter!(proto::metrics::ACTOR_RECONNECTS).increment(1);
                     warn!(error = %e, "lost the learner; reconnecting");
                     backoff = cfg.initial_backoff;
@@ -424,7 +412,7 @@ async fn session(
         if !cfg.upload {
             return std::future::pending().await;
         }
-        upload(client.clone(), chunks, actor_id, counters).await
+        upload(client.clone(), chunks, actor_id).await
     };
     let heartbeats = async {
         let mut tick = tokio::time::interval(HEARTBEAT_EVERY);
@@ -501,7 +489,9 @@ async fn subscribe(
             )));
         }
         if piece.index == 0 {
-            blob = Vec::with_capacity(piece.total_bytes as usize);
+            // What is announced is only a claim: reserve what the first piece shows at most.
+            blob =
+                Vec::with_capacity((piece.total_bytes as usize).min(piece.data.len().max(1) * 4));
             expect = Some((piece.version, 0));
         }
         match expect {
@@ -511,6 +501,12 @@ async fn subscribe(
                 expect = None;
                 continue;
             }
+        }
+        if (blob.len() + piece.data.len()) as u64 > piece.total_bytes {
+            return Err(SessionError::Protocol(format!(
+                "policy v{} pieces exceed the {} bytes announced",
+                piece.version, piece.total_bytes
+            )));
         }
         blob.extend_from_slice(&piece.data);
         if piece.index + 1 < piece.count {
@@ -540,7 +536,6 @@ async fn upload(
     mut client: Client,
     chunks: &mut mpsc::Receiver<pb::RolloutChunk>,
     actor_id: u32,
-    counters: &RemoteCounters,
 ) -> Result<(), SessionError> {
     let (tx, rx) = mpsc::channel(2);
     let mut acks = client
@@ -560,10 +555,7 @@ async fn upload(
                 let Some(ack) = ack? else {
                     return Err(SessionError::Protocol("the learner ended the rollout stream".into()));
                 };
-                if ack.accepted {
-                    counters.accepted.fetch_add(1, Ordering::Relaxed);
-                } else {
-                    counters.rejected.fetch_add(1, Ordering::Relaxed);
+                if !ack.accepted {
                     metrics::counter!(proto::metrics::ACTOR_CHUNKS_REJECTED, "reason" => ack.reject_reason.clone()).increment(1);
                     debug!(sequence = ack.sequence, reason = %ack.reject_reason, "chunk refused");
                 }

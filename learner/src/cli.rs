@@ -712,24 +712,22 @@ fn bench_transport(args: BenchTransportArgs) -> Result<()> {
 }
 
 fn report(args: ReportArgs) -> Result<()> {
-    let rows = crate::report::read_episodes(&args.run_dir.join("episodes.csv"))?;
+    let dir = RunDir::new(&args.run_dir);
+    let rows = crate::report::read_episodes(&dir.episodes())?;
     if rows.is_empty() {
         bail!("{}: no episodes yet", args.run_dir.display());
     }
-    let label = std::fs::read_to_string(args.run_dir.join("config.toml"))
-        .ok()
-        .and_then(|t| toml::from_str::<TrainConfig>(&t).ok())
-        .map_or_else(
-            || args.run_dir.display().to_string(),
-            |c| {
-                format!(
-                    "Env {}, {} reward, seed {}",
-                    c.env,
-                    c.sim.reward.kind.name(),
-                    c.seed
-                )
-            },
-        );
+    let label = dir.read_config()?.map_or_else(
+        || args.run_dir.display().to_string(),
+        |c| {
+            format!(
+                "Env {}, {} reward, seed {}",
+                c.env,
+                c.sim.reward.kind.name(),
+                c.seed
+            )
+        },
+    );
     let curves = crate::report::Curves::of(&rows, crate::progress::WINDOW);
     let out = args.out.unwrap_or_else(|| args.run_dir.join("plots"));
     for p in crate::report::plot(&curves, &out, &label)? {

@@ -59,6 +59,17 @@ impl PolicyHeader {
     pub fn input_dim(&self) -> usize {
         self.encoding.width(self.obs_dim)
     }
+
+    /// Parameters of the actor the header describes (weights and biases of every layer and
+    /// the log-std); `None` when the count overflows.
+    pub fn actor_parameters(&self) -> Option<usize> {
+        let (mut fan_in, mut total) = (self.input_dim(), 0usize);
+        for &width in self.preset.hidden.iter().chain([&self.action_dim]) {
+            total = total.checked_add(fan_in.checked_mul(width)?.checked_add(width)?)?;
+            fan_in = width;
+        }
+        total.checked_add(self.action_dim)
+    }
 }
 
 /// A decoded blob: header plus the burnpack bytes of the actor.
@@ -171,6 +182,20 @@ impl PolicyBlob {
             return Err(PolicyError::Shape("empty dimensions in the header".into()));
         }
         h.encoding.check(h.obs_dim)?;
+        // Before anything is allocated for it: the network the header describes must fit
+        // in the weights that came with it (4 bytes a parameter, and burnpack's framing),
+        // so a hostile header cannot make a loader build a network of any size.
+        let params = h.actor_parameters().filter(|&p| p <= weights.len() / 4);
+        if params.is_none() {
+            return Err(PolicyError::Shape(format!(
+                "the header describes a network ({} inputs, hidden {:?}, {} actions) larger \
+                 than the {} bytes of weights",
+                h.input_dim(),
+                h.preset.hidden,
+                h.action_dim,
+                weights.len()
+            )));
+        }
         if h.normalizer.stats.dim() != h.input_dim()
             || h.normalizer.stats.var.len() != h.input_dim()
             || !h.normalizer.is_valid()
@@ -356,5 +381,36 @@ mod tests {
         let bad = PolicyBlob::new(&actor, h).unwrap().encode();
         let err = PolicyBlob::decode(&bad).unwrap_err().to_string();
         assert!(err.contains("egocentric"), "{err}");
+    }
+
+    #[test]
+    fn a_header_describing_a_network_larger_than_its_weights_is_refused_before_allocation() {
+        let dev = Device::default();
+        let actor = Actor::new(&Preset::cpu(), 11, 2, 1, &dev);
+        let good = PolicyBlob::new(&actor, header(Preset::cpu(), 3)).unwrap();
+        assert_eq!(
+            good.header.actor_parameters(),
+            Some(11 * 64 + 64 + 64 * 64 + 64 + 64 * 2 + 2 + 2)
+        );
+        PolicyBlob::decode(&good.encode()).unwrap();
+        for hidden in [vec![1 << 30], vec![64; 16], vec![usize::MAX, 2]] {
+            let mut h = good.header.clone();
+            h.preset.hidden = hidden.clone();
+            let hostile = PolicyBlob {
+                header: h,
+                weights: good.weights.clone(),
+            };
+            let e = PolicyBlob::decode(&hostile.encode())
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("larger than"), "{hidden:?}: {e}");
+        }
+        let mut h = good.header.clone();
+        h.action_dim = 1 << 40;
+        let hostile = PolicyBlob {
+            header: h,
+            weights: good.weights.clone(),
+        };
+        assert!(PolicyBlob::decode(&hostile.encode()).is_err());
     }
 }
