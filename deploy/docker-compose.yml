@@ -12,7 +12,9 @@
 # than actors produce (docs/transports.md: ≈ 1 800 chunks/s against ≈ 2.5 per actor).
 # Shared memory is used where it pays, between the learner and its local actor in one container.
 #
-# Every port is published on loopback only. Set FUZZYNAV_TOKEN before exposing anything.
+# Every port is published on loopback only. FUZZYNAV_TOKEN must be set (in the environment or
+# an .env file): the learner listens on 0.0.0.0 inside its network and refuses to do so
+# without a token, and there is no well-known default.
 
 x-image: &image
   image: fuzzynav:latest
@@ -34,7 +36,7 @@ services:
         else exec learner train --config /etc/fuzzynav/run.toml --run-dir /data/run --grpc 0.0.0.0:50051 --metrics 0.0.0.0:9464 --quiet;
         fi
     environment:
-      FUZZYNAV_TOKEN: ${FUZZYNAV_TOKEN:-fuzzynav-local}
+      FUZZYNAV_TOKEN: ${FUZZYNAV_TOKEN:?set FUZZYNAV_TOKEN to a secret of your own, e.g. from openssl rand -hex 16}
       RUST_LOG: info
     # iceoryx2 keeps rollouts and policies in /dev/shm; Docker's default is 64 MB.
     shm_size: 1gb
@@ -67,7 +69,7 @@ services:
       - --metrics
       - 0.0.0.0:9465
     environment:
-      FUZZYNAV_TOKEN: ${FUZZYNAV_TOKEN:-fuzzynav-local}
+      FUZZYNAV_TOKEN: ${FUZZYNAV_TOKEN:?set FUZZYNAV_TOKEN to a secret of your own, e.g. from openssl rand -hex 16}
       RUST_LOG: info
     depends_on:
       - learner

@@ -196,6 +196,52 @@ fn bad_flags_and_configs_are_refused() {
 }
 
 #[test]
+fn a_routable_address_without_a_token_is_refused_unless_insecure() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let run = run.to_str().unwrap();
+    let refused = |args: &[&str]| {
+        let o = Command::new(env!("CARGO_BIN_EXE_fuzzynav-learner"))
+            .args(args)
+            .env_remove("FUZZYNAV_TOKEN")
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr).into_owned();
+        assert!(!o.status.success(), "{args:?} started");
+        err
+    };
+    let train = [
+        "train",
+        "--transport",
+        "grpc",
+        "--actors",
+        "0",
+        "--steps",
+        "10",
+        "--run-dir",
+        run,
+        "--grpc",
+        "0.0.0.0:0",
+    ];
+    let err = refused(&train);
+    assert!(
+        err.contains("0.0.0.0:0") && err.contains("--token") && err.contains("--insecure"),
+        "{err}"
+    );
+    assert!(
+        !dir.path().join("run").exists(),
+        "a refused run writes nothing"
+    );
+    let err = refused(&[&train[..], &["--token", ""]].concat());
+    assert!(err.contains("visible ASCII"), "{err}");
+    let err = refused(&["serve", "--checkpoint", run, "--grpc", "[::]:0"]);
+    assert!(err.contains("--insecure"), "{err}");
+    // --insecure and a token contradict each other.
+    let o = learner(&[&train[..], &["--insecure", "--token", "t"]].concat());
+    assert_eq!(o.status.code(), Some(2));
+}
+
+#[test]
 fn ctrl_c_stops_cleanly_with_a_final_checkpoint() {
     let dir = std::env::temp_dir().join(format!("learner-sigint-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);

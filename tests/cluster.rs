@@ -177,7 +177,7 @@ fn shm_leftovers(pid: u32) -> Vec<String> {
     found
 }
 
-const METRICS: [&str; 20] = [
+const METRICS: [&str; 21] = [
     "fuzzynav_episodes_total",
     "fuzzynav_arrival_rate",
     "fuzzynav_crash_rate",
@@ -198,6 +198,7 @@ const METRICS: [&str; 20] = [
     "fuzzynav_update_seconds",
     "fuzzynav_episode_return",
     "fuzzynav_actor_restarts_total",
+    "fuzzynav_health_serving",
 ];
 
 #[test]
@@ -396,4 +397,359 @@ fn the_next_learner_removes_what_a_killed_learner_left_in_shared_memory() {
     signal(next_pid, libc::SIGINT);
     assert!(next.0.wait().unwrap().success());
     assert_eq!(shm_leftovers(next_pid), Vec::<String>::new());
+}
+
+/// The resident memory of process `pid` (KiB).
+fn rss_kib(pid: u32) -> u64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        .unwrap()
+}
+
+/// A raw HTTP/2 connection: what a hostile client speaks, below tonic's well-behaved client.
+async fn h2_connection(addr: &str) -> h2::client::SendRequest<bytes::Bytes> {
+    let tcp = tokio::net::TcpStream::connect(addr).await.unwrap();
+    let (send, connection) = h2::client::handshake(tcp).await.unwrap();
+    tokio::spawn(async move {
+        let _ = connection.await;
+    });
+    send
+}
+
+/// A gRPC call's request headers, with the token.
+fn grpc_headers(addr: &str, method: &str, token: &str) -> http::Request<()> {
+    http::Request::builder()
+        .method("POST")
+        .uri(format!("http://{addr}/fuzzynav.v1.Learner/{method}"))
+        .header("content-type", "application/grpc")
+        .header("te", "trailers")
+        .header("authorization", format!("Bearer {token}"))
+        .body(())
+        .unwrap()
+}
+
+/// What a hostile stream holds open: its request body, and its response, never read.
+type Held = (h2::SendStream<bytes::Bytes>, http::Response<h2::RecvStream>);
+
+/// Opens `n` streams of `method`, 30 to a connection; each sends `body` and, unless `end`,
+/// stalls there. Returns the streams the learner took and how many it refused with
+/// `RESOURCE_EXHAUSTED` (a trailers-only answer with grpc-status 8).
+async fn hostile_streams(
+    addr: &str,
+    token: &str,
+    method: &str,
+    n: usize,
+    body: &[u8],
+    end: bool,
+) -> (Vec<Held>, usize) {
+    let (mut held, mut refused) = (Vec::new(), 0);
+    let mut connection = h2_connection(addr).await;
+    for i in 0..n {
+        if i > 0 && i % 30 == 0 {
+            connection = h2_connection(addr).await;
+        }
+        connection = connection.ready().await.unwrap();
+        let (response, mut send) = connection
+            .send_request(grpc_headers(addr, method, token), false)
+            .unwrap();
+        send.send_data(bytes::Bytes::copy_from_slice(body), end)
+            .unwrap();
+        match tokio::time::timeout(Duration::from_secs(5), response).await {
+            Ok(Ok(r)) if r.headers().get("grpc-status").is_some_and(|s| s == "8") => refused += 1,
+            Ok(Ok(r)) => {
+                assert_eq!(r.status(), 200, "stream {i} of {method}");
+                held.push((send, r));
+            }
+            other => panic!("stream {i} of {method}: {other:?}"),
+        }
+    }
+    (held, refused)
+}
+
+/// Hostile clients against a training learner over its real socket: 300 upload streams that
+/// each send the first 256 KiB of a chunk announced as 16 MiB and stall (those past the
+/// learner's bound refused), 100 policy subscriptions never read, a registration flood and
+/// an oversize name. The learner keeps training — versions advance, losses stay finite,
+/// health says SERVING — and its resident memory grows by less than the bound set from
+/// measurement; once the streams close, training goes on.
+#[test]
+fn hostile_clients_neither_stop_nor_exhaust_a_training_learner() {
+    use proto::pb::learner_client::LearnerClient;
+    use tonic_health::pb::health_check_response::ServingStatus;
+    let dir = tempfile::tempdir().unwrap();
+    let (grpc, metrics) = (free_port(), free_port());
+    let token = "t0ken";
+    let learner = learner(dir.path(), grpc, metrics, 1, &["--token", token]);
+    let limit = Duration::from_secs(60);
+    let before = wait_for(metrics, limit, "training", |e| {
+        value(e, "fuzzynav_policy_version") >= 2.0
+    });
+    let rss_before = rss_kib(learner.0.id());
+    let addr = format!("127.0.0.1:{grpc}");
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+
+    let mut announced = vec![0u8; 5 + (256 << 10)];
+    announced[1..5].copy_from_slice(&((16u32 << 20) - 1).to_be_bytes());
+    let (uploads, refused_uploads) = runtime.block_on(hostile_streams(
+        &addr,
+        token,
+        "UploadRollouts",
+        300,
+        &announced,
+        false,
+    ));
+    assert_eq!(uploads.len(), learner::grpc::MAX_UPLOAD_STREAMS);
+    assert_eq!(refused_uploads, 300 - learner::grpc::MAX_UPLOAD_STREAMS);
+    // An empty SubscribePolicyRequest (have_version 0), then never a read.
+    let (subscribers, refused_subscribers) = runtime.block_on(hostile_streams(
+        &addr,
+        token,
+        "SubscribePolicy",
+        100,
+        &[0, 0, 0, 0, 0],
+        true,
+    ));
+    assert_eq!((subscribers.len(), refused_subscribers), (100, 0));
+
+    let (flood, seconds, oversize) = runtime.block_on(async {
+        let channel = tonic::transport::Channel::from_shared(format!("http://{addr}"))
+            .unwrap()
+            .connect()
+            .await
+            .unwrap();
+        let mut client = LearnerClient::new(channel);
+        let register = |name: String| {
+            request(
+                proto::pb::RegisterRequest {
+                    format_version: proto::FORMAT_VERSION,
+                    name,
+                    env: Some(proto::pb::EnvConfig {
+                        env: 1,
+                        num_envs: 4,
+                        horizon: 32,
+                        seed: 1,
+                    }),
+                    previous_actor_id: None,
+                    transport: "grpc".into(),
+                },
+                Some(token),
+            )
+        };
+        let mut flood = Vec::new();
+        let start = Instant::now();
+        for i in 0..500 {
+            flood.push(
+                client
+                    .register(register(format!("flood-{i}")))
+                    .await
+                    .map(|_| ()),
+            );
+        }
+        let seconds = start.elapsed().as_secs_f64();
+        let oversize = client.register(register("x".repeat(1 << 20))).await;
+        (flood, seconds, oversize)
+    });
+    let taken = flood.iter().filter(|r| r.is_ok()).count();
+    let busy = flood
+        .iter()
+        .filter(|r| {
+            r.as_ref()
+                .is_err_and(|s| s.code() == tonic::Code::ResourceExhausted)
+        })
+        .count();
+    assert_eq!(taken + busy, 500);
+    let allowed =
+        learner::hub::REGISTRATION_BURST + learner::hub::REGISTRATIONS_PER_SECOND * seconds;
+    assert!(
+        (taken as f64) <= allowed + 1.0,
+        "{taken} of 500 registrations in {seconds:.2} s taken; the bucket allows {allowed:.0}"
+    );
+    assert_eq!(
+        oversize.unwrap_err().code(),
+        tonic::Code::InvalidArgument,
+        "a 1 MiB name"
+    );
+
+    let version = value(&before, "fuzzynav_policy_version");
+    let during = wait_for(metrics, limit, "training under attack", |e| {
+        value(e, "fuzzynav_policy_version") >= version + 3.0
+    });
+    assert!(value(&during, "fuzzynav_ppo_value_loss").is_finite());
+    assert!(value(&during, "fuzzynav_ppo_policy_loss").is_finite());
+    let grown = rss_kib(learner.0.id()).saturating_sub(rss_before);
+    println!(
+        "RSS before {rss_before} KiB, grown by {grown} KiB under {} stalled uploads and {} \
+         unread subscriptions",
+        uploads.len(),
+        subscribers.len()
+    );
+    assert!(grown < 256 << 10, "RSS grew by {grown} KiB");
+    let serving = runtime.block_on(async {
+        let channel = tonic::transport::Channel::from_shared(format!("http://{addr}"))
+            .unwrap()
+            .connect()
+            .await
+            .unwrap();
+        let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+        health
+            .check(tonic_health::pb::HealthCheckRequest {
+                service: String::new(),
+            })
+            .await
+            .unwrap()
+            .into_inner()
+            .status
+    });
+    assert_eq!(serving, ServingStatus::Serving as i32);
+
+    drop((uploads, subscribers));
+    let version = value(&during, "fuzzynav_policy_version");
+    wait_for(metrics, limit, "training after the attack", |e| {
+        value(e, "fuzzynav_policy_version") >= version + 2.0
+    });
+}
+
+/// `msg` with `authorization: Bearer <token>` when there is a token.
+fn request<T>(msg: T, token: Option<&str>) -> tonic::Request<T> {
+    let mut r = tonic::Request::new(msg);
+    if let Some(t) = token {
+        r.metadata_mut()
+            .insert("authorization", format!("Bearer {t}").parse().unwrap());
+    }
+    r
+}
+
+/// The status code of a call's answer (`Ok` when it was answered).
+fn code<T>(answer: Result<tonic::Response<T>, tonic::Status>) -> tonic::Code {
+    answer.map_or_else(|s| s.code(), |_| tonic::Code::Ok)
+}
+
+/// Which endpoints of a training learner with a token are open: every `Learner` method
+/// refuses a call without the token (UNAUTHENTICATED) and takes one with it; `Policy` is
+/// open unless `--guard-policy`; health and `/metrics` are always open.
+#[test]
+fn the_token_guards_the_learner_service_and_with_guard_policy_the_policy_service() {
+    use proto::pb;
+    use tonic::Code;
+    let token = "t0ken";
+    for guard_policy in [false, true] {
+        let dir = tempfile::tempdir().unwrap();
+        let (grpc, metrics) = (free_port(), free_port());
+        let mut extra = vec!["--token", token, "--transport", "grpc"];
+        if guard_policy {
+            extra.push("--guard-policy");
+        }
+        let _learner = learner(dir.path(), grpc, metrics, 0, &extra);
+        let runtime = tokio::runtime::Runtime::new().unwrap();
+        let codes = runtime.block_on(async {
+            let url = format!("http://127.0.0.1:{grpc}");
+            let channel = loop {
+                match tonic::transport::Channel::from_shared(url.clone())
+                    .unwrap()
+                    .connect()
+                    .await
+                {
+                    Ok(c) => break c,
+                    Err(_) => tokio::time::sleep(Duration::from_millis(100)).await,
+                }
+            };
+            // Probe once the learner says it serves: its first policy is loaded.
+            let mut health = tonic_health::pb::health_client::HealthClient::new(channel.clone());
+            let serving = tonic_health::pb::health_check_response::ServingStatus::Serving as i32;
+            let start = Instant::now();
+            while health
+                .check(tonic_health::pb::HealthCheckRequest::default())
+                .await
+                .map_or(true, |r| r.into_inner().status != serving)
+            {
+                assert!(start.elapsed() < Duration::from_secs(30), "never SERVING");
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+            let mut codes = BTreeMap::new();
+            for authed in [false, true] {
+                let t = authed.then_some(token);
+                let mut learner = pb::learner_client::LearnerClient::new(channel.clone());
+                let mut policy = pb::policy_client::PolicyClient::new(channel.clone());
+                let env = pb::EnvConfig {
+                    env: 1,
+                    num_envs: 1,
+                    horizon: 8,
+                    seed: 1,
+                };
+                let register = pb::RegisterRequest {
+                    format_version: proto::FORMAT_VERSION,
+                    name: "probe".into(),
+                    env: Some(env),
+                    previous_actor_id: None,
+                    transport: "grpc".into(),
+                };
+                let state = vec![0.5; 11];
+                let no_chunks = tokio_stream::iter(Vec::<pb::RolloutChunk>::new());
+                let act = pb::ActRequest {
+                    state: state.clone(),
+                    robot_id: None,
+                    sample: false,
+                };
+                let batch = pb::ActBatchRequest {
+                    states: state,
+                    count: 1,
+                    sample: false,
+                };
+                let probe = tonic_health::pb::HealthCheckRequest::default();
+                let results = [
+                    (
+                        "Register",
+                        code(learner.register(request(register, t)).await),
+                    ),
+                    (
+                        "Heartbeat",
+                        code(learner.heartbeat(request(Default::default(), t)).await),
+                    ),
+                    (
+                        "UploadRollouts",
+                        code(learner.upload_rollouts(request(no_chunks, t)).await),
+                    ),
+                    (
+                        "SubscribePolicy",
+                        code(
+                            learner
+                                .subscribe_policy(request(Default::default(), t))
+                                .await,
+                        ),
+                    ),
+                    ("Act", code(policy.act(request(act, t)).await)),
+                    ("ActBatch", code(policy.act_batch(request(batch, t)).await)),
+                    ("Health", code(health.check(request(probe, t)).await)),
+                ];
+                for (name, c) in results {
+                    codes.insert((name, authed), c);
+                }
+            }
+            codes
+        });
+        let open = |name: &str| codes[&(name, false)] != Code::Unauthenticated;
+        for name in ["Register", "Heartbeat", "UploadRollouts", "SubscribePolicy"] {
+            assert!(!open(name), "{name} without the token: {codes:?}");
+        }
+        for name in ["Act", "ActBatch"] {
+            assert_eq!(open(name), !guard_policy, "{name}: {codes:?}");
+        }
+        assert!(open("Health"), "{codes:?}");
+        for ((name, authed), c) in &codes {
+            if *authed {
+                assert_ne!(*c, Code::Unauthenticated, "{name} with the token");
+            }
+        }
+        assert_eq!(codes[&("Register", true)], Code::Ok);
+        assert_eq!(codes[&("Act", true)], Code::Ok);
+        let (status, _) = common::http_get(metrics, "/metrics").expect("/metrics answers");
+        assert_eq!(status, 200, "/metrics is open");
+    }
 }

@@ -38,8 +38,14 @@ fn tool(name: &str, provider: &str) -> Command {
     let Some(path) = found else {
         panic!("`{name}` is not on PATH: install {provider} (scripts/test does)");
     };
-    Command::new(path)
+    let mut cmd = Command::new(path);
+    // The compose file has no default token: every `docker-compose` here needs one.
+    cmd.env("FUZZYNAV_TOKEN", COMPOSE_TOKEN);
+    cmd
 }
+
+/// The token the compose file is read with here.
+const COMPOSE_TOKEN: &str = "compose-test-token";
 
 /// Runs `cmd`, failing with its output unless it succeeds; returns stdout.
 fn check(mut cmd: Command) -> String {
@@ -81,6 +87,19 @@ fn the_compose_file_and_the_kubernetes_manifests_validate() {
         .arg(deploy("docker-compose.yml"))
         .args(["config", "--quiet"]);
     check(c);
+    // Without a token the compose file refuses to start anything, and says why.
+    let mut c = tool("docker-compose", "Debian's `docker-compose` package");
+    c.env_remove("FUZZYNAV_TOKEN")
+        .arg("-f")
+        .arg(deploy("docker-compose.yml"))
+        .args(["config", "--quiet"]);
+    let out = c.output().unwrap();
+    assert!(
+        !out.status.success(),
+        "the compose file has a default token"
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("set FUZZYNAV_TOKEN"), "{err}");
     let mut c = tool("docker-compose", "Debian's `docker-compose` package");
     c.arg("-f")
         .arg(deploy("docker-compose.yml"))

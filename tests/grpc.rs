@@ -11,7 +11,7 @@ use learner::hub::{Hub, HubConfig, RejectReason};
 use proto::pb::learner_client::LearnerClient;
 use proto::{FORMAT_VERSION, PolicyUpdate, RolloutChunk, pb};
 use tokio_stream::StreamExt;
-use tonic::transport::{Channel, Server};
+use tonic::transport::Channel;
 
 const TOKEN: &str = "s3cret";
 
@@ -20,7 +20,7 @@ async fn serve(hub: Arc<Hub>) -> String {
     let addr = listener.local_addr().unwrap();
     let svc = LearnerService::new(hub).into_server();
     tokio::spawn(async move {
-        Server::builder()
+        learner::grpc::server()
             .add_service(tonic::service::interceptor::InterceptedService::new(
                 svc,
                 token_interceptor(Some(TOKEN.into())),
@@ -195,7 +195,6 @@ async fn the_learner_service_registers_streams_policies_and_validates_chunks() {
             nan,
             version,
             shape,
-            chunk(9, 4),
             chunk(4, 2),
             chunk(4, 7),
             no_outcome,
@@ -211,7 +210,6 @@ async fn the_learner_service_registers_streams_policies_and_validates_chunks() {
             "non_finite",
             "version",
             "shape",
-            "unknown_actor",
             "stale",
             "future_version",
             "episodes",
@@ -219,6 +217,17 @@ async fn the_learner_service_registers_streams_policies_and_validates_chunks() {
         ]
     );
     assert!(acks[0].accepted && acks[1..].iter().all(|a| !a.accepted));
+    // An unregistered actor's chunk is refused; a stream speaks for one actor only: a chunk
+    // for another ends it.
+    let mut stream = client
+        .upload_rollouts(authed(tokio_stream::iter([chunk(9, 4), chunk(4, 4)])))
+        .await
+        .unwrap()
+        .into_inner();
+    let ack = stream.next().await.unwrap().unwrap();
+    assert_eq!(ack.reject_reason, "unknown_actor");
+    let err = stream.next().await.unwrap().unwrap_err();
+    assert_eq!(err.code(), tonic::Code::PermissionDenied, "{err}");
     let got = trainer_end.recv().await.unwrap();
     assert_eq!((got.actor_id, got.policy_version), (4, 4));
     assert!(

@@ -22,7 +22,7 @@ use tonic::transport::Endpoint;
 use tracing::{debug, info, warn};
 
 use proto::pb::learner_client::LearnerClient;
-use proto::{FORMAT_VERSION, pb};
+use proto::{FORMAT_VERSION, KEEPALIVE_INTERVAL, KEEPALIVE_TIMEOUT, pb};
 
 use proto::PolicyUpdate;
 
@@ -36,6 +36,10 @@ pub const MAX_POLICY_BYTES: u64 = 1 << 30;
 
 /// How often a connected actor says it is alive.
 pub const HEARTBEAT_EVERY: Duration = Duration::from_secs(1);
+
+/// How long `Register` may take before the session counts as failed and is retried: a
+/// partition during it must not stall the actor.
+pub const REGISTER_DEADLINE: Duration = Duration::from_secs(10);
 
 /// Where and how to reach the learner.
 #[derive(Clone, Debug)]
@@ -353,9 +357,15 @@ async fn session(
     previous_id: &mut Option<u32>,
     counters: &RemoteCounters,
 ) -> Result<(), SessionError> {
+    // Keepalive pings find a learner that vanished behind a partition or a half-open
+    // socket in seconds, not after the kernel's retransmission limit (≈ 15 min).
     let channel = Endpoint::from_shared(cfg.endpoint.clone())?
         .connect_timeout(Duration::from_secs(2))
         .tcp_nodelay(true)
+        .tcp_keepalive(Some(KEEPALIVE_INTERVAL))
+        .http2_keep_alive_interval(KEEPALIVE_INTERVAL)
+        .keep_alive_timeout(KEEPALIVE_TIMEOUT)
+        .keep_alive_while_idle(true)
         .connect()
         .await?;
     let bearer = match &cfg.token {
@@ -368,15 +378,16 @@ async fn session(
     let mut client = LearnerClient::with_interceptor(channel, Bearer(bearer))
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
-    let reg = client
-        .register(pb::RegisterRequest {
-            format_version: FORMAT_VERSION,
-            name: cfg.name.clone(),
-            env: Some(cfg.env),
-            previous_actor_id: *previous_id,
-            transport: if cfg.upload { "grpc" } else { "shm" }.into(),
-        })
-        .await?
+    let register = client.register(pb::RegisterRequest {
+        format_version: FORMAT_VERSION,
+        name: cfg.name.clone(),
+        env: Some(cfg.env),
+        previous_actor_id: *previous_id,
+        transport: if cfg.upload { "grpc" } else { "shm" }.into(),
+    });
+    let reg = tokio::time::timeout(REGISTER_DEADLINE, register)
+        .await
+        .map_err(|_| SessionError::Protocol("Register timed out".into()))??
         .into_inner();
     *previous_id = Some(reg.actor_id);
     let session = {

@@ -163,7 +163,7 @@ pub fn run(cfg: &PolicyBenchConfig) -> anyhow::Result<PolicyBenchReport> {
         let endpoint = format!("http://{}", listener.local_addr()?);
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
         let server = runtime.spawn(
-            tonic::transport::Server::builder()
+            crate::grpc::server()
                 .add_service(service.clone().into_server())
                 .serve_with_incoming_shutdown(crate::grpc::incoming(listener), async {
                     let _ = stopped.await;

@@ -157,7 +157,7 @@ impl Bench {
             token_interceptor(None),
         );
         runtime.spawn(
-            tonic::transport::Server::builder()
+            crate::grpc::server()
                 .add_service(svc)
                 .serve_with_incoming(crate::grpc::incoming(listener)),
         );
@@ -327,6 +327,7 @@ fn end_to_end(
     let opts = ClusterOptions {
         grpc: "127.0.0.1:0".parse()?,
         token: None,
+        guard_policy: false,
         actor_command,
         on_listening: None,
     };

@@ -120,6 +120,13 @@ struct ServeArgs {
     /// Where to listen (loopback unless told otherwise; port 0: any free port).
     #[arg(long, value_name = "ADDR", default_value = "127.0.0.1:50052")]
     grpc: std::net::SocketAddr,
+    /// Refuse every policy query without `authorization: Bearer TOKEN` (or set
+    /// FUZZYNAV_TOKEN). Required when --grpc is not a loopback address, unless --insecure.
+    #[arg(long, env = "FUZZYNAV_TOKEN", hide_env_values = true)]
+    token: Option<String>,
+    /// Serve a routable --grpc address without a token.
+    #[arg(long, conflicts_with = "token")]
+    insecure: bool,
     /// Serve Prometheus metrics at ADDR/metrics.
     #[arg(long, value_name = "ADDR")]
     metrics: Option<std::net::SocketAddr>,
@@ -268,8 +275,16 @@ struct TrainArgs {
     #[arg(long, value_name = "ADDR", default_value = "127.0.0.1:0")]
     grpc: std::net::SocketAddr,
     /// Refuse every actor call without `authorization: Bearer TOKEN` (or set FUZZYNAV_TOKEN).
+    /// Required when --grpc is not a loopback address, unless --insecure.
     #[arg(long, env = "FUZZYNAV_TOKEN", hide_env_values = true)]
     token: Option<String>,
+    /// Require the token for policy queries (`fuzzynav.v1.Policy`) too.
+    #[arg(long, requires = "token")]
+    guard_policy: bool,
+    /// Serve a routable --grpc address without a token: anyone who reaches it can join the
+    /// run and feed it rollouts.
+    #[arg(long, conflicts_with = "token")]
+    insecure: bool,
     /// Serve Prometheus metrics at ADDR/metrics.
     #[arg(long, value_name = "ADDR")]
     metrics: Option<std::net::SocketAddr>,
@@ -389,6 +404,9 @@ fn train(args: TrainArgs) -> Result<()> {
     }
     let (mut trainer, dir) = start(&args)?;
     let cfg = trainer.config().clone();
+    if cfg.transport != crate::LocalTransport::Inproc {
+        check_exposure(args.grpc, args.token.as_deref(), args.insecure, "the run")?;
+    }
     dir.create(&cfg)?;
     trainer.checkpoint_to(dir.checkpoint());
     let stop = Arc::new(AtomicBool::new(false));
@@ -438,6 +456,7 @@ fn train(args: TrainArgs) -> Result<()> {
         let opts = crate::cluster::ClusterOptions {
             grpc: args.grpc,
             token: args.token.clone(),
+            guard_policy: args.guard_policy,
             actor_command: (
                 std::env::current_exe().context("locating the learner executable")?,
                 vec!["actor".into()],
@@ -579,9 +598,44 @@ fn bench(args: BenchArgs) -> Result<()> {
     Ok(())
 }
 
+/// Refuses to serve `what` on a routable `addr` without a token unless `insecure` (then
+/// warns), and refuses a token that cannot be one.
+fn check_exposure(
+    addr: std::net::SocketAddr,
+    token: Option<&str>,
+    insecure: bool,
+    what: &str,
+) -> Result<()> {
+    if let Some(t) = token {
+        anyhow::ensure!(
+            !t.is_empty() && t.bytes().all(|b| b.is_ascii_graphic()),
+            "--token / FUZZYNAV_TOKEN: a token is one or more visible ASCII characters"
+        );
+        return Ok(());
+    }
+    if addr.ip().is_loopback() {
+        return Ok(());
+    }
+    anyhow::ensure!(
+        insecure,
+        "--grpc {addr} is reachable from other hosts, and without a token anyone who reaches \
+         it can use {what}: set --token (or FUZZYNAV_TOKEN), listen on loopback, or pass \
+         --insecure to serve it open"
+    );
+    tracing::warn!(%addr, "serving {what} on a routable address without a token (--insecure)");
+    Ok(())
+}
+
 fn serve(args: ServeArgs) -> Result<()> {
-    use crate::policy_service::{PolicyService, standard_services};
+    use crate::health::standard_services;
+    use crate::policy_service::PolicyService;
     init_logging("info");
+    check_exposure(
+        args.grpc,
+        args.token.as_deref(),
+        args.insecure,
+        "the policy",
+    )?;
     if let Some(addr) = args.metrics {
         crate::metrics::install(addr).with_context(|| format!("serving metrics on {addr}"))?;
     }
@@ -595,6 +649,9 @@ fn serve(args: ServeArgs) -> Result<()> {
         version,
         blob: Arc::new(bytes),
     });
+    // Listen only once queries can be answered: health says SERVING from the first probe.
+    svc.ready(std::time::Duration::from_secs(30))
+        .map_err(|why| anyhow::anyhow!("the inference thread is not ready: {why}"))?;
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -604,17 +661,20 @@ fn serve(args: ServeArgs) -> Result<()> {
             .await
             .with_context(|| format!("binding {}", args.grpc))?;
         let addr = listener.local_addr()?;
-        let (health, reflection) = standard_services(&["fuzzynav.v1.Policy"]).await?;
+        let (health, reflection) = standard_services(vec![svc.health()]).await?;
         println!(
             "serving policy v{version} from {} on {addr}",
             blob.display()
         );
         std::io::stdout().flush()?;
         let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
-        tonic::transport::Server::builder()
+        crate::grpc::server()
             .add_service(health)
             .add_service(reflection)
-            .add_service(svc.into_server())
+            .add_service(tonic::service::interceptor::InterceptedService::new(
+                svc.into_server(),
+                crate::grpc::token_interceptor(args.token.clone()),
+            ))
             .serve_with_incoming_shutdown(crate::grpc::incoming(listener), async move {
                 tokio::select! {
                     _ = tokio::signal::ctrl_c() => {}

@@ -11,9 +11,11 @@
 //!
 //! Every actor registers over gRPC (loopback for local ones), which hands out ids, the run
 //! config and the shared-memory namespace. The same server answers policy queries
-//! (`fuzzynav.v1.Policy`, always the newest policy), gRPC health and reflection; the token
-//! guards the `Learner` service only. The server binds where `grpc` says — loopback
-//! unless told otherwise — and with a token refuses every call without it.
+//! (`fuzzynav.v1.Policy`, always the newest policy), gRPC health (the trainer's and the
+//! inference thread's, [`crate::health`]) and reflection; the token guards the `Learner`
+//! service, and the `Policy` service too with `guard_policy`; health and reflection stay open
+//! for probes. The server binds where `grpc` says — loopback unless told otherwise (the
+//! command line refuses a routable address without a token unless `--insecure`).
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -30,8 +32,9 @@ use proto::{PolicyUpdate, RolloutChunk};
 
 use crate::config::LocalTransport;
 use crate::grpc::{LearnerService, token_interceptor};
+use crate::health::standard_services;
 use crate::hub::{ACTOR_SILENCE, Hub, HubConfig};
-use crate::policy_service::{PolicyService, standard_services};
+use crate::policy_service::PolicyService;
 use crate::progress::RunSummary;
 use crate::shm::{ShmHub, fresh_namespace};
 use crate::supervise::{LaunchSpec, Supervisor};
@@ -45,6 +48,8 @@ pub struct ClusterOptions {
     pub grpc: SocketAddr,
     /// Bearer token every Learner call must carry.
     pub token: Option<String>,
+    /// Whether policy queries must carry the token too.
+    pub guard_policy: bool,
     /// The program and leading arguments that start an actor process (`learner actor`).
     pub actor_command: (PathBuf, Vec<String>),
     /// Called with the bound gRPC address once actors can connect.
@@ -144,19 +149,20 @@ pub fn run(
     let addr = listener.local_addr()?;
     let (shutdown, shutdown_rx) = tokio::sync::oneshot::channel::<()>();
     let policy = PolicyService::start(cfg.seed).context("starting the policy service")?;
-    let (health, reflection) = runtime.block_on(standard_services(&[
-        "fuzzynav.v1.Learner",
-        "fuzzynav.v1.Policy",
-    ]))?;
+    let (health, reflection) =
+        runtime.block_on(standard_services(vec![trainer.health(), policy.health()]))?;
     let server = {
         let svc = InterceptedService::new(
             LearnerService::new(hub.clone()).into_server(),
             token_interceptor(opts.token.clone()),
         );
         runtime.spawn(
-            tonic::transport::Server::builder()
+            crate::grpc::server()
                 .add_service(svc)
-                .add_service(policy.clone().into_server())
+                .add_service(InterceptedService::new(
+                    policy.clone().into_server(),
+                    token_interceptor(opts.token.clone().filter(|_| opts.guard_policy)),
+                ))
                 .add_service(health)
                 .add_service(reflection)
                 .serve_with_incoming_shutdown(crate::grpc::incoming(listener), async {

@@ -4,8 +4,17 @@
 //!
 //! While the hub's queue is full an upload waits, so a slow learner pushes back on the
 //! stream through HTTP/2 flow control instead of growing memory. Every `SubscribePolicy`
-//! stream sends the hub's newest policy in pieces of [`POLICY_PIECE_BYTES`] — a late joiner
-//! gets the newest policy first.
+//! stream sends the hub's newest policy in pieces of [`POLICY_PIECE_BYTES`], each made just
+//! before it is sent — a late joiner gets the newest policy first, and a subscriber that
+//! does not read holds one piece, not a copy of the blob.
+//!
+//! What one client can hold is bounded: at most [`MAX_UPLOAD_STREAMS`] upload and
+//! [`MAX_SUBSCRIBE_STREAMS`] policy streams at once (beyond: `RESOURCE_EXHAUSTED`), each
+//! upload stream speaks for one actor (a chunk for another ends it with
+//! `PERMISSION_DENIED`), [`MAX_STREAMS_PER_CONNECTION`] streams per connection, and HTTP/2
+//! keepalive pings ([`server`]) close a connection whose peer vanished (a partition, a
+//! half-open socket) within [`proto::KEEPALIVE_INTERVAL`] + [`proto::KEEPALIVE_TIMEOUT`], which ends its
+//! streams and frees what they held.
 //!
 //! With a token, every call must carry `authorization: Bearer <token>` or is refused with
 //! `UNAUTHENTICATED` ([`token_interceptor`]).
@@ -13,13 +22,13 @@
 use std::pin::Pin;
 use std::sync::Arc;
 
-use tokio::sync::mpsc;
+use tokio::sync::{Semaphore, mpsc};
 use tokio_stream::Stream;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 
 use proto::pb::learner_server::Learner;
-use proto::{PolicyUpdate, RolloutChunk, pb};
+use proto::{KEEPALIVE_INTERVAL, KEEPALIVE_TIMEOUT, PolicyUpdate, RolloutChunk, pb};
 
 use crate::hub::{HeartbeatError, Hub, RegisterError, RejectReason, Via};
 
@@ -29,39 +38,69 @@ pub const POLICY_PIECE_BYTES: usize = 1 << 20;
 /// Largest message the server decodes (bytes); bigger ones fail with `OUT_OF_RANGE`.
 pub const MAX_MESSAGE_BYTES: usize = 16 << 20;
 
-/// The accepted connections of `listener`, with `TCP_NODELAY`: without it, a response that
-/// the server writes in several pieces (headers, data, trailers) waits for the client's
-/// delayed ACK — a 40 ms stall per `ActBatch` answer on loopback, measured by
-/// `learner bench-policy`.
+/// Upload streams served at once; more are refused with `RESOURCE_EXHAUSTED`. Each holds at
+/// most one decoded chunk while it waits for the trainer's queue.
+pub const MAX_UPLOAD_STREAMS: usize = 256;
+
+/// `SubscribePolicy` streams served at once; more are refused with `RESOURCE_EXHAUSTED`.
+pub const MAX_SUBSCRIBE_STREAMS: usize = 512;
+
+/// Concurrent HTTP/2 streams one connection may open (an actor uses three).
+pub const MAX_STREAMS_PER_CONNECTION: u32 = 32;
+
+/// Largest header block a client may send (bytes): a bearer token and tonic's own headers
+/// fit in a fraction of it.
+const MAX_HEADER_BYTES: u32 = 16 << 10;
+
+/// The accepted connections of `listener`, with `TCP_NODELAY` and TCP keepalive. Without
+/// `TCP_NODELAY`, a response that the server writes in several pieces (headers, data,
+/// trailers) waits for the client's delayed ACK — a 40 ms stall per `ActBatch` answer on
+/// loopback, measured by `learner bench-policy`.
 pub fn incoming(listener: tokio::net::TcpListener) -> tonic::transport::server::TcpIncoming {
-    tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true))
+    tonic::transport::server::TcpIncoming::from(listener)
+        .with_nodelay(Some(true))
+        .with_keepalive(Some(KEEPALIVE_INTERVAL))
 }
 
-/// Splits a policy into `PolicyChunk` pieces of at most [`POLICY_PIECE_BYTES`].
-pub fn policy_pieces(update: &PolicyUpdate) -> Vec<pb::PolicyChunk> {
+/// The tonic server every fuzzynav endpoint runs on: HTTP/2 keepalive pings, a bound on
+/// streams per connection and on header size.
+pub fn server() -> tonic::transport::Server {
+    tonic::transport::Server::builder()
+        .http2_keepalive_interval(Some(KEEPALIVE_INTERVAL))
+        .http2_keepalive_timeout(Some(KEEPALIVE_TIMEOUT))
+        .max_concurrent_streams(MAX_STREAMS_PER_CONNECTION)
+        .http2_max_header_list_size(MAX_HEADER_BYTES)
+}
+
+/// Splits a policy into `PolicyChunk` pieces of at most [`POLICY_PIECE_BYTES`], each copied
+/// out of the blob only when the iterator reaches it.
+pub fn policy_pieces(update: &PolicyUpdate) -> impl Iterator<Item = pb::PolicyChunk> + '_ {
     let blob = &update.blob;
     let count = blob.len().div_ceil(POLICY_PIECE_BYTES).max(1);
-    (0..count)
-        .map(|i| pb::PolicyChunk {
-            version: update.version,
-            index: i as u32,
-            count: count as u32,
-            total_bytes: blob.len() as u64,
-            data: blob[i * POLICY_PIECE_BYTES..((i + 1) * POLICY_PIECE_BYTES).min(blob.len())]
-                .to_vec(),
-        })
-        .collect()
+    (0..count).map(move |i| pb::PolicyChunk {
+        version: update.version,
+        index: i as u32,
+        count: count as u32,
+        total_bytes: blob.len() as u64,
+        data: blob[i * POLICY_PIECE_BYTES..((i + 1) * POLICY_PIECE_BYTES).min(blob.len())].to_vec(),
+    })
 }
 
 /// The `Learner` service over a [`Hub`].
 pub struct LearnerService {
     hub: Arc<Hub>,
+    uploads: Arc<Semaphore>,
+    subscribers: Arc<Semaphore>,
 }
 
 impl LearnerService {
     /// The service, ready for `pb::learner_server::LearnerServer::new`.
     pub fn new(hub: Arc<Hub>) -> Self {
-        Self { hub }
+        Self {
+            hub,
+            uploads: Arc::new(Semaphore::new(MAX_UPLOAD_STREAMS)),
+            subscribers: Arc::new(Semaphore::new(MAX_SUBSCRIBE_STREAMS)),
+        }
     }
 
     /// The tonic server of this service with fuzzynav's message limits.
@@ -73,6 +112,19 @@ impl LearnerService {
 }
 
 type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
+
+/// A slot of `streams` (of `max` in all), or `RESOURCE_EXHAUSTED` when all are taken.
+fn stream_slot(
+    streams: &Arc<Semaphore>,
+    max: usize,
+    what: &str,
+) -> Result<tokio::sync::OwnedSemaphorePermit, Status> {
+    streams.clone().try_acquire_owned().map_err(|_| {
+        Status::resource_exhausted(format!(
+            "this learner serves {max} {what} streams at once; retry with backoff"
+        ))
+    })
+}
 
 #[tonic::async_trait]
 impl Learner for LearnerService {
@@ -86,6 +138,7 @@ impl Learner for LearnerService {
                 Err(Status::failed_precondition(e.to_string()))
             }
             Err(e @ RegisterError::Invalid(_)) => Err(Status::invalid_argument(e.to_string())),
+            Err(e @ RegisterError::Busy(_)) => Err(Status::resource_exhausted(e.to_string())),
         }
     }
 
@@ -95,12 +148,24 @@ impl Learner for LearnerService {
         &self,
         req: Request<Streaming<pb::RolloutChunk>>,
     ) -> Result<Response<Self::UploadRolloutsStream>, Status> {
+        let slot = stream_slot(&self.uploads, MAX_UPLOAD_STREAMS, "upload")?;
         let mut inbound = req.into_inner();
         let (tx, rx) = mpsc::channel(16);
         let hub = self.hub.clone();
         tokio::spawn(async move {
+            let _slot = slot;
+            let mut speaks_for = None;
             loop {
                 let ack = match inbound.message().await {
+                    Ok(Some(chunk))
+                        if *speaks_for.get_or_insert(chunk.actor_id) != chunk.actor_id =>
+                    {
+                        Err(Status::permission_denied(format!(
+                            "this stream uploads for actor {}, not {}: open one stream per actor",
+                            speaks_for.unwrap_or_default(),
+                            chunk.actor_id
+                        )))
+                    }
                     Ok(Some(chunk)) => Ok(ingest(&hub, chunk).await),
                     Ok(None) => return,
                     Err(status) => Err(status),
@@ -122,9 +187,13 @@ impl Learner for LearnerService {
     ) -> Result<Response<Self::SubscribePolicyStream>, Status> {
         // `have_version` 0 means "none" (the proto's contract): version 0 is sent too.
         let mut sent = Some(req.into_inner().have_version).filter(|v| *v > 0);
+        let slot = stream_slot(&self.subscribers, MAX_SUBSCRIBE_STREAMS, "policy")?;
         let mut policy = self.hub.subscribe_policy();
-        let (tx, rx) = mpsc::channel(8);
+        // One piece in the channel and one in the making: a subscriber that stops reading
+        // holds two pieces at most.
+        let (tx, rx) = mpsc::channel(1);
         tokio::spawn(async move {
+            let _slot = slot;
             loop {
                 let newest = policy
                     .borrow_and_update()
@@ -224,7 +293,7 @@ mod tests {
             version: 3,
             blob: Arc::new(blob.clone()),
         };
-        let pieces = policy_pieces(&update);
+        let pieces: Vec<_> = policy_pieces(&update).collect();
         assert_eq!(pieces.len(), 3);
         assert!(pieces.iter().all(|p| p.data.len() <= POLICY_PIECE_BYTES));
         assert!(pieces.iter().all(|p| p.count == 3 && p.version == 3));

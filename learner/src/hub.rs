@@ -31,6 +31,18 @@ use sim_core::{ACTION_DIM, ConfigError, RewardModel, STATE_DIM, SimConfig};
 /// An actor not heard from (chunk or heartbeat) for this long counts as gone.
 pub const ACTOR_SILENCE: Duration = Duration::from_secs(10);
 
+/// Longest actor name (bytes): a fully qualified host name plus a process id fits.
+pub const MAX_ACTOR_NAME: usize = 255;
+
+/// Remote actors registered at once; more are refused until some fall silent.
+pub const MAX_REMOTE_ACTORS: usize = 1024;
+
+/// Registrations the hub takes per second, on average, and in a burst (a whole cluster
+/// re-registering after a learner restart): a flood is refused, not stored.
+pub const REGISTRATIONS_PER_SECOND: f64 = 20.0;
+/// See [`REGISTRATIONS_PER_SECOND`].
+pub const REGISTRATION_BURST: f64 = 128.0;
+
 /// How a chunk reached the hub.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub enum Via {
@@ -250,6 +262,9 @@ pub enum RegisterError {
     /// Its request is not valid.
     #[error("register: {0}")]
     Invalid(String),
+    /// The hub takes no more actors or registrations now; retry with backoff.
+    #[error("register: {0}; retry with backoff")]
+    Busy(String),
 }
 
 /// Why a heartbeat was refused: the actor must register again.
@@ -263,12 +278,42 @@ pub enum HeartbeatError {
     NotRegistered(u32),
 }
 
-#[derive(Default)]
 struct HubState {
-    next_id: u32,
+    /// The id the next new actor gets (u64: past `u32::MAX` ids have run out).
+    next_id: u64,
     actors: BTreeMap<u32, ActorEntry>,
     rejected: BTreeMap<RejectReason, u64>,
     accepted: u64,
+    registrations: TokenBucket,
+}
+
+/// A token bucket: `rate` tokens a second, at most `burst` saved.
+struct TokenBucket {
+    tokens: f64,
+    at: Instant,
+}
+
+impl TokenBucket {
+    fn full() -> Self {
+        Self {
+            tokens: REGISTRATION_BURST,
+            at: Instant::now(),
+        }
+    }
+
+    /// Takes a token if there is one.
+    fn take(&mut self) -> bool {
+        let now = Instant::now();
+        let refill = (now - self.at).as_secs_f64() * REGISTRATIONS_PER_SECOND;
+        self.tokens = (self.tokens + refill).min(REGISTRATION_BURST);
+        self.at = now;
+        if self.tokens >= 1.0 {
+            self.tokens -= 1.0;
+            true
+        } else {
+            false
+        }
+    }
 }
 
 /// The ingest hub: registrations, admission, counts, the queue to the trainer and the
@@ -307,8 +352,11 @@ impl Hub {
     fn build(cfg: HubConfig, chunks: Option<mpsc::Sender<RolloutChunk>>) -> Self {
         Self {
             state: Mutex::new(HubState {
-                next_id: cfg.first_remote_id,
-                ..HubState::default()
+                next_id: cfg.first_remote_id.into(),
+                actors: BTreeMap::new(),
+                rejected: BTreeMap::new(),
+                accepted: 0,
+                registrations: TokenBucket::full(),
             }),
             cfg,
             chunks,
@@ -411,6 +459,13 @@ impl Hub {
                 actor: req.format_version,
             });
         }
+        if req.name.len() > MAX_ACTOR_NAME || req.name.chars().any(char::is_control) {
+            return Err(RegisterError::Invalid(format!(
+                "the name must be at most {MAX_ACTOR_NAME} bytes without control characters \
+                 (got {} bytes)",
+                req.name.len()
+            )));
+        }
         let env = req
             .env
             .ok_or_else(|| RegisterError::Invalid("`env` is required".into()))?;
@@ -430,12 +485,29 @@ impl Hub {
             }
         };
         let mut s = self.state.lock().expect("hub");
+        if !s.registrations.take() {
+            return Err(RegisterError::Busy(format!(
+                "more than {REGISTRATIONS_PER_SECOND} registrations a second"
+            )));
+        }
         // An actor gets its previous id back only if that id is still its own here: after
         // a learner restart the old ids mean nothing and may belong to other actors.
         let id = match req.previous_actor_id {
             Some(id) if s.actors.get(&id).is_some_and(|a| a.name == req.name) => id,
             _ => {
-                let id = s.next_id;
+                let remote = s
+                    .actors
+                    .values()
+                    .filter(|a| a.via != Via::InProcess)
+                    .count();
+                if remote >= MAX_REMOTE_ACTORS {
+                    return Err(RegisterError::Busy(format!(
+                        "{MAX_REMOTE_ACTORS} actors are registered"
+                    )));
+                }
+                let id = u32::try_from(s.next_id).map_err(|_| {
+                    RegisterError::Busy("every actor id has been handed out".into())
+                })?;
                 s.next_id += 1;
                 id
             }
@@ -783,8 +855,57 @@ mod tests {
                 "grpc",
             ),
             req(FORMAT_VERSION, Some(env), "carrier-pigeon"),
+            pb::RegisterRequest {
+                name: "x".repeat(MAX_ACTOR_NAME + 1),
+                ..req(FORMAT_VERSION, Some(env), "grpc")
+            },
+            pb::RegisterRequest {
+                name: "a\nb".into(),
+                ..req(FORMAT_VERSION, Some(env), "grpc")
+            },
         ] {
             assert!(matches!(hub.register(bad), Err(RegisterError::Invalid(_))));
         }
+        assert_eq!(hub.actors().len(), 1, "nothing refused is stored");
+    }
+
+    /// A valid registration of an Env-1 gRPC actor named `name`.
+    fn register_request(name: &str) -> pb::RegisterRequest {
+        pb::RegisterRequest {
+            format_version: FORMAT_VERSION,
+            name: name.into(),
+            env: Some(pb::EnvConfig {
+                env: 1,
+                num_envs: 1,
+                horizon: 1,
+                seed: 0,
+            }),
+            previous_actor_id: None,
+            transport: "grpc".into(),
+        }
+    }
+
+    #[test]
+    fn a_registration_flood_is_refused_after_the_burst_and_only_what_was_taken_is_stored() {
+        let hub = hub(0);
+        let req = register_request("flood");
+        let verdicts: Vec<_> = (0..1000).map(|_| hub.register(req.clone())).collect();
+        let taken = verdicts.iter().filter(|v| v.is_ok()).count();
+        // The burst, and what refilled while the loop ran (well under a second).
+        assert!(
+            (REGISTRATION_BURST as usize..REGISTRATION_BURST as usize + 20).contains(&taken),
+            "{taken} taken"
+        );
+        assert!(matches!(verdicts[999], Err(RegisterError::Busy(_))));
+        assert_eq!(hub.actors().len(), 1 + taken);
+    }
+
+    #[test]
+    fn the_last_actor_id_is_handed_out_once() {
+        let cfg = crate::TrainConfig::default();
+        let hub = Hub::new(HubConfig::for_run(&cfg, u32::MAX).unwrap());
+        let req = register_request("last");
+        assert_eq!(hub.register(req.clone()).unwrap().actor_id, u32::MAX);
+        assert!(matches!(hub.register(req), Err(RegisterError::Busy(_))));
     }
 }

@@ -2,13 +2,15 @@
 //!
 //! PPO as SPEC §10 describes it ([`ppo`], [`gae`], [`reward_scale`]), batch assembly from
 //! many actors with a staleness bound, training runs ([`config`], [`train`], [`progress`])
-//! and the directory they write ([`run_dir`]), exact checkpoints ([`checkpoint`]), the paper's training figures
-//! ([`report`]), hyperparameter sweeps over seeds ([`sweep`]), the throughput benchmark
-//! ([`bench`]), and the distributed side: the one ingest path every chunk takes ([`hub`]),
-//! the gRPC `Learner` service ([`grpc`]), iceoryx2 shared memory ([`shm`]), supervised actor
-//! processes ([`supervise`]) tied together by [`cluster`], with Prometheus metrics
-//! ([`metrics`]). The `learner` command line ([`cli`]): `train` spawns and supervises actors
-//! and shows progress; `eval` tests a trained policy with the paper's Table 4.
+//! and the directory they write ([`run_dir`]), exact checkpoints ([`checkpoint`]), the
+//! paper's training figures ([`report`]), hyperparameter sweeps over seeds ([`sweep`]), the
+//! throughput benchmark ([`bench`]), and the distributed side: the one ingest path every
+//! chunk takes ([`hub`]), the gRPC `Learner` service ([`grpc`]), gRPC health that follows
+//! the trainer and the inference thread ([`health`]), iceoryx2 shared memory ([`shm`]),
+//! supervised actor processes ([`supervise`]) tied together by [`cluster`], with Prometheus
+//! metrics ([`metrics`]). The `learner` command line ([`cli`]): `train` spawns and
+//! supervises actors and shows progress; `eval` tests a trained policy with the paper's
+//! Table 4.
 //!
 //! It knows nothing of the simulator's internals beyond `sim-core`'s public API.
 //!
@@ -27,6 +29,7 @@ pub mod cluster;
 pub mod config;
 pub mod gae;
 pub mod grpc;
+pub mod health;
 pub mod hub;
 pub mod metrics;
 pub mod policy_service;

@@ -7,16 +7,20 @@
 //! load, requests that arrive during one forward pass form the next batch. Actions are the
 //! Gaussian's mean unless a request asks for a sample. The policy is whatever was published
 //! last — the newest during training, a pinned checkpoint for `learner serve` — and each
-//! answer names its version.
+//! answer names its version. An action that is not finite is never sent: the request gets
+//! `INTERNAL` and the service's health turns `NOT_SERVING` until a new policy loads.
 
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::mpsc::{Receiver, SyncSender, TrySendError, sync_channel};
+use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError, sync_channel};
 use std::sync::{Arc, Mutex};
+use std::time::Duration;
 
 use rand::SeedableRng;
 use tokio::sync::oneshot;
 use tonic::{Request, Response, Status};
 use tracing::warn;
+
+use crate::health::{Component, Heartbeat, INFERENCE_STALL, StopGuard};
 
 use policy::Device;
 use policy::LoadedPolicy;
@@ -56,7 +60,12 @@ pub struct PolicyService {
     jobs: SyncSender<Job>,
     newest: Arc<Mutex<Option<PolicyUpdate>>>,
     stats: Arc<ServeStats>,
+    heartbeat: Arc<Heartbeat>,
 }
+
+/// How long the idle inference thread waits for a request before it looks for a newly
+/// published policy and beats.
+const IDLE_WAKE: Duration = Duration::from_millis(100);
 
 impl PolicyService {
     /// Starts the inference thread; `seed` seeds sampled actions.
@@ -64,17 +73,42 @@ impl PolicyService {
         let (jobs, rx) = sync_channel(QUEUE);
         let newest = Arc::new(Mutex::new(None));
         let stats = Arc::new(ServeStats::default());
+        let heartbeat = Heartbeat::new(Some("no policy loaded yet"));
         {
             let (newest, stats) = (newest.clone(), stats.clone());
+            let guard = StopGuard(heartbeat.clone());
             std::thread::Builder::new()
                 .name("fuzzynav-policy".into())
-                .spawn(move || infer(rx, &newest, &stats, seed))?;
+                .spawn(move || infer(rx, &newest, &stats, &guard.0, seed))?;
         }
         Ok(Self {
             jobs,
             newest,
             stats,
+            heartbeat,
         })
+    }
+
+    /// Waits up to `within` for the inference thread to serve (the published policy
+    /// loaded); otherwise says why it does not.
+    pub fn ready(&self, within: Duration) -> Result<(), String> {
+        let start = std::time::Instant::now();
+        loop {
+            match self.heartbeat.check(INFERENCE_STALL) {
+                Ok(()) => return Ok(()),
+                Err(why) if start.elapsed() >= within => return Err(why),
+                Err(_) => std::thread::sleep(Duration::from_millis(5)),
+            }
+        }
+    }
+
+    /// What backs the health of `fuzzynav.v1.Policy`: the inference thread.
+    pub fn health(&self) -> Component {
+        Component {
+            service: "fuzzynav.v1.Policy",
+            heartbeat: self.heartbeat.clone(),
+            stall: INFERENCE_STALL,
+        }
     }
 
     /// Serves `update` from the next batch on.
@@ -171,11 +205,26 @@ impl pb::policy_server::Policy for PolicyService {
 }
 
 /// The inference thread: load the newest policy, batch waiting jobs, answer them.
-fn infer(jobs: Receiver<Job>, newest: &Mutex<Option<PolicyUpdate>>, stats: &ServeStats, seed: u64) {
+fn infer(
+    jobs: Receiver<Job>,
+    newest: &Mutex<Option<PolicyUpdate>>,
+    stats: &ServeStats,
+    heartbeat: &Heartbeat,
+    seed: u64,
+) {
     let device = Device::default();
     let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(seed);
     let mut loaded: Option<LoadedPolicy> = None;
-    while let Ok(first) = jobs.recv() {
+    loop {
+        heartbeat.beat();
+        let first = match jobs.recv_timeout(IDLE_WAKE) {
+            Ok(job) => job,
+            Err(RecvTimeoutError::Timeout) => {
+                load_newest(newest, &mut loaded, heartbeat, &device);
+                continue;
+            }
+            Err(RecvTimeoutError::Disconnected) => return,
+        };
         let mut batch = vec![first];
         let mut rows = batch[0].states.len() / STATE_DIM;
         while rows < MAX_BATCH_ROWS {
@@ -187,12 +236,7 @@ fn infer(jobs: Receiver<Job>, newest: &Mutex<Option<PolicyUpdate>>, stats: &Serv
                 Err(_) => break,
             }
         }
-        if let Some(update) = newest.lock().expect("policy slot").take() {
-            match LoadedPolicy::from_blob(&update.blob, STATE_DIM, ACTION_DIM, &device) {
-                Ok(p) => loaded = Some(p),
-                Err(e) => warn!(error = %e, version = update.version, "cannot load a policy"),
-            }
-        }
+        load_newest(newest, &mut loaded, heartbeat, &device);
         let Some(policy) = &loaded else {
             for job in batch {
                 let _ = job
@@ -224,38 +268,101 @@ fn infer(jobs: Receiver<Job>, newest: &Mutex<Option<PolicyUpdate>>, stats: &Serv
                     policy.sample(m, &mut rng, a);
                 }
             }
-            let _ = job.reply.send(Ok((actions, policy.version)));
+            if actions.iter().all(|a| a.is_finite()) {
+                let _ = job.reply.send(Ok((actions, policy.version)));
+            } else {
+                // A robot must never be sent NaN or an infinite velocity.
+                let why = format!("policy v{} produced a non-finite action", policy.version);
+                warn!(version = policy.version, "{why}; not served");
+                let _ = job.reply.send(Err(Status::internal(why.clone())));
+                heartbeat.fail(why);
+            }
         }
     }
 }
 
-/// The standard gRPC services beside fuzzynav's own: health (`SERVING` for each name in
-/// `services` and for the server as a whole) and reflection over the `fuzzynav.v1`
-/// descriptor set, so grpcurl, grpc_health_probe and clients in other languages need no
-/// code from this project.
-pub async fn standard_services(
-    services: &[&str],
-) -> anyhow::Result<(
-    tonic_health::pb::health_server::HealthServer<impl tonic_health::pb::health_server::Health>,
-    tonic_reflection::server::v1::ServerReflectionServer<
-        impl tonic_reflection::server::v1::ServerReflection,
-    >,
-)> {
-    let (reporter, health) = tonic_health::server::health_reporter();
-    for name in services.iter().copied().chain([""]) {
-        reporter
-            .set_service_status(name, tonic_health::ServingStatus::Serving)
-            .await;
+/// Loads the policy published last, if it is new; a policy that cannot be loaded leaves the
+/// one before it serving.
+fn load_newest(
+    newest: &Mutex<Option<PolicyUpdate>>,
+    loaded: &mut Option<LoadedPolicy>,
+    heartbeat: &Heartbeat,
+    device: &Device,
+) {
+    let Some(update) = newest.lock().expect("policy slot").take() else {
+        return;
+    };
+    match LoadedPolicy::from_blob(&update.blob, STATE_DIM, ACTION_DIM, device) {
+        Ok(p) => {
+            *loaded = Some(p);
+            heartbeat.recover();
+        }
+        Err(e) => {
+            warn!(error = %e, version = update.version, "cannot load a policy");
+            if loaded.is_none() {
+                heartbeat.fail(format!("cannot load policy v{}: {e}", update.version));
+            }
+        }
     }
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
-        .build_v1()?;
-    Ok((health, reflection))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A blob of the default actor with every weight × `factor`.
+    fn scaled_blob(factor: f32, version: u64) -> PolicyUpdate {
+        struct Scale(f32);
+        impl burn::module::ModuleMapper for Scale {
+            fn map_float<const D: usize>(
+                &mut self,
+                param: burn::module::Param<burn::tensor::Tensor<D>>,
+            ) -> burn::module::Param<burn::tensor::Tensor<D>> {
+                param.map(|t| t.mul_scalar(self.0))
+            }
+        }
+        use burn::module::Module;
+        let device = Device::default();
+        let actor = policy::Actor::new(&policy::Preset::cpu(), STATE_DIM, ACTION_DIM, 1, &device)
+            .map(&mut Scale(factor));
+        let header = policy::PolicyHeader {
+            preset: policy::Preset::cpu(),
+            encoding: policy::Encoding::Raw,
+            obs_dim: STATE_DIM,
+            action_dim: ACTION_DIM,
+            version,
+            normalizer: policy::ObsNormalizer::new(STATE_DIM),
+        };
+        let blob = policy::PolicyBlob::new(&actor, header).unwrap().encode();
+        PolicyUpdate {
+            version,
+            blob: Arc::new(blob),
+        }
+    }
+
+    #[tokio::test]
+    async fn a_non_finite_action_is_never_served_and_turns_health_off_until_a_good_policy_loads() {
+        let svc = PolicyService::start(1).unwrap();
+        let health = svc.health().heartbeat;
+        assert!(health.check(INFERENCE_STALL).is_err(), "no policy yet");
+        svc.publish(scaled_blob(1.0, 1));
+        let state = vec![0.5; STATE_DIM];
+        let (action, version) = svc.run(state.clone(), false).await.unwrap();
+        assert!(action.iter().all(|a| a.is_finite()) && version == 1);
+        assert_eq!(health.check(INFERENCE_STALL), Ok(()));
+
+        // Finite weights of 1e30: the forward pass overflows to ±inf.
+        svc.publish(scaled_blob(1e30, 2));
+        let err = svc.run(state.clone(), true).await.unwrap_err();
+        assert_eq!(err.code(), tonic::Code::Internal);
+        assert!(err.message().contains("non-finite"), "{}", err.message());
+        assert!(health.check(INFERENCE_STALL).is_err());
+
+        svc.publish(scaled_blob(1.0, 3));
+        let (_, version) = svc.run(state, false).await.unwrap();
+        assert_eq!(version, 3);
+        assert_eq!(health.check(INFERENCE_STALL), Ok(()));
+    }
 
     #[test]
     fn states_of_the_wrong_length_or_not_finite_are_refused() {

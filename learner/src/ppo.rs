@@ -205,6 +205,9 @@ pub struct UpdateStats {
     /// were left as they were); the means above are over the steps taken.
     #[serde(default)]
     pub skipped_steps: usize,
+    /// Minibatch steps taken.
+    #[serde(default)]
+    pub steps: usize,
 }
 
 fn gather(src: &[f32], width: usize, idx: &[usize]) -> Vec<f32> {
@@ -216,7 +219,8 @@ fn gather(src: &[f32], width: usize, idx: &[usize]) -> Vec<f32> {
 }
 
 /// Runs the epochs × shuffled minibatches of one PPO update on `model` (on an autodiff
-/// device); returns the updated model and the diagnostics.
+/// device); returns the updated model and the diagnostics. `on_step` is called before every
+/// minibatch step, taken or skipped (the trainer's heartbeat).
 pub fn update(
     mut model: ActorCritic,
     optim: &mut ModuleOptimizer,
@@ -224,6 +228,7 @@ pub fn update(
     cfg: &PpoConfig,
     rng: &mut Pcg64Mcg,
     device: &Device,
+    on_step: &mut dyn FnMut(),
 ) -> (ActorCritic, UpdateStats) {
     let (b, obs_dim, action_dim) = (batch.len(), batch.obs_dim, batch.action_dim);
     let mb = (b / cfg.minibatches.max(1)).max(1);
@@ -239,6 +244,7 @@ pub fn update(
         let mut epoch_kl = 0.0;
         let mut epoch_n = 0;
         for idx in order.chunks(mb) {
+            on_step();
             let n = idx.len();
             let obs = Tensor::<2>::from_data(
                 TensorData::new(gather(&batch.observations, obs_dim, idx), [n, obs_dim]),
@@ -319,6 +325,7 @@ pub fn update(
             break 'epochs;
         }
     }
+    stats.steps = count;
     let c = count.max(1) as f64;
     for x in [
         &mut stats.policy_loss,
@@ -457,16 +464,33 @@ mod tests {
         };
         let mut optim = adam(&cfg);
         let mut rng = shuffle_rng(3);
-        let (model, stats) = update(model, &mut optim, &batch(-1e30), &cfg, &mut rng, &device);
-        assert_eq!(stats.skipped_steps, 4);
+        let mut beats = 0;
+        let (model, stats) = update(
+            model,
+            &mut optim,
+            &batch(-1e30),
+            &cfg,
+            &mut rng,
+            &device,
+            &mut || beats += 1,
+        );
+        assert_eq!((stats.skipped_steps, stats.steps, beats), (4, 0, 4));
         assert_eq!(policy::flat_parameters(&model), before);
         assert!(
             stats.policy_loss.is_finite(),
             "means over the steps taken only"
         );
         // A sane batch trains as before.
-        let (model, stats) = update(model, &mut optim, &batch(-2.0), &cfg, &mut rng, &device);
-        assert_eq!(stats.skipped_steps, 0);
+        let (model, stats) = update(
+            model,
+            &mut optim,
+            &batch(-2.0),
+            &cfg,
+            &mut rng,
+            &device,
+            &mut || {},
+        );
+        assert_eq!((stats.skipped_steps, stats.steps), (0, 4));
         assert_ne!(policy::flat_parameters(&model), before);
     }
 }

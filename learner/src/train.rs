@@ -30,6 +30,7 @@ use sim_core::{ACTION_DIM, Outcome, STATE_DIM, table3};
 use crate::checkpoint::{CHECKPOINT_VERSION, Checkpoint, LearnerState};
 use crate::config::{LocalTransport, TrainConfig};
 use crate::gae::{boundaries, explained_variance, gae, next_values};
+use crate::health::{Component, Heartbeat, TRAINER_STALL};
 use crate::hub::{Hub, RejectReason};
 use crate::ppo::{self, Batch, PpoConfig, UpdateStats};
 use crate::progress::{Iteration, Progress, RunSummary, last_window};
@@ -72,6 +73,7 @@ pub struct Trainer {
     actor_states: BTreeMap<u32, ActorResume>,
     exact: bool,
     checkpoint_dir: Option<PathBuf>,
+    heartbeat: Arc<Heartbeat>,
 }
 
 fn outcome(o: EpisodeOutcome) -> Outcome {
@@ -111,6 +113,7 @@ impl Trainer {
             actor_states: BTreeMap::new(),
             exact: true,
             checkpoint_dir: None,
+            heartbeat: Heartbeat::new(None),
             cfg,
         })
     }
@@ -172,8 +175,19 @@ impl Trainer {
             actor_states: s.actors.into_iter().map(|a| (a.actor_id, a)).collect(),
             exact: s.exact,
             checkpoint_dir: None,
+            heartbeat: Heartbeat::new(None),
             cfg: s.config,
         })
+    }
+
+    /// What backs the health of `fuzzynav.v1.Learner`: this trainer's thread, which beats
+    /// while it waits for chunks and at every PPO minibatch step.
+    pub fn health(&self) -> Component {
+        Component {
+            service: "fuzzynav.v1.Learner",
+            heartbeat: self.heartbeat.clone(),
+            stall: TRAINER_STALL,
+        }
     }
 
     /// Saves checkpoints to `dir` (every `checkpoint_every` updates and when the run ends).
@@ -437,6 +451,7 @@ impl Trainer {
         let t1 = Instant::now();
         let model = self.model.take().expect("model");
         let ppo = self.ppo_now();
+        let heartbeat = self.heartbeat.clone();
         let (model, stats) = ppo::update(
             model,
             &mut self.optim,
@@ -444,13 +459,25 @@ impl Trainer {
             &ppo,
             &mut self.rng,
             &self.device,
+            &mut || heartbeat.beat(),
         );
-        anyhow::ensure!(
-            flat_parameters(&model).iter().all(|w| w.is_finite()),
-            "update {} left non-finite weights; nothing was published, and the last good \
-             checkpoint is the one to resume from",
-            self.version + 1
-        );
+        if !flat_parameters(&model).iter().all(|w| w.is_finite()) {
+            let why = format!(
+                "update {} left non-finite weights; nothing was published, and the last good \
+                 checkpoint is the one to resume from",
+                self.version + 1
+            );
+            self.heartbeat.fail(why.clone());
+            anyhow::bail!(why);
+        }
+        if stats.steps == 0 && stats.skipped_steps > 0 {
+            self.heartbeat.fail(format!(
+                "update {} skipped every minibatch step: its losses or gradients were not finite",
+                self.version + 1
+            ));
+        } else {
+            self.heartbeat.recover();
+        }
         if stats.skipped_steps > 0 {
             tracing::warn!(
                 skipped = stats.skipped_steps,
@@ -505,6 +532,7 @@ impl Trainer {
                     if stop.load(Ordering::Relaxed) {
                         return Ok(());
                     }
+                    self.heartbeat.beat();
                     // A chunk fresh when it arrived can go stale while it waits for the update.
                     if let Some(chunk) = source.next(Duration::from_millis(200))?
                         && source.hub().fresh_for_update(&chunk, self.version)

@@ -24,7 +24,7 @@ use serde::{Deserialize, Serialize};
 use crate::Device;
 use crate::encoding::Encoding;
 use crate::error::PolicyError;
-use crate::net::Actor;
+use crate::net::{Actor, flat_parameters};
 use crate::normalizer::ObsNormalizer;
 use crate::preset::Preset;
 
@@ -219,13 +219,20 @@ impl PolicyBlob {
         self.load_into(actor)
     }
 
-    /// Loads the weights into an existing actor, which must have the blob's shape.
+    /// Loads the weights into an existing actor, which must have the blob's shape; refuses
+    /// weights that are not all finite (a damaged or hostile blob), which would act NaN.
     pub fn load_into(&self, actor: Actor) -> Result<Actor, PolicyError> {
         let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(self.weights.clone()))
             .map_err(|e| PolicyError::Record(e.to_string()))?;
-        actor
+        let actor = actor
             .try_load_record(record)
-            .map_err(|e| PolicyError::Shape(e.to_string()))
+            .map_err(|e| PolicyError::Shape(e.to_string()))?;
+        if let Some(i) = flat_parameters(&actor).iter().position(|w| !w.is_finite()) {
+            return Err(PolicyError::Corrupt(format!(
+                "weight {i} of the actor is not finite"
+            )));
+        }
+        Ok(actor)
     }
 }
 
@@ -330,6 +337,30 @@ mod tests {
     }
 
     /// A blob whose header JSON is `header`, framed and checksummed as `encode` does.
+    #[test]
+    fn a_blob_with_a_non_finite_weight_does_not_load() {
+        struct Poison;
+        impl burn::module::ModuleMapper for Poison {
+            fn map_float<const D: usize>(
+                &mut self,
+                param: burn::module::Param<Tensor<D>>,
+            ) -> burn::module::Param<Tensor<D>> {
+                param.map(|t| t.add_scalar(f32::NAN))
+            }
+        }
+        let dev = Device::default();
+        let actor = Actor::new(&Preset::cpu(), 11, 2, 1, &dev).map(&mut Poison);
+        let bytes = PolicyBlob::new(&actor, header(Preset::cpu(), 1))
+            .unwrap()
+            .encode();
+        let blob = PolicyBlob::decode(&bytes).unwrap();
+        let err = blob.actor(&dev).unwrap_err();
+        assert!(
+            matches!(&err, PolicyError::Corrupt(m) if m.contains("not finite")),
+            "{err}"
+        );
+    }
+
     fn frame(header: &serde_json::Value, weights: &[u8]) -> Vec<u8> {
         let header = serde_json::to_vec(header).unwrap();
         let mut out = MAGIC.to_vec();

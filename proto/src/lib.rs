@@ -23,6 +23,14 @@ pub use wire::pb;
 /// Version of the message layout; receivers refuse other versions.
 pub const FORMAT_VERSION: u32 = 2;
 
+/// How often both ends of a gRPC connection ping an idle peer (HTTP/2 keepalive), and the
+/// TCP keepalive time: a peer gone behind a partition or a half-open socket is found within
+/// this plus [`KEEPALIVE_TIMEOUT`], not after the kernel's retransmission limit (≈ 15 min).
+pub const KEEPALIVE_INTERVAL: std::time::Duration = std::time::Duration::from_secs(10);
+
+/// How long a keepalive ping may go unanswered before the connection is closed.
+pub const KEEPALIVE_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(10);
+
 /// How an episode ended.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]

@@ -75,6 +75,9 @@ metrics! {
         "PPO minibatch steps skipped because their loss or gradient was not finite.";
     CHECKPOINT_FAILURES = "fuzzynav_checkpoint_failures_total", Counter,
         "Periodic checkpoints that could not be written (the run goes on from the last good one).";
+    /// Label: service.
+    HEALTH_SERVING = "fuzzynav_health_serving", Gauge,
+        "1 while the gRPC health service reports the service SERVING, 0 while NOT_SERVING (server: all of them).";
     ACTOR_RESTARTS = "fuzzynav_actor_restarts_total", Counter,
         "Local actor processes the supervisor restarted.";
     PPO_POLICY_LOSS = "fuzzynav_ppo_policy_loss", Gauge,
