@@ -236,6 +236,22 @@ fn a_routable_address_without_a_token_is_refused_unless_insecure() {
     assert!(err.contains("visible ASCII"), "{err}");
     let err = refused(&["serve", "--checkpoint", run, "--grpc", "[::]:0"]);
     assert!(err.contains("--insecure"), "{err}");
+    // TLS files that cannot be read are named before anything starts.
+    let err = refused(
+        &[
+            &train[..],
+            &[
+                "--token",
+                "t",
+                "--tls-cert",
+                "/nonexistent/cert.pem",
+                "--tls-key",
+                "k.pem",
+            ],
+        ]
+        .concat(),
+    );
+    assert!(err.contains("/nonexistent/cert.pem"), "{err}");
     // --insecure and a token contradict each other.
     let o = learner(&[&train[..], &["--insecure", "--token", "t"]].concat());
     assert_eq!(o.status.code(), Some(2));

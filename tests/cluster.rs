@@ -11,7 +11,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 mod common;
-use common::{Proc, free_port, scrape};
+use common::{Proc, certificates, free_port, scrape};
 
 const BIN: &str = env!("CARGO_BIN_EXE_fuzzynav-learner");
 
@@ -105,6 +105,14 @@ fn lag(e: &Exposition, transport: &str) -> f64 {
     value(
         e,
         &format!("fuzzynav_actors_policy_lag_max{{transport=\"{transport}\"}}"),
+    )
+}
+
+/// Chunks accepted over `transport`.
+fn received(e: &Exposition, transport: &str) -> f64 {
+    value(
+        e,
+        &format!("fuzzynav_rollouts_received_total{{transport=\"{transport}\"}}"),
     )
 }
 
@@ -213,9 +221,7 @@ fn shm_and_grpc_actors_train_one_policy_and_a_killed_actor_is_replaced() {
     // All three actors feed the same learner and collect with ever newer policies: while the
     // version advances, no actor of either transport falls more than a version behind.
     let first = wait_for(metrics, limit, "three actors with accepted chunks", |e| {
-        all_connected(e)
-            && value(e, "fuzzynav_rollouts_received_total{transport=\"shm\"}") > 0.0
-            && value(e, "fuzzynav_rollouts_received_total{transport=\"grpc\"}") > 0.0
+        all_connected(e) && received(e, "shm") > 0.0 && received(e, "grpc") > 0.0
     });
     let start_version = value(&first, "fuzzynav_policy_version");
     wait_for(
@@ -324,8 +330,7 @@ fn actors_find_a_restarted_learner_and_a_wrong_token_is_refused() {
     let _shm_actor = Proc(actor_cmd(grpc, "shm", Some("s3cret")).spawn().unwrap());
     let limit = Duration::from_secs(60);
     wait_for(m1, limit, "both actors' chunks", |e| {
-        value(e, "fuzzynav_rollouts_received_total{transport=\"grpc\"}") >= 2.0
-            && value(e, "fuzzynav_rollouts_received_total{transport=\"shm\"}") >= 2.0
+        received(e, "grpc") >= 2.0 && received(e, "shm") >= 2.0
     });
 
     // A wrong token: the actor stops at once and says why.
@@ -350,8 +355,8 @@ fn actors_find_a_restarted_learner_and_a_wrong_token_is_refused() {
         limit,
         "both actors to reconnect to the new learner, each under its own id",
         |e| {
-            value(e, "fuzzynav_rollouts_received_total{transport=\"grpc\"}") >= 2.0
-                && value(e, "fuzzynav_rollouts_received_total{transport=\"shm\"}") >= 2.0
+            received(e, "grpc") >= 2.0
+                && received(e, "shm") >= 2.0
                 && value(e, "fuzzynav_actors_connected{transport=\"grpc\"}") == 1.0
                 && value(e, "fuzzynav_actors_connected{transport=\"shm\"}") == 1.0
         },
@@ -369,7 +374,7 @@ fn the_next_learner_removes_what_a_killed_learner_left_in_shared_memory() {
         metrics,
         limit,
         "a shared-memory actor with accepted chunks",
-        |e| value(e, "fuzzynav_rollouts_received_total{transport=\"shm\"}") > 0.0,
+        |e| received(e, "shm") > 0.0,
     );
     let kids = children(pid);
     signal(pid, libc::SIGKILL);
@@ -390,7 +395,7 @@ fn the_next_learner_removes_what_a_killed_learner_left_in_shared_memory() {
     let (grpc, metrics) = (free_port(), free_port());
     let mut next = learner(&tmp.path().join("next"), grpc, metrics, 1, &[]);
     wait_for(metrics, limit, "the next learner's actor", |e| {
-        value(e, "fuzzynav_rollouts_received_total{transport=\"shm\"}") > 0.0
+        received(e, "shm") > 0.0
     });
     assert_eq!(shm_leftovers(pid), Vec::<String>::new());
     let next_pid = next.0.id();
@@ -752,4 +757,120 @@ fn the_token_guards_the_learner_service_and_with_guard_policy_the_policy_service
         let (status, _) = common::http_get(metrics, "/metrics").expect("/metrics answers");
         assert_eq!(status, 200, "/metrics is open");
     }
+}
+
+/// TLS with a CA generated here: a learner that asks for mutual TLS keeps training with its
+/// local actor (which dials a plaintext loopback listener), a remote actor with a client
+/// certificate joins over `https://` and delivers; a client without a certificate, one that
+/// does not trust the CA and one that speaks plaintext are all refused.
+#[test]
+fn over_mutual_tls_a_remote_actor_delivers_and_clients_without_a_certificate_are_refused() {
+    use tonic::transport::{Certificate, ClientTlsConfig, Identity};
+    let certs = tempfile::tempdir().unwrap();
+    let dir = certs.path();
+    certificates(dir, &["learner", "actor"]);
+    let run = tempfile::tempdir().unwrap();
+    let (grpc, metrics) = (free_port(), free_port());
+    let path = |f: &str| dir.join(f).to_str().unwrap().to_string();
+    let tls = [
+        "--tls-cert".to_string(),
+        path("learner.pem"),
+        "--tls-key".into(),
+        path("learner.key"),
+        "--tls-client-ca".into(),
+        path("ca.pem"),
+    ];
+    let tls: Vec<&str> = tls.iter().map(String::as_str).collect();
+    let _learner = learner(run.path(), grpc, metrics, 1, &tls);
+    let _remote = Proc(
+        Command::new(BIN)
+            .args(["actor", "--learner", &format!("https://localhost:{grpc}")])
+            .args(["--transport", "grpc", "--envs", "4", "--horizon", "32"])
+            .args(["--tls-ca", &path("ca.pem")])
+            .args([
+                "--tls-cert",
+                &path("actor.pem"),
+                "--tls-key",
+                &path("actor.key"),
+            ])
+            .env("RUST_LOG", "warn")
+            .env_remove("FUZZYNAV_TOKEN")
+            .stdout(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let limit = Duration::from_secs(60);
+    let first = wait_for(
+        metrics,
+        limit,
+        "chunks over TLS and over shared memory",
+        |e| received(e, "grpc") >= 2.0 && received(e, "shm") >= 2.0,
+    );
+    let version = value(&first, "fuzzynav_policy_version");
+    wait_for(metrics, limit, "training over TLS", |e| {
+        value(e, "fuzzynav_policy_version") >= version + 2.0
+    });
+
+    let runtime = tokio::runtime::Runtime::new().unwrap();
+    let ca = Certificate::from_pem(std::fs::read(dir.join("ca.pem")).unwrap());
+    let identity = |name: &str| {
+        Identity::from_pem(
+            std::fs::read(dir.join(format!("{name}.pem"))).unwrap(),
+            std::fs::read(dir.join(format!("{name}.key"))).unwrap(),
+        )
+    };
+    let register = |url: String, tls: Option<ClientTlsConfig>| {
+        runtime.block_on(async move {
+            let mut endpoint = tonic::transport::Endpoint::from_shared(url).unwrap();
+            if let Some(tls) = tls {
+                endpoint = endpoint.tls_config(tls).unwrap();
+            }
+            let channel = endpoint.connect().await.map_err(|e| format!("{e:?}"))?;
+            proto::pb::learner_client::LearnerClient::new(channel)
+                .register(proto::pb::RegisterRequest {
+                    format_version: proto::FORMAT_VERSION,
+                    name: "tls-probe".into(),
+                    env: Some(proto::pb::EnvConfig {
+                        env: 1,
+                        num_envs: 1,
+                        horizon: 8,
+                        seed: 1,
+                    }),
+                    previous_actor_id: None,
+                    transport: "grpc".into(),
+                })
+                .await
+                .map(|_| ())
+                .map_err(|s| format!("{s:?}"))
+        })
+    };
+    let https = format!("https://localhost:{grpc}");
+    let trusted = ClientTlsConfig::new().ca_certificate(ca.clone());
+    assert_eq!(
+        register(
+            https.clone(),
+            Some(trusted.clone().identity(identity("actor")))
+        ),
+        Ok(()),
+        "a client with a certificate the CA signed"
+    );
+    assert!(
+        register(https.clone(), Some(trusted)).is_err(),
+        "a client without a certificate"
+    );
+    let other_ca = tempfile::tempdir().unwrap();
+    certificates(other_ca.path(), &[]);
+    let untrusted = ClientTlsConfig::new()
+        .ca_certificate(Certificate::from_pem(
+            std::fs::read(other_ca.path().join("ca.pem")).unwrap(),
+        ))
+        .identity(identity("actor"));
+    assert!(
+        register(https, Some(untrusted)).is_err(),
+        "a client that does not trust the learner's CA"
+    );
+    assert!(
+        register(format!("http://127.0.0.1:{grpc}"), None).is_err(),
+        "plaintext"
+    );
 }

@@ -15,7 +15,7 @@ use tokio_stream::StreamExt;
 use tonic::transport::Channel;
 
 mod common;
-use common::{Proc, free_port};
+use common::{Proc, certificates, free_port};
 
 const BIN: &str = env!("CARGO_BIN_EXE_fuzzynav-learner");
 
@@ -27,14 +27,16 @@ fn blob(dir: &std::path::Path) -> (std::path::PathBuf, Vec<u8>) {
     (path, bytes)
 }
 
-/// Starts `learner serve` on a free port; returns it and its address.
-fn serve(blob: &std::path::Path, metrics: u16) -> (Proc, String) {
+/// Starts `learner serve` on a free port with `extra` flags; returns it and its address.
+fn serve(blob: &std::path::Path, metrics: u16, extra: &[&str]) -> (Proc, String) {
     let mut child = Command::new(BIN)
         .args(["serve", "--grpc", "127.0.0.1:0"])
         .args(["--metrics", &format!("127.0.0.1:{metrics}")])
         .arg("--checkpoint")
         .arg(blob)
+        .args(extra)
         .env("RUST_LOG", "warn")
+        .env_remove("FUZZYNAV_TOKEN")
         .stdout(Stdio::piped())
         .spawn()
         .unwrap();
@@ -68,7 +70,7 @@ async fn the_policy_service_answers_like_the_library_and_batches_under_load() {
     let dir = tempfile::tempdir().unwrap();
     let (path, bytes) = blob(dir.path());
     let metrics = free_port();
-    let (_server, addr) = serve(&path, metrics);
+    let (_server, addr) = serve(&path, metrics, &[]);
     let channel = Channel::from_shared(addr).unwrap().connect().await.unwrap();
 
     // Health and reflection: what standard tools ask first.
@@ -228,4 +230,55 @@ async fn the_policy_service_answers_like_the_library_and_batches_under_load() {
         batches < rows,
         "{batches} forward passes for {rows} requests: no batching"
     );
+}
+
+/// `learner serve` over TLS with a token: a caller that trusts the CA and sends the token is
+/// answered; without the token it gets UNAUTHENTICATED; plaintext gets nothing.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn over_tls_with_a_token_the_policy_answers_only_callers_with_the_token() {
+    use tonic::transport::{Certificate, ClientTlsConfig, Endpoint};
+    let dir = tempfile::tempdir().unwrap();
+    certificates(dir.path(), &["server"]);
+    let (path, _) = blob(dir.path());
+    let file = |f: &str| dir.path().join(f).to_str().unwrap().to_string();
+    let (cert, key) = (file("server.pem"), file("server.key"));
+    let tls = ["--tls-cert", &cert, "--tls-key", &key, "--token", "s3cret"];
+    let (_server, addr) = serve(&path, free_port(), &tls);
+    let port = addr.rsplit(':').next().unwrap();
+    let ca = Certificate::from_pem(std::fs::read(dir.path().join("ca.pem")).unwrap());
+    let channel = Endpoint::from_shared(format!("https://localhost:{port}"))
+        .unwrap()
+        .tls_config(ClientTlsConfig::new().ca_certificate(ca))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let act = || pb::ActRequest {
+        state: state(0),
+        robot_id: None,
+        sample: false,
+    };
+    let mut client = PolicyClient::new(channel);
+    let refused = client.act(act()).await.unwrap_err();
+    assert_eq!(refused.code(), tonic::Code::Unauthenticated);
+    let mut with_token = tonic::Request::new(act());
+    with_token
+        .metadata_mut()
+        .insert("authorization", "Bearer s3cret".parse().unwrap());
+    assert_eq!(
+        client
+            .act(with_token)
+            .await
+            .unwrap()
+            .into_inner()
+            .action
+            .len(),
+        2
+    );
+    let plaintext = Channel::from_shared(format!("http://127.0.0.1:{port}")).unwrap();
+    let answer = match plaintext.connect().await {
+        Ok(c) => PolicyClient::new(c).act(act()).await.map(|_| ()),
+        Err(e) => Err(tonic::Status::unavailable(e.to_string())),
+    };
+    assert!(answer.is_err(), "a plaintext call was answered");
 }

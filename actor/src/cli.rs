@@ -9,6 +9,7 @@
 //! in flight.
 
 use std::net::SocketAddr;
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -61,6 +62,18 @@ pub struct ActorArgs {
     /// Bearer token the learner requires (or set FUZZYNAV_TOKEN).
     #[arg(long, env = "FUZZYNAV_TOKEN", hide_env_values = true)]
     pub token: Option<String>,
+    /// Speak TLS to an `https://` learner, trusting this CA (PEM).
+    #[arg(long, value_name = "PEM")]
+    pub tls_ca: Option<PathBuf>,
+    /// The name the learner's certificate must carry (default: the host of --learner).
+    #[arg(long, value_name = "NAME", requires = "tls_ca")]
+    pub tls_domain: Option<String>,
+    /// For mutual TLS: this actor's certificate chain (PEM); needs --tls-key.
+    #[arg(long, value_name = "PEM", requires_all = ["tls_ca", "tls_key"])]
+    pub tls_cert: Option<PathBuf>,
+    /// The private key of --tls-cert (PEM).
+    #[arg(long, value_name = "PEM", requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
     /// A name for the learner's logs (default: host name and process id).
     #[arg(long)]
     pub name: Option<String>,
@@ -79,18 +92,41 @@ struct RunConfig {
     sim: SimConfig,
 }
 
-fn endpoint(addr: &str) -> Result<String> {
-    if addr.starts_with("https://") {
-        anyhow::bail!(
-            "--learner {addr}: this build does not speak TLS; dial a TLS-originating sidecar \
-             on loopback instead (docs/transports.md, Security)"
-        );
+fn endpoint(addr: &str, tls: bool) -> Result<String> {
+    match (addr.split_once("://"), tls) {
+        (Some(("https", _)), true) | (Some(("http", _)), false) => Ok(addr.to_string()),
+        (None, true) => Ok(format!("https://{addr}")),
+        (None, false) => Ok(format!("http://{addr}")),
+        (Some(("https", _)), false) => anyhow::bail!(
+            "--learner {addr}: TLS needs the CA that signed the learner's certificate \
+             (--tls-ca PEM)"
+        ),
+        (Some(("http", _)), true) => {
+            anyhow::bail!("--learner {addr}: with --tls-ca, dial https:// (or host:port)")
+        }
+        (Some((scheme, _)), _) => {
+            anyhow::bail!("--learner {addr}: the scheme is http or https, not {scheme}")
+        }
     }
-    Ok(if addr.starts_with("http://") {
-        addr.to_string()
-    } else {
-        format!("http://{addr}")
-    })
+}
+
+/// The TLS of the learner connection the flags ask for; an error names a file that cannot
+/// be read.
+fn client_tls(args: &ActorArgs) -> Result<Option<tonic::transport::ClientTlsConfig>> {
+    use tonic::transport::{Certificate, ClientTlsConfig, Identity};
+    let Some(ca) = &args.tls_ca else {
+        return Ok(None);
+    };
+    let read =
+        |p: &PathBuf| std::fs::read(p).with_context(|| format!("reading TLS file {}", p.display()));
+    let mut tls = ClientTlsConfig::new().ca_certificate(Certificate::from_pem(read(ca)?));
+    if let (Some(cert), Some(key)) = (&args.tls_cert, &args.tls_key) {
+        tls = tls.identity(Identity::from_pem(read(cert)?, read(key)?));
+    }
+    if let Some(domain) = &args.tls_domain {
+        tls = tls.domain_name(domain.clone());
+    }
+    Ok(Some(tls))
 }
 
 /// Describes the actor's metrics (HELP text) and serves them when asked to.
@@ -134,8 +170,9 @@ pub fn run(args: ActorArgs, stop: Arc<AtomicBool>) -> Result<()> {
         watch_parent(parent, stop.clone());
     }
     let env = EnvKind::from_number(args.env as u8)?;
+    let tls = client_tls(&args)?;
     let mut cfg = RemoteConfig::new(
-        endpoint(&args.learner)?,
+        endpoint(&args.learner, tls.is_some())?,
         pb::EnvConfig {
             env: args.env,
             num_envs: args.envs,
@@ -144,6 +181,7 @@ pub fn run(args: ActorArgs, stop: Arc<AtomicBool>) -> Result<()> {
         },
     );
     cfg.token = args.token.clone();
+    cfg.tls = tls;
     cfg.name = args
         .name
         .clone()
@@ -264,4 +302,21 @@ pub fn init_logging() {
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
         .try_init();
+}
+
+#[cfg(test)]
+mod tests {
+    use super::endpoint;
+
+    #[test]
+    fn the_learner_address_and_tls_must_agree() {
+        assert_eq!(endpoint("h:1", false).unwrap(), "http://h:1");
+        assert_eq!(endpoint("h:1", true).unwrap(), "https://h:1");
+        assert_eq!(endpoint("http://h:1", false).unwrap(), "http://h:1");
+        assert_eq!(endpoint("https://h:1", true).unwrap(), "https://h:1");
+        let no_ca = endpoint("https://h:1", false).unwrap_err().to_string();
+        assert!(no_ca.contains("--tls-ca"), "{no_ca}");
+        assert!(endpoint("http://h:1", true).is_err());
+        assert!(endpoint("ftp://h:1", false).is_err());
+    }
 }

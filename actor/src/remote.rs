@@ -48,6 +48,9 @@ pub struct RemoteConfig {
     pub endpoint: String,
     /// Bearer token, when the learner requires one.
     pub token: Option<String>,
+    /// TLS (rustls) for an `https://` endpoint: the CA to trust, and a client certificate
+    /// where the learner asks for mutual TLS.
+    pub tls: Option<tonic::transport::ClientTlsConfig>,
     /// A name for the learner's logs (host, pod).
     pub name: String,
     /// What this actor simulates.
@@ -68,6 +71,7 @@ impl RemoteConfig {
         Self {
             endpoint: endpoint.into(),
             token: None,
+            tls: None,
             name: String::new(),
             env,
             upload: true,
@@ -359,7 +363,11 @@ async fn session(
 ) -> Result<(), SessionError> {
     // Keepalive pings find a learner that vanished behind a partition or a half-open
     // socket in seconds, not after the kernel's retransmission limit (≈ 15 min).
-    let channel = Endpoint::from_shared(cfg.endpoint.clone())?
+    let mut endpoint = Endpoint::from_shared(cfg.endpoint.clone())?;
+    if let Some(tls) = &cfg.tls {
+        endpoint = endpoint.tls_config(tls.clone())?;
+    }
+    let channel = endpoint
         .connect_timeout(Duration::from_secs(2))
         .tcp_nodelay(true)
         .tcp_keepalive(Some(KEEPALIVE_INTERVAL))

@@ -328,6 +328,7 @@ fn end_to_end(
         grpc: "127.0.0.1:0".parse()?,
         token: None,
         guard_policy: false,
+        tls: None,
         actor_command,
         on_listening: None,
     };

@@ -112,6 +112,31 @@ struct BenchArgs {
     json: bool,
 }
 
+/// TLS on the gRPC server (PEM files).
+#[derive(Args)]
+struct TlsArgs {
+    /// Speak TLS with this certificate chain (PEM); needs --tls-key.
+    #[arg(long, value_name = "PEM", requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    /// The private key of --tls-cert (PEM).
+    #[arg(long, value_name = "PEM", requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
+    /// Mutual TLS: refuse, in the handshake, every client without a certificate this CA
+    /// signed (PEM). A routable --grpc then needs no token.
+    #[arg(long, value_name = "PEM", requires = "tls_cert")]
+    tls_client_ca: Option<PathBuf>,
+}
+
+impl TlsArgs {
+    fn server(&self) -> Option<crate::grpc::ServerTls> {
+        Some(crate::grpc::ServerTls {
+            cert: self.tls_cert.clone()?,
+            key: self.tls_key.clone()?,
+            client_ca: self.tls_client_ca.clone(),
+        })
+    }
+}
+
 #[derive(Args)]
 struct ServeArgs {
     /// A policy blob, or a run directory holding `policy.blob`.
@@ -127,6 +152,8 @@ struct ServeArgs {
     /// Serve a routable --grpc address without a token.
     #[arg(long, conflicts_with = "token")]
     insecure: bool,
+    #[command(flatten)]
+    tls: TlsArgs,
     /// Serve Prometheus metrics at ADDR/metrics.
     #[arg(long, value_name = "ADDR")]
     metrics: Option<std::net::SocketAddr>,
@@ -285,6 +312,8 @@ struct TrainArgs {
     /// run and feed it rollouts.
     #[arg(long, conflicts_with = "token")]
     insecure: bool,
+    #[command(flatten)]
+    tls: TlsArgs,
     /// Serve Prometheus metrics at ADDR/metrics.
     #[arg(long, value_name = "ADDR")]
     metrics: Option<std::net::SocketAddr>,
@@ -405,7 +434,13 @@ fn train(args: TrainArgs) -> Result<()> {
     let (mut trainer, dir) = start(&args)?;
     let cfg = trainer.config().clone();
     if cfg.transport != crate::LocalTransport::Inproc {
-        check_exposure(args.grpc, args.token.as_deref(), args.insecure, "the run")?;
+        check_exposure(
+            &args.grpc,
+            args.token.as_deref(),
+            args.insecure,
+            &args.tls,
+            "the run",
+        )?;
     }
     dir.create(&cfg)?;
     trainer.checkpoint_to(dir.checkpoint());
@@ -457,6 +492,7 @@ fn train(args: TrainArgs) -> Result<()> {
             grpc: args.grpc,
             token: args.token.clone(),
             guard_policy: args.guard_policy,
+            tls: args.tls.server(),
             actor_command: (
                 std::env::current_exe().context("locating the learner executable")?,
                 vec!["actor".into()],
@@ -598,14 +634,19 @@ fn bench(args: BenchArgs) -> Result<()> {
     Ok(())
 }
 
-/// Refuses to serve `what` on a routable `addr` without a token unless `insecure` (then
-/// warns), and refuses a token that cannot be one.
+/// Refuses to serve `what` on a routable `addr` without a token or mutual TLS unless
+/// `insecure` (then warns), and refuses a token that cannot be one or TLS files that cannot
+/// be read.
 fn check_exposure(
-    addr: std::net::SocketAddr,
+    addr: &std::net::SocketAddr,
     token: Option<&str>,
     insecure: bool,
+    tls: &TlsArgs,
     what: &str,
 ) -> Result<()> {
+    if let Some(tls) = tls.server() {
+        tls.load()?;
+    }
     if let Some(t) = token {
         anyhow::ensure!(
             !t.is_empty() && t.bytes().all(|b| b.is_ascii_graphic()),
@@ -613,7 +654,7 @@ fn check_exposure(
         );
         return Ok(());
     }
-    if addr.ip().is_loopback() {
+    if addr.ip().is_loopback() || tls.tls_client_ca.is_some() {
         return Ok(());
     }
     anyhow::ensure!(
@@ -631,9 +672,10 @@ fn serve(args: ServeArgs) -> Result<()> {
     use crate::policy_service::PolicyService;
     init_logging("info");
     check_exposure(
-        args.grpc,
+        &args.grpc,
         args.token.as_deref(),
         args.insecure,
+        &args.tls,
         "the policy",
     )?;
     if let Some(addr) = args.metrics {
@@ -656,6 +698,10 @@ fn serve(args: ServeArgs) -> Result<()> {
         .worker_threads(2)
         .enable_all()
         .build()?;
+    let mut server = match args.tls.server() {
+        Some(tls) => tls.server()?,
+        None => crate::grpc::server(),
+    };
     runtime.block_on(async move {
         let listener = tokio::net::TcpListener::bind(args.grpc)
             .await
@@ -668,7 +714,7 @@ fn serve(args: ServeArgs) -> Result<()> {
         );
         std::io::stdout().flush()?;
         let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
-        crate::grpc::server()
+        server
             .add_service(health)
             .add_service(reflection)
             .add_service(tonic::service::interceptor::InterceptedService::new(

@@ -50,6 +50,8 @@ pub struct ClusterOptions {
     pub token: Option<String>,
     /// Whether policy queries must carry the token too.
     pub guard_policy: bool,
+    /// TLS on `grpc` (local actors then use a plaintext loopback listener).
+    pub tls: Option<crate::grpc::ServerTls>,
     /// The program and leading arguments that start an actor process (`learner actor`).
     pub actor_command: (PathBuf, Vec<String>),
     /// Called with the bound gRPC address once actors can connect.
@@ -147,28 +149,50 @@ pub fn run(
         .block_on(tokio::net::TcpListener::bind(opts.grpc))
         .with_context(|| format!("binding the gRPC server to {}", opts.grpc))?;
     let addr = listener.local_addr()?;
-    let (shutdown, shutdown_rx) = tokio::sync::oneshot::channel::<()>();
+    let outer = match &opts.tls {
+        Some(tls) => tls.server()?,
+        None => crate::grpc::server(),
+    };
+    let (shutdown, _) = tokio::sync::watch::channel(false);
     let policy = PolicyService::start(cfg.seed).context("starting the policy service")?;
     let (health, reflection) =
         runtime.block_on(standard_services(vec![trainer.health(), policy.health()]))?;
-    let server = {
-        let svc = InterceptedService::new(
-            LearnerService::new(hub.clone()).into_server(),
-            token_interceptor(opts.token.clone()),
-        );
+    let learner_svc = InterceptedService::new(
+        LearnerService::new(hub.clone()).into_server(),
+        token_interceptor(opts.token.clone()),
+    );
+    let policy_svc = InterceptedService::new(
+        policy.clone().into_server(),
+        token_interceptor(opts.token.clone().filter(|_| opts.guard_policy)),
+    );
+    let serve = |mut builder: tonic::transport::Server, listener| {
+        let mut stop = shutdown.subscribe();
         runtime.spawn(
-            crate::grpc::server()
-                .add_service(svc)
-                .add_service(InterceptedService::new(
-                    policy.clone().into_server(),
-                    token_interceptor(opts.token.clone().filter(|_| opts.guard_policy)),
-                ))
-                .add_service(health)
-                .add_service(reflection)
-                .serve_with_incoming_shutdown(crate::grpc::incoming(listener), async {
-                    let _ = shutdown_rx.await;
+            builder
+                .add_service(learner_svc.clone())
+                .add_service(policy_svc.clone())
+                .add_service(health.clone())
+                .add_service(reflection.clone())
+                .serve_with_incoming_shutdown(crate::grpc::incoming(listener), async move {
+                    let _ = stop.wait_for(|stopped| *stopped).await;
                 }),
         )
+    };
+    let mut servers = vec![serve(outer, listener)];
+    // Local actors are children on this host: with TLS outside they dial a second, plaintext
+    // listener on loopback (same services, same token) and need no certificates.
+    let local = if opts.tls.is_some() {
+        let inner = runtime
+            .block_on(tokio::net::TcpListener::bind((
+                std::net::Ipv4Addr::LOCALHOST,
+                0,
+            )))
+            .context("binding the loopback listener of local actors")?;
+        let local = inner.local_addr()?;
+        servers.push(serve(crate::grpc::server(), inner));
+        local
+    } else {
+        loopback_for(addr)
     };
     {
         let hub = hub.clone();
@@ -186,7 +210,7 @@ pub fn run(
     if let Some(f) = &opts.on_listening {
         f(addr);
     }
-    let endpoint = format!("http://{}", loopback_for(addr));
+    let endpoint = format!("http://{local}");
     let transport = match cfg.transport {
         LocalTransport::Grpc => "grpc",
         _ => "shm",
@@ -245,8 +269,11 @@ pub fn run(
     if let Some(mut shm) = source.shm.take() {
         shm.shutdown();
     }
-    let _ = shutdown.send(());
-    let _ = runtime.block_on(async { tokio::time::timeout(Duration::from_secs(2), server).await });
+    let _ = shutdown.send(true);
+    for server in servers {
+        let _ =
+            runtime.block_on(async { tokio::time::timeout(Duration::from_secs(2), server).await });
+    }
     runtime.shutdown_timeout(Duration::from_secs(1));
     result
 }

@@ -72,6 +72,48 @@ pub fn server() -> tonic::transport::Server {
         .http2_max_header_list_size(MAX_HEADER_BYTES)
 }
 
+/// TLS for a server (rustls through tonic): its certificate chain and key, and, for mutual
+/// TLS, the CA whose certificates every client must present. PEM files.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ServerTls {
+    /// The server's certificate chain (PEM).
+    pub cert: std::path::PathBuf,
+    /// Its private key (PEM).
+    pub key: std::path::PathBuf,
+    /// With it, a client without a certificate this CA signed is refused in the handshake.
+    pub client_ca: Option<std::path::PathBuf>,
+}
+
+impl ServerTls {
+    /// Reads the files; an error names the file that cannot be read.
+    pub fn load(&self) -> anyhow::Result<tonic::transport::ServerTlsConfig> {
+        use anyhow::Context;
+        use tonic::transport::{Certificate, Identity, ServerTlsConfig};
+        let read = |p: &std::path::Path| {
+            std::fs::read(p).with_context(|| format!("reading TLS file {}", p.display()))
+        };
+        let mut tls = ServerTlsConfig::new()
+            .identity(Identity::from_pem(read(&self.cert)?, read(&self.key)?));
+        if let Some(ca) = &self.client_ca {
+            tls = tls.client_ca_root(Certificate::from_pem(read(ca)?));
+        }
+        Ok(tls)
+    }
+
+    /// [`server`] speaking TLS with this configuration; a certificate or key that rustls
+    /// cannot use is an error here, not at the first handshake.
+    pub fn server(&self) -> anyhow::Result<tonic::transport::Server> {
+        use anyhow::Context;
+        server().tls_config(self.load()?).with_context(|| {
+            format!(
+                "TLS with {} and {}",
+                self.cert.display(),
+                self.key.display()
+            )
+        })
+    }
+}
+
 /// Splits a policy into `PolicyChunk` pieces of at most [`POLICY_PIECE_BYTES`], each copied
 /// out of the blob only when the iterator reaches it.
 pub fn policy_pieces(update: &PolicyUpdate) -> impl Iterator<Item = pb::PolicyChunk> + '_ {
