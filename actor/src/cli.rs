@@ -110,6 +110,24 @@ fn endpoint(addr: &str, tls: bool) -> Result<String> {
     }
 }
 
+/// Refuses `envs × horizon` whose chunks no learner takes (each transport's limit is
+/// 16 MiB), before anything is simulated.
+fn check_chunk_size(envs: u32, horizon: u32) -> Result<()> {
+    use sim_core::{ACTION_DIM, STATE_DIM};
+    let steps = envs as usize * horizon as usize;
+    // Per step: state, action, log-prob and reward (f32), two flags (u8); per env: the last
+    // state. Truncations and episode reports come on top.
+    let bytes = steps * ((STATE_DIM + ACTION_DIM + 2) * 4 + 2) + envs as usize * STATE_DIM * 4;
+    anyhow::ensure!(
+        bytes <= proto::shm::MAX_ROLLOUT_FRAME_BYTES,
+        "--envs {envs} × --horizon {horizon}: one chunk would be at least {:.1} MiB, and a \
+         learner takes at most {} MiB; lower --envs or --horizon",
+        bytes as f64 / (1 << 20) as f64,
+        proto::shm::MAX_ROLLOUT_FRAME_BYTES >> 20
+    );
+    Ok(())
+}
+
 /// The TLS of the learner connection the flags ask for; an error names a file that cannot
 /// be read.
 fn client_tls(args: &ActorArgs) -> Result<Option<tonic::transport::ClientTlsConfig>> {
@@ -170,6 +188,7 @@ pub fn run(args: ActorArgs, stop: Arc<AtomicBool>) -> Result<()> {
         watch_parent(parent, stop.clone());
     }
     let env = EnvKind::from_number(args.env as u8)?;
+    check_chunk_size(args.envs, args.horizon)?;
     let tls = client_tls(&args)?;
     let mut cfg = RemoteConfig::new(
         endpoint(&args.learner, tls.is_some())?,
@@ -307,6 +326,19 @@ pub fn init_logging() {
 #[cfg(test)]
 mod tests {
     use super::endpoint;
+
+    #[test]
+    fn chunks_larger_than_a_learner_takes_are_refused_at_start() {
+        assert!(super::check_chunk_size(16, 64).is_ok());
+        assert!(super::check_chunk_size(64, 2048).is_ok());
+        let err = super::check_chunk_size(4096, 100_000)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("--envs 4096") && err.contains("16 MiB"),
+            "{err}"
+        );
+    }
 
     #[test]
     fn the_learner_address_and_tls_must_agree() {

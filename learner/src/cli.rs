@@ -461,6 +461,7 @@ fn train(args: TrainArgs) -> Result<()> {
             .progress_chars("=> "),
     );
     let mut updates = dir.append_updates()?;
+    let mut updates_failing = false;
     let quiet = args.quiet;
     let on_update = |p: &crate::Progress| {
         let msg = format!(
@@ -476,7 +477,20 @@ fn train(args: TrainArgs) -> Result<()> {
         if quiet && p.version.is_multiple_of(10) {
             eprintln!("episodes {}  {msg}", p.episodes);
         }
-        let _ = serde_json::to_writer(&mut updates, p).map(|_| updates.write_all(b"\n"));
+        // The log is for plots: a full disk must not end a run, but it must be said.
+        let mut line = serde_json::to_vec(p).expect("progress serialises");
+        line.push(b'\n');
+        match updates.write_all(&line) {
+            Err(e) if !updates_failing => {
+                tracing::warn!(error = %e, "cannot append to updates.jsonl; training goes on");
+                updates_failing = true;
+            }
+            Ok(()) if updates_failing => {
+                tracing::info!("updates.jsonl is written again");
+                updates_failing = false;
+            }
+            _ => {}
+        }
     };
     let summary = if cfg.transport == crate::LocalTransport::Inproc {
         trainer.run(&stop, on_update)?

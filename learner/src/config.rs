@@ -93,10 +93,7 @@ impl TrainConfig {
             self.episodes.is_some_and(|e| e > 0) || self.steps.is_some(),
             "set an episode or a step budget"
         );
-        anyhow::ensure!(
-            self.ppo.epochs >= 1 && self.ppo.minibatches >= 1,
-            "ppo.epochs and ppo.minibatches must be at least 1"
-        );
+        self.ppo.validate().map_err(anyhow::Error::msg)?;
         anyhow::ensure!(
             self.init_log_std.is_finite() && (-5.0..=2.0).contains(&self.init_log_std),
             "init_log_std must be in [-5, 2] (σ from 0.007 to 7.4 action units), not {}",
@@ -142,8 +139,14 @@ mod tests {
     #[test]
     fn each_bad_setting_is_refused_with_its_name() {
         type Spoil = fn(&mut TrainConfig);
-        let bad: [(&str, Spoil); 7] = [
+        let bad: [(&str, Spoil); 13] = [
             ("env", |c| c.env = 5),
+            ("ppo.learning_rate", |c| c.ppo.learning_rate = f64::NAN),
+            ("ppo.learning_rate", |c| c.ppo.learning_rate = 0.0),
+            ("ppo.gamma", |c| c.ppo.gamma = 1.5),
+            ("ppo.gae_lambda", |c| c.ppo.gae_lambda = -0.1),
+            ("ppo.ent_coef", |c| c.ppo.ent_coef = f32::INFINITY),
+            ("ppo.target_kl", |c| c.ppo.target_kl = Some(f64::NAN)),
             ("horizon", |c| c.horizon = 0),
             ("budget", |c| {
                 c.episodes = None;

@@ -53,6 +53,48 @@ pub struct PpoConfig {
     pub reward_clip: f32,
 }
 
+impl PpoConfig {
+    /// Refuses values PPO cannot train with — a NaN, a non-positive rate or clip, a
+    /// discount outside (0, 1] — naming the field (`ppo.<field>`).
+    pub fn validate(&self) -> Result<(), String> {
+        let positive = [
+            ("clip_eps", f64::from(self.clip_eps)),
+            ("learning_rate", self.learning_rate),
+            ("adam_eps", f64::from(self.adam_eps)),
+            ("max_grad_norm", self.max_grad_norm),
+            ("reward_clip", f64::from(self.reward_clip)),
+            ("target_kl", self.target_kl.unwrap_or(1.0)),
+        ];
+        let unit = [
+            ("gamma", f64::from(self.gamma), 0.0, false),
+            ("gae_lambda", f64::from(self.gae_lambda), 0.0, true),
+        ];
+        for (name, v) in positive {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(format!("ppo.{name} must be finite and positive, not {v}"));
+            }
+        }
+        for (name, v, lo, lo_included) in unit {
+            let above = if lo_included { v >= lo } else { v > lo };
+            if !(v.is_finite() && above && v <= 1.0) {
+                return Err(format!(
+                    "ppo.{name} must be in {}{lo}, 1], not {v}",
+                    if lo_included { "[" } else { "(" }
+                ));
+            }
+        }
+        for (name, v) in [("vf_coef", self.vf_coef), ("ent_coef", self.ent_coef)] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(format!("ppo.{name} must be finite and ≥ 0, not {v}"));
+            }
+        }
+        if self.epochs == 0 || self.minibatches == 0 {
+            return Err("ppo.epochs and ppo.minibatches must be at least 1".into());
+        }
+        Ok(())
+    }
+}
+
 impl Default for PpoConfig {
     fn default() -> Self {
         Self {

@@ -172,9 +172,14 @@ impl RolloutChunk {
         let len = n
             .checked_mul(h)
             .ok_or_else(|| ChunkError::Shape("num_envs × horizon overflows".into()))?;
+        let times = |count: usize, width: usize| {
+            count
+                .checked_mul(width)
+                .ok_or_else(|| ChunkError::Shape("the declared shape overflows".into()))
+        };
         let want = [
-            ("observations", self.observations.len(), len * d),
-            ("actions", self.actions.len(), len * a),
+            ("observations", self.observations.len(), times(len, d)?),
+            ("actions", self.actions.len(), times(len, a)?),
             ("log_probs", self.log_probs.len(), len),
             ("rewards", self.rewards.len(), len),
             ("terminated", self.terminated.len(), len),
@@ -182,9 +187,13 @@ impl RolloutChunk {
             (
                 "truncation_observations",
                 self.truncation_observations.len(),
-                self.truncation_index.len() * d,
+                times(self.truncation_index.len(), d)?,
             ),
-            ("last_observations", self.last_observations.len(), n * d),
+            (
+                "last_observations",
+                self.last_observations.len(),
+                times(n, d)?,
+            ),
         ];
         for (name, got, expected) in want {
             if got != expected {
@@ -318,6 +327,15 @@ mod tests {
     fn a_well_formed_chunk_validates() {
         chunk().validate().unwrap();
         assert_eq!(chunk().len(), 6);
+    }
+
+    #[test]
+    fn a_declared_shape_that_overflows_is_refused_not_a_panic() {
+        let mut c = chunk();
+        (c.num_envs, c.horizon, c.obs_dim) = (u32::MAX, 4, u32::MAX);
+        assert!(
+            matches!(c.validate().unwrap_err(), ChunkError::Shape(m) if m.contains("overflows"))
+        );
     }
 
     #[test]

@@ -58,10 +58,22 @@ pub enum FrameError {
     /// The body does not hold what its header says.
     #[error("frame body: {0}")]
     Decode(String),
+    /// Larger than a receiver takes.
+    #[error("frame of {got} bytes; at most {max} are taken")]
+    TooLarge {
+        /// The largest frame taken.
+        max: usize,
+        /// Bytes present.
+        got: usize,
+    },
     /// The chunk decoded but is not a valid chunk.
     #[error(transparent)]
     Chunk(#[from] ChunkError),
 }
+
+/// Largest rollout frame a receiver decodes (bytes), as gRPC's largest message: a bigger
+/// one is refused before anything is copied out of shared memory.
+pub const MAX_ROLLOUT_FRAME_BYTES: usize = 16 << 20;
 
 /// Length of the policy frame of a `blob_len`-byte blob (bytes).
 pub fn policy_frame_len(blob_len: usize) -> usize {
@@ -235,6 +247,12 @@ impl<'a> Reader<'a> {
 /// Checks a rollout frame's layout and decodes it; the chunk itself is validated where every
 /// chunk is, in the learner's ingest hub, whatever transport brought it.
 pub fn decode_rollout(bytes: &[u8]) -> Result<RolloutChunk, FrameError> {
+    if bytes.len() > MAX_ROLLOUT_FRAME_BYTES {
+        return Err(FrameError::TooLarge {
+            max: MAX_ROLLOUT_FRAME_BYTES,
+            got: bytes.len(),
+        });
+    }
     let mut r = Reader {
         bytes: body(FrameKind::Rollout, bytes)?,
     };
@@ -379,6 +397,15 @@ mod tests {
                 },
             ],
         }
+    }
+
+    #[test]
+    fn a_rollout_frame_larger_than_any_chunk_taken_is_refused_before_decoding() {
+        let huge = vec![0u8; MAX_ROLLOUT_FRAME_BYTES + 1];
+        assert!(matches!(
+            decode_rollout(&huge),
+            Err(FrameError::TooLarge { got, .. }) if got == MAX_ROLLOUT_FRAME_BYTES + 1
+        ));
     }
 
     #[test]
