@@ -1,7 +1,10 @@
 //! `learner train` and `learner eval` as a user runs them: real processes, a real run
-//! directory, bad input refused.
+//! directory, bad input refused, and the faults a run must survive — SIGKILL during a
+//! checkpoint save, a full disk.
 
 use std::process::Command;
+
+mod common;
 
 fn learner(args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_fuzzynav-learner"))
@@ -421,4 +424,179 @@ fn a_sweep_runs_its_trials_restarts_without_rerunning_them_and_summarizes() {
         "{t3}"
     );
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// SIGKILL at spread-out moments of a run that checkpoints after every (one-step) update —
+/// so that saving is most of what it does — until five
+/// kills have landed inside a save (between its writes, syncs and renames: `checkpoint.tmp`
+/// left behind, or no `checkpoint/`): every time, a checkpoint loads, its version never goes
+/// back, and `--resume` carries on from it.
+#[test]
+fn a_run_killed_at_any_point_of_a_checkpoint_save_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let config = dir.path().join("run.toml");
+    std::fs::write(
+        &config,
+        "env = 1\nsteps = 100000000\nactors = 1\nenvs_per_actor = 4\nhorizon = 16\n\
+         preset = \"16\"\ntransport = \"inproc\"\ncheckpoint_every = 1\n\
+         [ppo]\nepochs = 1\nminibatches = 1\n",
+    )
+    .unwrap();
+    let bin = env!("CARGO_BIN_EXE_fuzzynav-learner");
+    let checkpoint = run.join("checkpoint");
+    let mut loaded = 0;
+    let mut inside_a_save = 0;
+    let mut attempt = 0u64;
+    while inside_a_save < 5 {
+        assert!(
+            attempt < 300,
+            "{inside_a_save} of {attempt} kills landed inside a save"
+        );
+        // Delays (ms) spread over a save's few milliseconds and the update between two.
+        let delay = (attempt * 7) % 23;
+        let mut cmd = Command::new(bin);
+        cmd.arg("train").arg("--quiet").env("RUST_LOG", "error");
+        if attempt == 0 {
+            cmd.arg("--config").arg(&config).arg("--run-dir").arg(&run);
+        } else {
+            cmd.arg("--resume").arg(&run);
+        }
+        let mut child = cmd
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        // Let it save at least once past what it resumed from, then kill it mid-flight.
+        let start = std::time::Instant::now();
+        while learner::Checkpoint::load(&checkpoint).map_or(true, |c| c.state.version <= loaded) {
+            assert!(
+                start.elapsed() < std::time::Duration::from_secs(60),
+                "attempt {attempt}: no new checkpoint in 60 s"
+            );
+            assert!(
+                child.try_wait().unwrap().is_none(),
+                "attempt {attempt}: it exited"
+            );
+            std::thread::sleep(std::time::Duration::from_millis(5));
+        }
+        std::thread::sleep(std::time::Duration::from_millis(delay));
+        child.kill().unwrap();
+        child.wait().unwrap();
+        if run.join("checkpoint.tmp").exists() || !checkpoint.exists() {
+            inside_a_save += 1;
+        }
+        let ckpt = learner::Checkpoint::load(&checkpoint)
+            .unwrap_or_else(|e| panic!("attempt {attempt}: no checkpoint loads: {e}"));
+        assert!(
+            ckpt.state.version >= loaded,
+            "attempt {attempt}: version {} after {loaded}",
+            ckpt.state.version
+        );
+        loaded = ckpt.state.version;
+        attempt += 1;
+    }
+    println!("{inside_a_save} of {attempt} kills landed inside a save; last version {loaded}");
+}
+
+/// A tmpfs mounted for one test, unmounted (lazily, so a process still in it cannot keep it)
+/// when dropped — also when the test fails.
+struct Tmpfs(std::path::PathBuf);
+
+impl Tmpfs {
+    fn mount(dir: &std::path::Path, size: &str) -> Self {
+        std::fs::create_dir_all(dir).unwrap();
+        let out = Command::new("mount")
+            .args(["-t", "tmpfs", "-o", &format!("size={size}"), "tmpfs"])
+            .arg(dir)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "mounting a tmpfs (the test runs as root, as scripts/test does): {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        Self(dir.to_path_buf())
+    }
+}
+
+impl Drop for Tmpfs {
+    fn drop(&mut self) {
+        let _ = Command::new("umount").arg("-l").arg(&self.0).status();
+    }
+}
+
+/// A run whose disk fills up: periodic checkpoints fail, are counted, and training goes on
+/// with the last good checkpoint intact and loadable; once there is room again, checkpoints
+/// are written again.
+#[test]
+fn a_full_disk_during_checkpoints_neither_ends_the_run_nor_loses_the_last_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let disk = Tmpfs::mount(&dir.path().join("disk"), "8m");
+    let run = disk.0.join("run");
+    let config = dir.path().join("run.toml");
+    std::fs::write(
+        &config,
+        "env = 1\nsteps = 100000000\nactors = 1\nenvs_per_actor = 4\nhorizon = 16\n\
+         preset = \"16\"\ntransport = \"inproc\"\ncheckpoint_every = 1\n",
+    )
+    .unwrap();
+    let metrics = common::free_port();
+    let _learner = common::Proc(
+        Command::new(env!("CARGO_BIN_EXE_fuzzynav-learner"))
+            .args([
+                "train",
+                "--quiet",
+                "--metrics",
+                &format!("127.0.0.1:{metrics}"),
+            ])
+            .arg("--config")
+            .arg(&config)
+            .arg("--run-dir")
+            .arg(&run)
+            .env("RUST_LOG", "error")
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let checkpoint = run.join("checkpoint");
+    let metric = |name: &str| {
+        common::scrape(metrics).and_then(|t| {
+            t.lines()
+                .find_map(|l| l.strip_prefix(name)?.strip_prefix(' ')?.parse::<f64>().ok())
+        })
+    };
+    let wait = |what: &str, done: &dyn Fn() -> bool| {
+        let start = std::time::Instant::now();
+        while !done() {
+            assert!(
+                start.elapsed() < std::time::Duration::from_secs(60),
+                "{what}"
+            );
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        }
+    };
+    wait("a first checkpoint", &|| {
+        learner::Checkpoint::load(&checkpoint).is_ok()
+    });
+
+    // Fill the disk to the last byte.
+    let mut filler = std::fs::File::create(disk.0.join("filler")).unwrap();
+    let block = vec![7u8; 64 << 10];
+    while std::io::Write::write_all(&mut filler, &block).is_ok() {}
+    let _ = std::io::Write::write_all(&mut filler, &[7u8; 1]);
+    let version_full = metric("fuzzynav_policy_version").unwrap();
+    wait("failed checkpoints counted while training goes on", &|| {
+        metric("fuzzynav_checkpoint_failures_total").unwrap_or(0.0) >= 3.0
+            && metric("fuzzynav_policy_version").unwrap_or(0.0) >= version_full + 5.0
+    });
+    let kept = learner::Checkpoint::load(&checkpoint).expect("the last good checkpoint loads");
+
+    drop(filler);
+    std::fs::remove_file(disk.0.join("filler")).unwrap();
+    wait("checkpoints written again once there is room", &|| {
+        learner::Checkpoint::load(&checkpoint)
+            .is_ok_and(|c| c.state.version > kept.state.version + 2)
+    });
 }
