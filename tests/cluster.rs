@@ -684,8 +684,8 @@ fn the_token_guards_the_learner_service_and_with_guard_policy_the_policy_service
                 let mut policy = pb::policy_client::PolicyClient::new(channel.clone());
                 let env = pb::EnvConfig {
                     env: 1,
-                    num_envs: 1,
-                    horizon: 8,
+                    num_envs: 4,
+                    horizon: 32,
                     seed: 1,
                 };
                 let register = pb::RegisterRequest {
@@ -832,8 +832,8 @@ fn over_mutual_tls_a_remote_actor_delivers_and_clients_without_a_certificate_are
                     name: "tls-probe".into(),
                     env: Some(proto::pb::EnvConfig {
                         env: 1,
-                        num_envs: 1,
-                        horizon: 8,
+                        num_envs: 4,
+                        horizon: 32,
                         seed: 1,
                     }),
                     previous_actor_id: None,
@@ -872,5 +872,193 @@ fn over_mutual_tls_a_remote_actor_delivers_and_clients_without_a_certificate_are
     assert!(
         register(format!("http://127.0.0.1:{grpc}"), None).is_err(),
         "plaintext"
+    );
+}
+
+/// A network namespace with a veth link to this one, removed (with the link) when dropped —
+/// also when the test fails. The learner side is `HOST`, the namespace side `PEER`.
+struct Netns {
+    name: String,
+    host_link: String,
+}
+
+impl Netns {
+    const HOST: &str = "10.213.0.1";
+    const PEER: &str = "10.213.0.2";
+
+    fn new() -> Self {
+        let id = std::process::id() % 100_000;
+        let ns = Self {
+            name: format!("fzn{id}"),
+            host_link: format!("fzh{id}"),
+        };
+        let peer_link = format!("fzp{id}");
+        let ip = |args: &[&str]| {
+            let out = Command::new("ip").args(args).output().unwrap();
+            assert!(
+                out.status.success(),
+                "ip {args:?} (the test runs as root, as scripts/test does): {}",
+                String::from_utf8_lossy(&out.stderr)
+            );
+        };
+        let _ = Command::new("ip").args(["netns", "del", &ns.name]).output();
+        ip(&["netns", "add", &ns.name]);
+        ip(&[
+            "link",
+            "add",
+            &ns.host_link,
+            "type",
+            "veth",
+            "peer",
+            "name",
+            &peer_link,
+        ]);
+        ip(&["link", "set", &peer_link, "netns", &ns.name]);
+        ip(&[
+            "addr",
+            "add",
+            &format!("{}/30", Self::HOST),
+            "dev",
+            &ns.host_link,
+        ]);
+        ip(&["link", "set", &ns.host_link, "up"]);
+        for args in [
+            vec![
+                "addr",
+                "add",
+                &format!("{}/30", Self::PEER),
+                "dev",
+                &peer_link,
+            ],
+            vec!["link", "set", &peer_link, "up"],
+            vec!["link", "set", "lo", "up"],
+        ] {
+            ip(&[&["netns", "exec", &ns.name, "ip"], &args[..]].concat());
+        }
+        ns
+    }
+
+    /// Cuts (`false`) or restores (`true`) the link.
+    fn link(&self, up: bool) {
+        let state = if up { "up" } else { "down" };
+        let status = Command::new("ip")
+            .args(["link", "set", &self.host_link, state])
+            .status()
+            .unwrap();
+        assert!(status.success());
+    }
+
+    /// `program` run inside the namespace.
+    fn command(&self, program: &str) -> Command {
+        let mut cmd = Command::new("ip");
+        cmd.args(["netns", "exec", &self.name, program]);
+        cmd
+    }
+}
+
+impl Drop for Netns {
+    fn drop(&mut self) {
+        let _ = Command::new("ip")
+            .args(["link", "del", &self.host_link])
+            .output();
+        let _ = Command::new("ip")
+            .args(["netns", "del", &self.name])
+            .output();
+    }
+}
+
+/// A remote actor in its own network namespace, the link cut before it could register and
+/// again while it streams: it registers once the link is back, the learner forgets it during
+/// the cut (10 s of silence), and after the second repair it registers again and delivers —
+/// the only actor, so the policy advances only through it.
+#[test]
+fn a_partitioned_remote_actor_registers_and_delivers_once_the_link_is_back() {
+    let net = Netns::new();
+    let dir = tempfile::tempdir().unwrap();
+    let (grpc, metrics) = (free_port(), free_port());
+    let _learner = Proc(
+        Command::new(BIN)
+            .args(["train", "--env", "1", "--steps", "100000000", "--quiet"])
+            .args(["--actors", "0", "--transport", "grpc", "--token", "t0ken"])
+            .args(["--envs-per-actor", "4", "--horizon", "32"])
+            .args(["--grpc", &format!("{}:{grpc}", Netns::HOST)])
+            .args(["--metrics", &format!("127.0.0.1:{metrics}")])
+            .arg("--run-dir")
+            .arg(dir.path())
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    wait_for(metrics, Duration::from_secs(30), "the learner", |_| true);
+    net.link(false);
+    let _actor = Proc(
+        net.command(BIN)
+            .args(["actor", "--learner", &format!("{}:{grpc}", Netns::HOST)])
+            .args([
+                "--transport",
+                "grpc",
+                "--envs",
+                "4",
+                "--horizon",
+                "32",
+                "--token",
+                "t0ken",
+            ])
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    std::thread::sleep(Duration::from_secs(3));
+    let cut = parse(&scrape(metrics).unwrap());
+    assert_eq!(received(&cut, "grpc"), 0.0, "a chunk crossed a cut link");
+
+    let start = Instant::now();
+    net.link(true);
+    let joined = wait_for(
+        metrics,
+        Duration::from_secs(30),
+        "registration after the repair",
+        |e| received(e, "grpc") >= 2.0,
+    );
+    println!(
+        "registered and delivering {:.1} s after the first repair",
+        start.elapsed().as_secs_f64()
+    );
+
+    net.link(false);
+    let start = Instant::now();
+    let forgotten = wait_for(
+        metrics,
+        Duration::from_secs(40),
+        "the cut actor forgotten",
+        |e| value(e, "fuzzynav_actors_connected{transport=\"grpc\"}") == 0.0,
+    );
+    println!(
+        "forgotten {:.1} s into the second cut",
+        start.elapsed().as_secs_f64()
+    );
+    assert!(
+        value(&forgotten, "fuzzynav_policy_version") >= value(&joined, "fuzzynav_policy_version")
+    );
+
+    let start = Instant::now();
+    net.link(true);
+    let version = value(&forgotten, "fuzzynav_policy_version");
+    let chunks = received(&forgotten, "grpc");
+    wait_for(
+        metrics,
+        Duration::from_secs(40),
+        "delivery after the second repair",
+        |e| {
+            value(e, "fuzzynav_actors_connected{transport=\"grpc\"}") == 1.0
+                && received(e, "grpc") >= chunks + 2.0
+                && value(e, "fuzzynav_policy_version") > version
+        },
+    );
+    println!(
+        "delivering again {:.1} s after the second repair",
+        start.elapsed().as_secs_f64()
     );
 }

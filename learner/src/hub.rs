@@ -221,6 +221,10 @@ pub struct HubConfig {
     pub run_config_toml: String,
     /// The values a chunk may hold.
     pub limits: Limits,
+    /// In a synchronous run (`max_policy_lag` 0), the transitions of every chunk
+    /// (`envs_per_actor × horizon`): an actor collects one chunk per policy and waits, so a
+    /// smaller chunk would leave the learner waiting for a batch that never fills.
+    pub synchronous_chunk: Option<u64>,
 }
 
 impl HubConfig {
@@ -231,6 +235,8 @@ impl HubConfig {
             max_policy_lag: cfg.max_policy_lag,
             run_config_toml: toml::to_string(cfg)?,
             limits: Limits::of(&cfg.sim)?,
+            synchronous_chunk: (cfg.max_policy_lag == 0)
+                .then(|| (cfg.envs_per_actor * cfg.horizon) as u64),
         })
     }
 }
@@ -473,6 +479,16 @@ impl Hub {
             return Err(RegisterError::Invalid(format!(
                 "env must be 1–4 and num_envs, horizon positive (got env {}, {} envs, horizon {})",
                 env.env, env.num_envs, env.horizon
+            )));
+        }
+        if let Some(chunk) = self.cfg.synchronous_chunk
+            && u64::from(env.num_envs) * u64::from(env.horizon) != chunk
+        {
+            return Err(RegisterError::Invalid(format!(
+                "this run is synchronous (max_policy_lag 0) and trains on chunks of {chunk} \
+                 transitions (envs_per_actor × horizon), one per actor and policy; this actor's \
+                 are {} × {}: start it with --envs and --horizon of the run",
+                env.num_envs, env.horizon
             )));
         }
         let via = match req.transport.as_str() {
@@ -797,7 +813,7 @@ mod tests {
 
     #[test]
     fn in_process_actors_are_never_forgotten_and_remote_ones_are() {
-        let hub = hub(0);
+        let hub = hub(1);
         let reg = hub
             .register(pb::RegisterRequest {
                 format_version: FORMAT_VERSION,
@@ -887,7 +903,7 @@ mod tests {
 
     #[test]
     fn a_registration_flood_is_refused_after_the_burst_and_only_what_was_taken_is_stored() {
-        let hub = hub(0);
+        let hub = hub(1);
         let req = register_request("flood");
         let verdicts: Vec<_> = (0..1000).map(|_| hub.register(req.clone())).collect();
         let taken = verdicts.iter().filter(|v| v.is_ok()).count();
@@ -901,8 +917,26 @@ mod tests {
     }
 
     #[test]
+    fn a_synchronous_run_refuses_actors_whose_chunks_are_not_its_own() {
+        let (synchronous, asynchronous) = (hub(0), hub(1));
+        let err = synchronous.register(register_request("small")).unwrap_err();
+        assert!(
+            matches!(&err, RegisterError::Invalid(m) if m.contains("synchronous")),
+            "{err}"
+        );
+        let mut fits = register_request("fits");
+        let env = fits.env.as_mut().unwrap();
+        (env.num_envs, env.horizon) = (16, 64);
+        assert!(synchronous.register(fits).is_ok());
+        assert!(asynchronous.register(register_request("small")).is_ok());
+    }
+
+    #[test]
     fn the_last_actor_id_is_handed_out_once() {
-        let cfg = crate::TrainConfig::default();
+        let cfg = crate::TrainConfig {
+            max_policy_lag: 1,
+            ..crate::TrainConfig::default()
+        };
         let hub = Hub::new(HubConfig::for_run(&cfg, u32::MAX).unwrap());
         let req = register_request("last");
         assert_eq!(hub.register(req.clone()).unwrap().actor_id, u32::MAX);
