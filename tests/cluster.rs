@@ -211,6 +211,7 @@ const METRICS: [&str; 21] = [
 
 #[test]
 fn shm_and_grpc_actors_train_one_policy_and_a_killed_actor_is_replaced() {
+    let _learners = beside_other_learners();
     let dir = tempfile::tempdir().unwrap();
     let (grpc, metrics) = (free_port(), free_port());
     let mut learner = learner(dir.path(), grpc, metrics, 2, &[]);
@@ -322,6 +323,7 @@ fn shm_and_grpc_actors_train_one_policy_and_a_killed_actor_is_replaced() {
 
 #[test]
 fn actors_find_a_restarted_learner_and_a_wrong_token_is_refused() {
+    let _learners = beside_other_learners();
     let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
     let (grpc, m1, m2) = (free_port(), free_port(), free_port());
     let token = ["--token", "s3cret", "--transport", "grpc"];
@@ -365,6 +367,7 @@ fn actors_find_a_restarted_learner_and_a_wrong_token_is_refused() {
 
 #[test]
 fn the_next_learner_removes_what_a_killed_learner_left_in_shared_memory() {
+    let _alone = without_other_learners();
     let tmp = tempfile::tempdir().unwrap();
     let limit = Duration::from_secs(60);
     let (grpc, metrics) = (free_port(), free_port());
@@ -402,6 +405,19 @@ fn the_next_learner_removes_what_a_killed_learner_left_in_shared_memory() {
     signal(next_pid, libc::SIGINT);
     assert!(next.0.wait().unwrap().success());
     assert_eq!(shm_leftovers(next_pid), Vec::<String>::new());
+}
+
+/// Every learner removes at start what dead learners left in shared memory, so a test that
+/// looks at what a killed learner left must not run beside tests that start learners: they
+/// share this lock, it takes it alone.
+static LEARNERS: std::sync::RwLock<()> = std::sync::RwLock::new(());
+
+fn beside_other_learners() -> std::sync::RwLockReadGuard<'static, ()> {
+    LEARNERS.read().unwrap_or_else(|e| e.into_inner())
+}
+
+fn without_other_learners() -> std::sync::RwLockWriteGuard<'static, ()> {
+    LEARNERS.write().unwrap_or_else(|e| e.into_inner())
 }
 
 /// The resident memory of process `pid` (KiB).
@@ -460,8 +476,8 @@ async fn hostile_streams(
         let (response, mut send) = connection
             .send_request(grpc_headers(addr, method, token), false)
             .unwrap();
-        send.send_data(bytes::Bytes::copy_from_slice(body), end)
-            .unwrap();
+        // A refused stream may be closed before its body goes out: its answer says so.
+        let _ = send.send_data(bytes::Bytes::copy_from_slice(body), end);
         match tokio::time::timeout(Duration::from_secs(5), response).await {
             Ok(Ok(r)) if r.headers().get("grpc-status").is_some_and(|s| s == "8") => refused += 1,
             Ok(Ok(r)) => {
@@ -482,6 +498,7 @@ async fn hostile_streams(
 /// measurement; once the streams close, training goes on.
 #[test]
 fn hostile_clients_neither_stop_nor_exhaust_a_training_learner() {
+    let _learners = beside_other_learners();
     use proto::pb::learner_client::LearnerClient;
     use tonic_health::pb::health_check_response::ServingStatus;
     let dir = tempfile::tempdir().unwrap();
@@ -641,6 +658,7 @@ fn code<T>(answer: Result<tonic::Response<T>, tonic::Status>) -> tonic::Code {
 /// open unless `--guard-policy`; health and `/metrics` are always open.
 #[test]
 fn the_token_guards_the_learner_service_and_with_guard_policy_the_policy_service() {
+    let _learners = beside_other_learners();
     use proto::pb;
     use tonic::Code;
     let token = "t0ken";
@@ -765,6 +783,7 @@ fn the_token_guards_the_learner_service_and_with_guard_policy_the_policy_service
 /// does not trust the CA and one that speaks plaintext are all refused.
 #[test]
 fn over_mutual_tls_a_remote_actor_delivers_and_clients_without_a_certificate_are_refused() {
+    let _learners = beside_other_learners();
     use tonic::transport::{Certificate, ClientTlsConfig, Identity};
     let certs = tempfile::tempdir().unwrap();
     let dir = certs.path();
@@ -973,6 +992,7 @@ impl Drop for Netns {
 /// the only actor, so the policy advances only through it.
 #[test]
 fn a_partitioned_remote_actor_registers_and_delivers_once_the_link_is_back() {
+    let _learners = beside_other_learners();
     let net = Netns::new();
     let dir = tempfile::tempdir().unwrap();
     let (grpc, metrics) = (free_port(), free_port());

@@ -6,10 +6,10 @@
 //!
 //! | test | what |
 //! | --- | --- |
-//! | `cli` | every `learner` command as a user types it, sweeps with restarts and resumes |
-//! | `cluster` | shared-memory and gRPC actor processes training one policy, an actor killed and replaced, a learner restarted under its actors, `/metrics` |
-//! | `grpc` | the `Learner` service over a socket: registration, policies, every reject reason |
-//! | `policy_service` | `learner serve` answering `Act`/`ActBatch`, health and reflection |
+//! | `cli` | every `learner` command as a user types it, sweeps with restarts and resumes, a routable address without a token refused, SIGKILL during checkpoint saves, a full disk (tmpfs) |
+//! | `cluster` | shared-memory and gRPC actor processes training one policy, an actor killed and replaced, a learner restarted under its actors, `/metrics`, hostile raw-HTTP/2 clients, which endpoints the token guards, mutual TLS, a partitioned actor (network namespace) |
+//! | `grpc` | the `Learner` service over a socket: registration, policies, every reject reason, one actor per upload stream |
+//! | `policy_service` | `learner serve` answering `Act`/`ActBatch`, health and reflection, TLS with a token |
 //! | `deploy` | Prometheus, its rules, the dashboards' queries, compose and Kubernetes files |
 //! | `shared_build` | `cargo run -p learner` and the test build share one build of burn |
 //!
