@@ -547,23 +547,7 @@ fn hostile_clients_neither_stop_nor_exhaust_a_training_learner() {
             .await
             .unwrap();
         let mut client = LearnerClient::new(channel);
-        let register = |name: String| {
-            request(
-                proto::pb::RegisterRequest {
-                    format_version: proto::FORMAT_VERSION,
-                    name,
-                    env: Some(proto::pb::EnvConfig {
-                        env: 1,
-                        num_envs: 4,
-                        horizon: 32,
-                        seed: 1,
-                    }),
-                    previous_actor_id: None,
-                    transport: "grpc".into(),
-                },
-                Some(token),
-            )
-        };
+        let register = |name: String| request(register_request(&name), Some(token));
         let mut flood = Vec::new();
         let start = Instant::now();
         for i in 0..500 {
@@ -638,6 +622,22 @@ fn hostile_clients_neither_stop_nor_exhaust_a_training_learner() {
     });
 }
 
+/// A gRPC actor's registration with the shape of the runs `learner` starts (Env 1, 4 × 32).
+fn register_request(name: &str) -> proto::pb::RegisterRequest {
+    proto::pb::RegisterRequest {
+        format_version: proto::FORMAT_VERSION,
+        name: name.into(),
+        env: Some(proto::pb::EnvConfig {
+            env: 1,
+            num_envs: 4,
+            horizon: 32,
+            seed: 1,
+        }),
+        previous_actor_id: None,
+        transport: "grpc".into(),
+    }
+}
+
 /// `msg` with `authorization: Bearer <token>` when there is a token.
 fn request<T>(msg: T, token: Option<&str>) -> tonic::Request<T> {
     let mut r = tonic::Request::new(msg);
@@ -700,19 +700,7 @@ fn the_token_guards_the_learner_service_and_with_guard_policy_the_policy_service
                 let t = authed.then_some(token);
                 let mut learner = pb::learner_client::LearnerClient::new(channel.clone());
                 let mut policy = pb::policy_client::PolicyClient::new(channel.clone());
-                let env = pb::EnvConfig {
-                    env: 1,
-                    num_envs: 4,
-                    horizon: 32,
-                    seed: 1,
-                };
-                let register = pb::RegisterRequest {
-                    format_version: proto::FORMAT_VERSION,
-                    name: "probe".into(),
-                    env: Some(env),
-                    previous_actor_id: None,
-                    transport: "grpc".into(),
-                };
+                let register = register_request("probe");
                 let state = vec![0.5; 11];
                 let no_chunks = tokio_stream::iter(Vec::<pb::RolloutChunk>::new());
                 let act = pb::ActRequest {
@@ -846,18 +834,7 @@ fn over_mutual_tls_a_remote_actor_delivers_and_clients_without_a_certificate_are
             }
             let channel = endpoint.connect().await.map_err(|e| format!("{e:?}"))?;
             proto::pb::learner_client::LearnerClient::new(channel)
-                .register(proto::pb::RegisterRequest {
-                    format_version: proto::FORMAT_VERSION,
-                    name: "tls-probe".into(),
-                    env: Some(proto::pb::EnvConfig {
-                        env: 1,
-                        num_envs: 4,
-                        horizon: 32,
-                        seed: 1,
-                    }),
-                    previous_actor_id: None,
-                    transport: "grpc".into(),
-                })
+                .register(register_request("tls-probe"))
                 .await
                 .map(|_| ())
                 .map_err(|s| format!("{s:?}"))

@@ -32,6 +32,22 @@ async fn serve(hub: Arc<Hub>) -> String {
     format!("http://{addr}")
 }
 
+/// A gRPC actor's registration for the Env-4 run of [`env4_hub`], 2 × 2 per chunk.
+fn register(name: &str) -> pb::RegisterRequest {
+    pb::RegisterRequest {
+        format_version: FORMAT_VERSION,
+        name: name.into(),
+        env: Some(pb::EnvConfig {
+            env: 4,
+            num_envs: 2,
+            horizon: 2,
+            seed: 1,
+        }),
+        previous_actor_id: None,
+        transport: "grpc".into(),
+    }
+}
+
 fn authed<T>(msg: T) -> tonic::Request<T> {
     let mut req = tonic::Request::new(msg);
     req.metadata_mut()
@@ -117,20 +133,9 @@ async fn the_learner_service_registers_streams_policies_and_validates_chunks() {
     );
 
     // Register: ids after the local actors, the run config and the policy version.
-    let env = pb::EnvConfig {
-        env: 4,
-        num_envs: 2,
-        horizon: 2,
-        seed: 1,
-    };
+    let env = register("test").env;
     let reg = client
-        .register(authed(pb::RegisterRequest {
-            format_version: FORMAT_VERSION,
-            name: "test".into(),
-            env: Some(env),
-            previous_actor_id: None,
-            transport: "grpc".into(),
-        }))
+        .register(authed(register("test")))
         .await
         .unwrap()
         .into_inner();
@@ -141,7 +146,7 @@ async fn the_learner_service_registers_streams_policies_and_validates_chunks() {
     let bad = client
         .register(authed(pb::RegisterRequest {
             format_version: FORMAT_VERSION + 1,
-            env: Some(env),
+            env,
             ..Default::default()
         }))
         .await
@@ -275,13 +280,7 @@ async fn the_learner_service_registers_streams_policies_and_validates_chunks() {
         .await
         .unwrap();
     let newcomer = other
-        .register(authed(pb::RegisterRequest {
-            format_version: FORMAT_VERSION,
-            name: "newcomer".into(),
-            env: Some(env),
-            previous_actor_id: None,
-            transport: "grpc".into(),
-        }))
+        .register(authed(register("newcomer")))
         .await
         .unwrap()
         .into_inner();

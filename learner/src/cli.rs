@@ -137,6 +137,52 @@ impl TlsArgs {
     }
 }
 
+/// Who may call a gRPC server: its token, TLS, and whether a routable address may go without.
+#[derive(Args)]
+struct AccessArgs {
+    /// Refuse every guarded call (`train`: the actors' `Learner` calls, and policy queries
+    /// with --guard-policy; `serve`: policy queries) without `authorization: Bearer TOKEN`
+    /// (or set FUZZYNAV_TOKEN). Required when --grpc is not a loopback address, unless
+    /// --tls-client-ca or --insecure.
+    #[arg(long, env = "FUZZYNAV_TOKEN", hide_env_values = true)]
+    token: Option<String>,
+    /// Serve a routable --grpc address without a token: anyone who reaches it can use it
+    /// (join the run and feed it rollouts, for `train`).
+    #[arg(long, conflicts_with = "token")]
+    insecure: bool,
+    #[command(flatten)]
+    tls: TlsArgs,
+}
+
+impl AccessArgs {
+    /// Refuses to serve `what` on a routable `addr` without a token or mutual TLS unless
+    /// --insecure (then warns), and refuses a token that cannot be one or TLS files that
+    /// cannot be read.
+    fn check(&self, addr: &std::net::SocketAddr, what: &str) -> Result<()> {
+        if let Some(tls) = self.tls.server() {
+            tls.load()?;
+        }
+        if let Some(t) = &self.token {
+            anyhow::ensure!(
+                !t.is_empty() && t.bytes().all(|b| b.is_ascii_graphic()),
+                "--token / FUZZYNAV_TOKEN: a token is one or more visible ASCII characters"
+            );
+            return Ok(());
+        }
+        if addr.ip().is_loopback() || self.tls.tls_client_ca.is_some() {
+            return Ok(());
+        }
+        anyhow::ensure!(
+            self.insecure,
+            "--grpc {addr} is reachable from other hosts, and without a token anyone who \
+             reaches it can use {what}: set --token (or FUZZYNAV_TOKEN), listen on loopback, \
+             or pass --insecure to serve it open"
+        );
+        tracing::warn!(%addr, "serving {what} on a routable address without a token (--insecure)");
+        Ok(())
+    }
+}
+
 #[derive(Args)]
 struct ServeArgs {
     /// A policy blob, or a run directory holding `policy.blob`.
@@ -145,15 +191,8 @@ struct ServeArgs {
     /// Where to listen (loopback unless told otherwise; port 0: any free port).
     #[arg(long, value_name = "ADDR", default_value = "127.0.0.1:50052")]
     grpc: std::net::SocketAddr,
-    /// Refuse every policy query without `authorization: Bearer TOKEN` (or set
-    /// FUZZYNAV_TOKEN). Required when --grpc is not a loopback address, unless --insecure.
-    #[arg(long, env = "FUZZYNAV_TOKEN", hide_env_values = true)]
-    token: Option<String>,
-    /// Serve a routable --grpc address without a token.
-    #[arg(long, conflicts_with = "token")]
-    insecure: bool,
     #[command(flatten)]
-    tls: TlsArgs,
+    access: AccessArgs,
     /// Serve Prometheus metrics at ADDR/metrics.
     #[arg(long, value_name = "ADDR")]
     metrics: Option<std::net::SocketAddr>,
@@ -301,19 +340,11 @@ struct TrainArgs {
     /// address (e.g. 0.0.0.0:50051) to let actors on other hosts join.
     #[arg(long, value_name = "ADDR", default_value = "127.0.0.1:0")]
     grpc: std::net::SocketAddr,
-    /// Refuse every actor call without `authorization: Bearer TOKEN` (or set FUZZYNAV_TOKEN).
-    /// Required when --grpc is not a loopback address, unless --insecure.
-    #[arg(long, env = "FUZZYNAV_TOKEN", hide_env_values = true)]
-    token: Option<String>,
+    #[command(flatten)]
+    access: AccessArgs,
     /// Require the token for policy queries (`fuzzynav.v1.Policy`) too.
     #[arg(long, requires = "token")]
     guard_policy: bool,
-    /// Serve a routable --grpc address without a token: anyone who reaches it can join the
-    /// run and feed it rollouts.
-    #[arg(long, conflicts_with = "token")]
-    insecure: bool,
-    #[command(flatten)]
-    tls: TlsArgs,
     /// Serve Prometheus metrics at ADDR/metrics.
     #[arg(long, value_name = "ADDR")]
     metrics: Option<std::net::SocketAddr>,
@@ -434,13 +465,7 @@ fn train(args: TrainArgs) -> Result<()> {
     let (mut trainer, dir) = start(&args)?;
     let cfg = trainer.config().clone();
     if cfg.transport != crate::LocalTransport::Inproc {
-        check_exposure(
-            &args.grpc,
-            args.token.as_deref(),
-            args.insecure,
-            &args.tls,
-            "the run",
-        )?;
+        args.access.check(&args.grpc, "the run")?;
     }
     dir.create(&cfg)?;
     trainer.checkpoint_to(dir.checkpoint());
@@ -504,9 +529,9 @@ fn train(args: TrainArgs) -> Result<()> {
         };
         let opts = crate::cluster::ClusterOptions {
             grpc: args.grpc,
-            token: args.token.clone(),
+            token: args.access.token.clone(),
             guard_policy: args.guard_policy,
-            tls: args.tls.server(),
+            tls: args.access.tls.server(),
             actor_command: (
                 std::env::current_exe().context("locating the learner executable")?,
                 vec!["actor".into()],
@@ -648,50 +673,11 @@ fn bench(args: BenchArgs) -> Result<()> {
     Ok(())
 }
 
-/// Refuses to serve `what` on a routable `addr` without a token or mutual TLS unless
-/// `insecure` (then warns), and refuses a token that cannot be one or TLS files that cannot
-/// be read.
-fn check_exposure(
-    addr: &std::net::SocketAddr,
-    token: Option<&str>,
-    insecure: bool,
-    tls: &TlsArgs,
-    what: &str,
-) -> Result<()> {
-    if let Some(tls) = tls.server() {
-        tls.load()?;
-    }
-    if let Some(t) = token {
-        anyhow::ensure!(
-            !t.is_empty() && t.bytes().all(|b| b.is_ascii_graphic()),
-            "--token / FUZZYNAV_TOKEN: a token is one or more visible ASCII characters"
-        );
-        return Ok(());
-    }
-    if addr.ip().is_loopback() || tls.tls_client_ca.is_some() {
-        return Ok(());
-    }
-    anyhow::ensure!(
-        insecure,
-        "--grpc {addr} is reachable from other hosts, and without a token anyone who reaches \
-         it can use {what}: set --token (or FUZZYNAV_TOKEN), listen on loopback, or pass \
-         --insecure to serve it open"
-    );
-    tracing::warn!(%addr, "serving {what} on a routable address without a token (--insecure)");
-    Ok(())
-}
-
 fn serve(args: ServeArgs) -> Result<()> {
     use crate::health::standard_services;
     use crate::policy_service::PolicyService;
     init_logging("info");
-    check_exposure(
-        &args.grpc,
-        args.token.as_deref(),
-        args.insecure,
-        &args.tls,
-        "the policy",
-    )?;
+    args.access.check(&args.grpc, "the policy")?;
     if let Some(addr) = args.metrics {
         crate::metrics::install(addr).with_context(|| format!("serving metrics on {addr}"))?;
     }
@@ -712,10 +698,7 @@ fn serve(args: ServeArgs) -> Result<()> {
         .worker_threads(2)
         .enable_all()
         .build()?;
-    let mut server = match args.tls.server() {
-        Some(tls) => tls.server()?,
-        None => crate::grpc::server(),
-    };
+    let mut server = crate::grpc::server_for(args.access.tls.server().as_ref())?;
     runtime.block_on(async move {
         let listener = tokio::net::TcpListener::bind(args.grpc)
             .await
@@ -733,7 +716,7 @@ fn serve(args: ServeArgs) -> Result<()> {
             .add_service(reflection)
             .add_service(tonic::service::interceptor::InterceptedService::new(
                 svc.into_server(),
-                crate::grpc::token_interceptor(args.token.clone()),
+                crate::grpc::token_interceptor(args.access.token.clone()),
             ))
             .serve_with_incoming_shutdown(crate::grpc::incoming(listener), async move {
                 tokio::select! {

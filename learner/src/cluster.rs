@@ -149,10 +149,7 @@ pub fn run(
         .block_on(tokio::net::TcpListener::bind(opts.grpc))
         .with_context(|| format!("binding the gRPC server to {}", opts.grpc))?;
     let addr = listener.local_addr()?;
-    let outer = match &opts.tls {
-        Some(tls) => tls.server()?,
-        None => crate::grpc::server(),
-    };
+    let outer = crate::grpc::server_for(opts.tls.as_ref())?;
     let (shutdown, _) = tokio::sync::watch::channel(false);
     let policy = PolicyService::start(cfg.seed).context("starting the policy service")?;
     let (health, reflection) =

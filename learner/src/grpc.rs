@@ -99,19 +99,18 @@ impl ServerTls {
         }
         Ok(tls)
     }
+}
 
-    /// [`server`] speaking TLS with this configuration; a certificate or key that rustls
-    /// cannot use is an error here, not at the first handshake.
-    pub fn server(&self) -> anyhow::Result<tonic::transport::Server> {
-        use anyhow::Context;
-        server().tls_config(self.load()?).with_context(|| {
-            format!(
-                "TLS with {} and {}",
-                self.cert.display(),
-                self.key.display()
-            )
-        })
-    }
+/// [`server`], speaking TLS when `tls` is given; a certificate or key that rustls cannot use
+/// is an error here, not at the first handshake.
+pub fn server_for(tls: Option<&ServerTls>) -> anyhow::Result<tonic::transport::Server> {
+    use anyhow::Context;
+    let Some(tls) = tls else {
+        return Ok(server());
+    };
+    server()
+        .tls_config(tls.load()?)
+        .with_context(|| format!("TLS with {} and {}", tls.cert.display(), tls.key.display()))
 }
 
 /// Splits a policy into `PolicyChunk` pieces of at most [`POLICY_PIECE_BYTES`], each copied

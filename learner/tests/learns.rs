@@ -30,6 +30,21 @@ fn short_task() -> SimConfig {
     sim
 }
 
+/// The trainer's current policy, loaded as a robot would, and an Env-1 world of `sim` to
+/// drive it in.
+fn trained_policy_in_env1(trainer: &Trainer, sim: &SimConfig) -> (LoadedPolicy, World) {
+    let policy = LoadedPolicy::from_blob(
+        &trainer.policy_blob(),
+        STATE_DIM,
+        ACTION_DIM,
+        &Device::default(),
+    )
+    .unwrap();
+    let rewards = Arc::new(RewardModel::new(sim.reward.clone()).unwrap());
+    let world = World::new(Arc::new(sim.world.clone()), rewards, EnvKind::Env1, 1).unwrap();
+    (policy, world)
+}
+
 fn arrivals(
     world: &mut World,
     episodes: usize,
@@ -74,16 +89,8 @@ fn ppo_beats_random_on_a_short_task() {
     let summary = trainer.run(&AtomicBool::new(false), |_| {}).unwrap();
     assert!(summary.last.env_steps >= 120_000);
 
-    let policy = LoadedPolicy::from_blob(
-        &trainer.policy_blob(),
-        STATE_DIM,
-        ACTION_DIM,
-        &Device::default(),
-    )
-    .unwrap();
+    let (policy, mut world) = trained_policy_in_env1(&trainer, &sim);
     let device = Device::default();
-    let rewards = Arc::new(RewardModel::new(sim.reward.clone()).unwrap());
-    let mut world = World::new(Arc::new(sim.world.clone()), rewards, EnvKind::Env1, 1).unwrap();
     let trained = arrivals(&mut world, 100, |s| {
         let m = policy.means(s, &device);
         [m[0], m[1]]
@@ -121,16 +128,8 @@ fn the_defaults_learn_to_navigate_env1() {
     let sim = cfg.sim.clone();
     let mut trainer = Trainer::new(cfg).unwrap();
     let summary = trainer.run(&AtomicBool::new(false), |_| {}).unwrap();
-    let policy = LoadedPolicy::from_blob(
-        &trainer.policy_blob(),
-        STATE_DIM,
-        ACTION_DIM,
-        &Device::default(),
-    )
-    .unwrap();
+    let (policy, mut world) = trained_policy_in_env1(&trainer, &sim);
     let device = Device::default();
-    let rewards = Arc::new(RewardModel::new(sim.reward.clone()).unwrap());
-    let mut world = World::new(Arc::new(sim.world.clone()), rewards, EnvKind::Env1, 1).unwrap();
     let episodes = evaluate(&mut world, 50, 1_000_000, |s| {
         let m = policy.means(s, &device);
         [m[0], m[1]]
