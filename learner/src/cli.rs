@@ -305,6 +305,9 @@ struct RunSettings {
     /// frame) or `raw` (the 11 values alone).
     #[arg(long, conflicts_with = "resume")]
     encoding: Option<policy::Encoding>,
+    /// The hidden layers' nonlinearity: `relu` (the paper's) or `tanh`.
+    #[arg(long, conflicts_with = "resume")]
+    activation: Option<policy::Activation>,
     /// Local actors (processes, or threads with --transport inproc).
     #[arg(long, conflicts_with = "resume")]
     actors: Option<usize>,
@@ -425,6 +428,7 @@ fn resolve(args: &RunSettings, episodes: Option<u64>, steps: Option<u64>) -> Res
     set!(
         preset,
         encoding,
+        activation,
         actors,
         envs_per_actor,
         horizon,

@@ -3,7 +3,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use policy::{Encoding, Preset};
+use policy::{Activation, Encoding, Preset};
 use sim_core::{EnvKind, STATE_DIM, SimConfig};
 
 use crate::ppo::PpoConfig;
@@ -25,6 +25,9 @@ pub struct TrainConfig {
     /// state plus the bearing error's sin and cos and the goal in the robot's frame) or
     /// `raw` (the state alone). Part of the policy: its blob names it. See docs/learner.md.
     pub encoding: Encoding,
+    /// The hidden layers' nonlinearity, `relu` (the paper's) or `tanh`. Part of the policy:
+    /// its blob names it. See docs/learner.md.
+    pub activation: Activation,
     /// The actor's log-std at the start: −0.5 (σ ≈ 0.61 in action units; CleanRL starts at
     /// 0, σ = 1, which sends a third of the samples past the ±1 action clip).
     pub init_log_std: f32,
@@ -62,6 +65,7 @@ impl Default for TrainConfig {
             steps: None,
             preset: "cpu".into(),
             encoding: Encoding::Egocentric,
+            activation: Activation::Relu,
             init_log_std: -0.5,
             actors: 1,
             transport: LocalTransport::Shm,
@@ -80,7 +84,8 @@ impl TrainConfig {
     /// Checks everything a run needs before it starts; returns the network preset.
     pub fn validate(&self) -> anyhow::Result<Preset> {
         EnvKind::from_number(self.env)?;
-        let preset: Preset = self.preset.parse()?;
+        let mut preset: Preset = self.preset.parse()?;
+        preset.activation = self.activation;
         anyhow::ensure!(
             self.envs_per_actor >= 1 && self.horizon >= 1,
             "envs_per_actor and horizon must be at least 1"
@@ -134,6 +139,11 @@ mod tests {
     fn the_defaults_validate_and_name_the_cpu_preset() {
         let preset = TrainConfig::default().validate().unwrap();
         assert_eq!(preset, Preset::cpu());
+        let tanh = TrainConfig {
+            activation: Activation::Tanh,
+            ..TrainConfig::default()
+        };
+        assert_eq!(tanh.validate().unwrap().activation, Activation::Tanh);
     }
 
     #[test]

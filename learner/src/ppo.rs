@@ -446,6 +446,7 @@ mod tests {
             &Preset {
                 name: "t".into(),
                 hidden: vec![4],
+                activation: policy::Activation::Relu,
             },
             3,
             2,
@@ -484,6 +485,7 @@ mod tests {
         let preset = Preset {
             name: "custom".into(),
             hidden: vec![4],
+            activation: policy::Activation::Relu,
         };
         let model = ActorCritic::new(&preset, 3, 2, 1, &device);
         let before = policy::flat_parameters(&model);

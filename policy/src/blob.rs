@@ -387,6 +387,27 @@ mod tests {
     }
 
     #[test]
+    fn the_activation_travels_in_the_header_and_an_old_blob_loads_as_relu() {
+        let dev = Device::default();
+        let tanh = Preset {
+            activation: crate::Activation::Tanh,
+            ..Preset::cpu()
+        };
+        let actor = Actor::new(&tanh, 11, 2, 3, &dev);
+        let blob = PolicyBlob::new(&actor, header(tanh.clone(), 4)).unwrap();
+        let back = PolicyBlob::decode(&blob.encode()).unwrap();
+        assert_eq!(back.header.preset, tanh);
+        assert_eq!(means(&back.actor(&dev).unwrap(), &dev), means(&actor, &dev));
+        // The same weights read through ReLU give other actions: the header decides.
+        let relu = Actor::new(&Preset::cpu(), 11, 2, 3, &dev);
+        assert_ne!(means(&relu, &dev), means(&actor, &dev));
+        let mut json = serde_json::to_value(&blob.header).unwrap();
+        json["preset"].as_object_mut().unwrap().remove("activation");
+        let old = PolicyBlob::decode(&frame(&json, &blob.weights)).unwrap();
+        assert_eq!(old.header.preset.activation, crate::Activation::Relu);
+    }
+
+    #[test]
     fn an_egocentric_blob_reads_its_features_and_refuses_a_state_sized_normaliser() {
         let dev = Device::default();
         let width = Encoding::Egocentric.width(11);

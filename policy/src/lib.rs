@@ -34,7 +34,7 @@ pub use error::PolicyError;
 pub use inference::LoadedPolicy;
 pub use net::{Actor, ActorCritic, Critic, Mlp, flat_parameters};
 pub use normalizer::{ObsNormalizer, RunningMeanStd};
-pub use preset::Preset;
+pub use preset::{Activation, Preset};
 
 /// The burn device type used throughout (burn 0.22 dispatches backends at run time).
 pub type Device = burn::tensor::Device;

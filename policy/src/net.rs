@@ -1,15 +1,15 @@
-//! The actor and critic: separate ReLU MLPs (SPEC §10), orthogonally initialised with
+//! The actor and critic: separate MLPs, ReLU as in the paper (SPEC §10) or tanh, orthogonally initialised with
 //! CleanRL's gains (√2 hidden, 0.01 actor head, 1.0 critic head), and a state-independent
 //! log-std starting at 0 unless told otherwise ([`Actor::with_log_std`]).
 
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::nn::Linear;
-use burn::tensor::activation::relu;
+use burn::tensor::activation::{relu, tanh};
 use burn::tensor::{Tensor, TensorData};
 
 use crate::Device;
 use crate::init::orthogonal;
-use crate::preset::Preset;
+use crate::preset::{Activation, Preset};
 
 struct Flatten(Vec<f32>);
 
@@ -72,17 +72,19 @@ fn linear(inputs: usize, outputs: usize, gain: f32, init: Init, device: &Device)
     }
 }
 
-/// Hidden layers with ReLU after each.
+/// Hidden layers with the preset's activation after each.
 #[derive(Module, Debug)]
 pub struct Mlp {
     layers: Vec<Linear>,
+    #[module(skip)]
+    activation: Activation,
 }
 
 impl Mlp {
-    fn new(inputs: usize, hidden: &[usize], init: Init, device: &Device) -> Self {
-        let mut layers = Vec::with_capacity(hidden.len());
+    fn new(inputs: usize, preset: &Preset, init: Init, device: &Device) -> Self {
+        let mut layers = Vec::with_capacity(preset.hidden.len());
         let mut width = inputs;
-        for (i, &h) in hidden.iter().enumerate() {
+        for (i, &h) in preset.hidden.iter().enumerate() {
             layers.push(linear(
                 width,
                 h,
@@ -92,13 +94,20 @@ impl Mlp {
             ));
             width = h;
         }
-        Self { layers }
+        Self {
+            layers,
+            activation: preset.activation,
+        }
     }
 
     /// [N, inputs] → [N, last hidden width].
     pub fn forward(&self, mut x: Tensor<2>) -> Tensor<2> {
         for layer in &self.layers {
-            x = relu(layer.forward(x));
+            x = layer.forward(x);
+            x = match self.activation {
+                Activation::Relu => relu(x),
+                Activation::Tanh => tanh(x),
+            };
         }
         x
     }
@@ -138,7 +147,7 @@ impl Actor {
     ) -> Self {
         let last = *preset.hidden.last().unwrap_or(&obs_dim);
         Self {
-            body: Mlp::new(obs_dim, &preset.hidden, init, device),
+            body: Mlp::new(obs_dim, preset, init, device),
             mean: linear(last, action_dim, 0.01, init.offset(1_000), device),
             log_std: Param::from_tensor(Tensor::zeros([action_dim], device)),
         }
@@ -183,7 +192,7 @@ impl Critic {
     fn build(preset: &Preset, obs_dim: usize, init: Init, device: &Device) -> Self {
         let last = *preset.hidden.last().unwrap_or(&obs_dim);
         Self {
-            body: Mlp::new(obs_dim, &preset.hidden, init.offset(2_000), device),
+            body: Mlp::new(obs_dim, preset, init.offset(2_000), device),
             value: linear(last, 1, 1.0, init.offset(3_000), device),
         }
     }

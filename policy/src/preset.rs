@@ -6,13 +6,60 @@ use std::str::FromStr;
 
 use crate::error::PolicyError;
 
-/// Hidden-layer widths of the actor and of the critic (each has its own MLP of these widths).
+/// The nonlinearity after every hidden layer.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Activation {
+    /// max(0, x): the paper's units (SPEC §10). Blobs written before activations were
+    /// named are `relu`.
+    #[default]
+    Relu,
+    /// tanh(x): CleanRL's and stable-baselines3's choice for continuous control.
+    Tanh,
+}
+
+impl Activation {
+    /// Every activation, in the order the CLI lists them.
+    pub const ALL: [Activation; 2] = [Activation::Relu, Activation::Tanh];
+
+    /// The activation's name in configs and blob headers.
+    pub fn name(self) -> &'static str {
+        match self {
+            Activation::Relu => "relu",
+            Activation::Tanh => "tanh",
+        }
+    }
+}
+
+impl fmt::Display for Activation {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Activation {
+    type Err = PolicyError;
+
+    fn from_str(s: &str) -> Result<Self, PolicyError> {
+        Self::ALL
+            .into_iter()
+            .find(|a| a.name() == s)
+            .ok_or_else(|| {
+                PolicyError::Preset(format!("unknown activation `{s}` (known: `relu`, `tanh`)"))
+            })
+    }
+}
+
+/// The shape of the actor and of the critic (each has its own MLP of these widths).
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Preset {
     /// Name: `paper`, `cpu` or `custom`.
     pub name: String,
     /// Hidden widths, input side first.
     pub hidden: Vec<usize>,
+    /// The hidden layers' nonlinearity; a preset parsed from its name is `relu`.
+    #[serde(default)]
+    pub activation: Activation,
 }
 
 impl Preset {
@@ -21,6 +68,7 @@ impl Preset {
         Self {
             name: "paper".into(),
             hidden: vec![2048; 4],
+            activation: Activation::Relu,
         }
     }
 
@@ -30,6 +78,7 @@ impl Preset {
         Self {
             name: "cpu".into(),
             hidden: vec![64, 64],
+            activation: Activation::Relu,
         }
     }
 }
@@ -37,7 +86,13 @@ impl Preset {
 impl fmt::Display for Preset {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         let widths: Vec<String> = self.hidden.iter().map(usize::to_string).collect();
-        write!(f, "{} ({})", self.name, widths.join("×"))
+        write!(
+            f,
+            "{} ({} {})",
+            self.name,
+            widths.join("×"),
+            self.activation
+        )
     }
 }
 
@@ -63,6 +118,7 @@ impl FromStr for Preset {
                 Ok(Self {
                     name: "custom".into(),
                     hidden,
+                    activation: Activation::Relu,
                 })
             }
         }
@@ -81,5 +137,18 @@ mod tests {
         for bad in ["", "big", "0", "64,,64", "-3"] {
             assert!(bad.parse::<Preset>().is_err(), "{bad}");
         }
+    }
+
+    #[test]
+    fn activations_parse_by_name_and_an_unknown_one_is_named() {
+        for a in Activation::ALL {
+            assert_eq!(a.name().parse::<Activation>().unwrap(), a);
+        }
+        let e = "gelu".parse::<Activation>().unwrap_err().to_string();
+        assert!(e.contains("gelu") && e.contains("tanh"), "{e}");
+        assert_eq!(
+            "cpu".parse::<Preset>().unwrap().activation,
+            Activation::Relu
+        );
     }
 }
