@@ -494,9 +494,41 @@ fn a_run_killed_at_any_point_of_a_checkpoint_save_resumes() {
             ckpt.state.version
         );
         loaded = ckpt.state.version;
+        assert_episodes_csv_continues_the_checkpoint(&run, &ckpt.state);
         attempt += 1;
     }
     println!("{inside_a_save} of {attempt} kills landed inside a save; last version {loaded}");
+}
+
+/// `episodes.csv` after a kill: rows numbered 1, 2, … without a gap or a repeat (a resume
+/// cuts the rows written after its checkpoint), the checkpoint's outcomes their first rows,
+/// and no episode kept in `learner.json` besides its one letter.
+fn assert_episodes_csv_continues_the_checkpoint(
+    run: &std::path::Path,
+    state: &learner::LearnerState,
+) {
+    assert!(state.episodes.is_empty(), "episodes kept in learner.json");
+    let text = std::fs::read_to_string(run.join("episodes.csv")).unwrap();
+    let complete = &text[..text.rfind('\n').map_or(0, |i| i + 1)];
+    let rows: Vec<Vec<&str>> = complete
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').collect())
+        .collect();
+    for (i, row) in rows.iter().enumerate() {
+        assert_eq!(row[0], (i + 1).to_string(), "row {} of episodes.csv", i + 1);
+    }
+    assert!(
+        rows.len() >= state.outcomes.len(),
+        "{} rows, {} outcomes",
+        rows.len(),
+        state.outcomes.len()
+    );
+    let letters: String = rows[..state.outcomes.len()]
+        .iter()
+        .map(|r| r[2].chars().next().unwrap().to_ascii_uppercase())
+        .collect();
+    assert_eq!(letters, state.outcomes);
 }
 
 /// A tmpfs mounted for one test, unmounted (lazily, so a process still in it cannot keep it)

@@ -4,7 +4,7 @@
 //!
 //! | file | holds |
 //! |---|---|
-//! | `learner.json` | format version, resolved config, counters, normaliser and its per-version snapshots, reward scaler, shuffle RNG, the episodes so far, each actor's [`ActorResume`] |
+//! | `learner.json` | format version, resolved config, counters, normaliser and its per-version snapshots, reward scaler, shuffle RNG, one letter per episode so far (its outcome, for Table 3), the episodes not yet written to the run's `episodes.csv`, each actor's [`ActorResume`] |
 //! | `model.bpk` | actor and critic weights (burnpack, with their parameter ids) |
 //! | `optimizer.bpk` | Adam's moments and step counts, keyed by those ids (burnpack) |
 //! | `policy.blob` | the current policy, loadable by `learner eval` and actors |
@@ -50,7 +50,14 @@ pub struct LearnerState {
     pub scaler: RewardScaler,
     /// Minibatch shuffle RNG.
     pub rng: rand_pcg::Pcg64Mcg,
-    /// Every finished episode, in order.
+    /// Every finished episode's outcome, in order, one letter each (`A`rrived, `C`rashed,
+    /// `T`imeout): what Table 3 needs, ≈ 1 kB per 1 000 episodes. Absent in checkpoints
+    /// written before it existed, whose `episodes` then hold every episode.
+    #[serde(default)]
+    pub outcomes: String,
+    /// The episodes not yet in the run's `episodes.csv`, in order: the last of `outcomes`.
+    /// Empty when the trainer writes an episode log (what `learner train` does), so the
+    /// checkpoint does not grow with the run; every episode when it does not.
     pub episodes: Vec<EpisodeReport>,
     /// Each actor's state as of its last consumed chunk.
     pub actors: Vec<ActorResume>,

@@ -473,6 +473,7 @@ fn train(args: TrainArgs) -> Result<()> {
     }
     dir.create(&cfg)?;
     trainer.checkpoint_to(dir.checkpoint());
+    trainer.log_episodes_to(dir.open_episode_log(trainer.logged_episodes())?)?;
     let stop = Arc::new(AtomicBool::new(false));
     {
         let stop = stop.clone();
@@ -546,7 +547,9 @@ fn train(args: TrainArgs) -> Result<()> {
     };
     bar.finish();
     updates.flush()?;
-    dir.write_episodes(trainer.episodes())?;
+    // Episodes an update could not write (a full disk) are tried once more; a failure now
+    // is an error, and the checkpoint still holds them.
+    trainer.flush_episode_log()?;
     dir.write_policy(&trainer.policy_blob())?;
     dir.write_summary(&summary)?;
     let t = &summary.table3;

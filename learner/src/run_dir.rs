@@ -6,7 +6,7 @@
 //! | `config.toml` | at the start | the resolved [`TrainConfig`] |
 //! | `checkpoint/` | every `checkpoint_every` updates and at the end | [`crate::Checkpoint`] |
 //! | `updates.jsonl` | after every update (appended across resumes) | one [`crate::Progress`] per line |
-//! | `episodes.csv` | at the end | every training episode, in order |
+//! | `episodes.csv` | after every update (appended across resumes) | every training episode, in order |
 //! | `policy.blob` | at the end | the trained policy |
 //! | `summary.json` | at the end (also when stopped by a signal) | [`RunSummary`] |
 //! | `learner.addr` | once actors can connect | the gRPC address the learner bound |
@@ -164,31 +164,53 @@ impl RunDir {
             .map_err(io(&path))
     }
 
-    /// Writes `episodes.csv`: one row per training episode, in order, under
-    /// [`EPISODES_HEADER`] (read back by [`crate::report::read_episodes`]).
-    pub fn write_episodes(&self, episodes: &[EpisodeReport]) -> Result<(), RunDirError> {
+    /// `episodes.csv` opened for appending, holding exactly its first `keep` rows: rows
+    /// beyond them (written after the checkpoint a run resumes from, before it was killed)
+    /// and a torn last line are cut off; a missing file is created with its header. Fewer
+    /// rows than `keep` (a file deleted by hand) are kept as they are, with a warning: the
+    /// next rows still carry their true episode numbers.
+    pub fn open_episode_log(&self, keep: u64) -> Result<EpisodeLog, RunDirError> {
         let path = self.episodes();
-        let mut csv = BufWriter::new(File::create(&path).map_err(io(&path))?);
-        let mut rows = || -> std::io::Result<()> {
-            writeln!(csv, "{EPISODES_HEADER}")?;
-            for (i, e) in episodes.iter().enumerate() {
-                let outcome = serde_json::to_value(e.outcome)?;
-                writeln!(
-                    csv,
-                    "{},{},{},{},{},{},{},{}",
-                    i + 1,
-                    e.env,
-                    outcome.as_str().unwrap_or(""),
-                    e.crash_cause.as_deref().unwrap_or(""),
-                    e.episode_return,
-                    e.length,
-                    e.arrival_time.map_or(String::new(), |t| t.to_string()),
-                    e.distance_travelled
-                )?;
-            }
-            csv.flush()
+        let text = match std::fs::read(&path) {
+            Ok(bytes) => bytes,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Vec::new(),
+            Err(source) => return Err(RunDirError::Io { path, source }),
         };
-        rows().map_err(io(&path))
+        // Byte length of the header and the first `keep` complete rows.
+        let mut end = 0;
+        let mut rows = 0u64;
+        for (i, _) in text.iter().enumerate().filter(|&(_, &b)| b == b'\n') {
+            if end > 0 {
+                rows += 1;
+            }
+            end = i + 1;
+            if rows == keep {
+                break;
+            }
+        }
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)
+            .map_err(io(&path))?;
+        file.set_len(end as u64).map_err(io(&path))?;
+        if rows < keep {
+            tracing::warn!(
+                path = %path.display(),
+                rows,
+                keep,
+                "episodes.csv holds fewer rows than the checkpoint's episodes; the missing rows are lost"
+            );
+        }
+        let mut log = EpisodeLog {
+            file: BufWriter::new(file),
+            next: keep + 1,
+            path,
+        };
+        if end == 0 {
+            writeln!(log.file, "{EPISODES_HEADER}").map_err(io(&log.path))?;
+        }
+        Ok(log)
     }
 
     /// Writes `policy.blob`.
@@ -213,6 +235,48 @@ impl RunDir {
             path,
             reason: e.to_string(),
         })
+    }
+}
+
+/// `episodes.csv` of a running trainer: one row per training episode, under
+/// [`EPISODES_HEADER`] (read back by [`crate::report::read_episodes`]).
+#[derive(Debug)]
+pub struct EpisodeLog {
+    file: BufWriter<File>,
+    /// The number of the next row's episode (1-based).
+    next: u64,
+    path: PathBuf,
+}
+
+impl EpisodeLog {
+    /// Appends `episodes` and flushes them to the file.
+    pub fn append(&mut self, episodes: &[EpisodeReport]) -> Result<(), RunDirError> {
+        let mut rows = || -> std::io::Result<()> {
+            for e in episodes {
+                let outcome = serde_json::to_value(e.outcome)?;
+                writeln!(
+                    self.file,
+                    "{},{},{},{},{},{},{},{}",
+                    self.next,
+                    e.env,
+                    outcome.as_str().unwrap_or(""),
+                    e.crash_cause.as_deref().unwrap_or(""),
+                    e.episode_return,
+                    e.length,
+                    e.arrival_time.map_or(String::new(), |t| t.to_string()),
+                    e.distance_travelled
+                )?;
+                self.next += 1;
+            }
+            self.file.flush()
+        };
+        rows().map_err(io(&self.path))
+    }
+
+    /// Makes the rows written so far durable (before a checkpoint that counts them).
+    pub fn sync(&mut self) -> Result<(), RunDirError> {
+        self.file.flush().map_err(io(&self.path))?;
+        self.file.get_ref().sync_data().map_err(io(&self.path))
     }
 }
 
@@ -253,7 +317,8 @@ mod tests {
             arrival_time: None,
             distance_travelled: 1.25,
         };
-        dir.write_episodes(&[
+        let mut log = dir.open_episode_log(0).unwrap();
+        log.append(&[
             episode(EpisodeOutcome::Crashed, Some("contact")),
             episode(EpisodeOutcome::Timeout, None),
         ])
@@ -262,6 +327,36 @@ mod tests {
         assert_eq!(
             rows.iter().map(|r| r.outcome.as_str()).collect::<Vec<_>>(),
             ["crashed", "timeout"]
+        );
+        // A resumed run whose checkpoint counts one episode: the second row (written after
+        // that checkpoint) and a torn line go; the next row is episode 2 again.
+        log.append(&[episode(EpisodeOutcome::Arrived, None)])
+            .unwrap();
+        drop(log);
+        let mut torn = std::fs::OpenOptions::new()
+            .append(true)
+            .open(dir.episodes())
+            .unwrap();
+        torn.write_all(b"4,2,arr").unwrap();
+        let mut log = dir.open_episode_log(1).unwrap();
+        log.append(&[episode(EpisodeOutcome::Arrived, None)])
+            .unwrap();
+        log.sync().unwrap();
+        let text = std::fs::read_to_string(dir.episodes()).unwrap();
+        let lines: Vec<&str> = text.lines().collect();
+        assert_eq!(lines.len(), 3, "{text}");
+        assert_eq!(lines[0], EPISODES_HEADER);
+        assert!(lines[1].starts_with("1,2,crashed,contact,"), "{text}");
+        assert!(lines[2].starts_with("2,2,arrived,,"), "{text}");
+        // Rows missing from the file (deleted by hand) keep the next row's true number.
+        std::fs::remove_file(dir.episodes()).unwrap();
+        let mut log = dir.open_episode_log(5).unwrap();
+        log.append(&[episode(EpisodeOutcome::Timeout, None)])
+            .unwrap();
+        let text = std::fs::read_to_string(dir.episodes()).unwrap();
+        assert!(
+            text.lines().nth(1).unwrap().starts_with("6,2,timeout"),
+            "{text}"
         );
         dir.write_policy(b"blob").unwrap();
         let (blob, config) = policy_source(dir.path()).unwrap();

@@ -35,6 +35,7 @@ use crate::hub::{Hub, RejectReason};
 use crate::ppo::{self, Batch, PpoConfig, UpdateStats};
 use crate::progress::{Iteration, Progress, RunSummary, last_window};
 use crate::reward_scale::RewardScaler;
+use crate::run_dir::{EpisodeLog, RunDirError};
 
 mod inproc;
 
@@ -67,13 +68,30 @@ pub struct Trainer {
     version: u64,
     env_steps: u64,
     outcomes: Vec<Outcome>,
+    /// Episodes not yet in the episode log (all of them when there is none).
     episodes: Vec<EpisodeReport>,
+    episode_log: Option<EpisodeLog>,
     stale_dropped: u64,
     rejected: u64,
     actor_states: BTreeMap<u32, ActorResume>,
     exact: bool,
     checkpoint_dir: Option<PathBuf>,
     heartbeat: Arc<Heartbeat>,
+}
+
+/// The outcomes of a checkpoint's `outcomes` letters.
+fn parse_outcomes(letters: &str) -> anyhow::Result<Vec<Outcome>> {
+    letters
+        .chars()
+        .map(|c| match c {
+            'A' => Ok(Outcome::Arrived),
+            'C' => Ok(Outcome::Crashed),
+            'T' => Ok(Outcome::Timeout),
+            other => Err(anyhow::anyhow!(
+                "checkpoint learner.json: `{other}` in outcomes is not A, C or T"
+            )),
+        })
+        .collect()
 }
 
 fn outcome(o: EpisodeOutcome) -> Outcome {
@@ -108,6 +126,7 @@ impl Trainer {
             env_steps: 0,
             outcomes: Vec::new(),
             episodes: Vec::new(),
+            episode_log: None,
             stale_dropped: 0,
             rejected: 0,
             actor_states: BTreeMap::new(),
@@ -130,13 +149,26 @@ impl Trainer {
             s.config.episodes = episodes;
             s.config.steps = steps;
         }
-        // A checkpoint from before encodings existed names none in its config; its policy
-        // blob says what the network reads.
-        s.config.encoding = PolicyBlob::decode(&ckpt.policy)
+        // A checkpoint from before encodings or activations existed names none in its
+        // config; its policy blob says what the network reads and how.
+        let header = PolicyBlob::decode(&ckpt.policy)
             .map_err(|e| anyhow::anyhow!("checkpoint policy.blob: {e}"))?
-            .header
-            .encoding;
+            .header;
+        s.config.encoding = header.encoding;
+        s.config.activation = header.preset.activation;
         let preset = s.config.validate()?;
+        let outcomes = if s.outcomes.is_empty() {
+            // Written before outcomes were kept apart: `episodes` holds every episode.
+            s.episodes.iter().map(|e| outcome(e.outcome)).collect()
+        } else {
+            parse_outcomes(&s.outcomes)?
+        };
+        anyhow::ensure!(
+            outcomes.len() >= s.episodes.len(),
+            "checkpoint learner.json: {} outcomes but {} episodes not yet logged",
+            outcomes.len(),
+            s.episodes.len()
+        );
         let device = Device::default().autodiff();
         let width = s.config.encoding.width(STATE_DIM);
         let fresh = ActorCritic::zeroed(&preset, width, ACTION_DIM, &device);
@@ -168,8 +200,9 @@ impl Trainer {
             snapshots: s.snapshots,
             version: s.version,
             env_steps: s.env_steps,
-            outcomes: s.episodes.iter().map(|e| outcome(e.outcome)).collect(),
+            outcomes,
             episodes: s.episodes,
+            episode_log: None,
             stale_dropped: s.stale_dropped,
             rejected: s.rejected,
             actor_states: s.actors.into_iter().map(|a| (a.actor_id, a)).collect(),
@@ -228,6 +261,7 @@ impl Trainer {
                 snapshots: self.snapshots.clone(),
                 scaler: self.scaler.clone(),
                 rng: self.rng.clone(),
+                outcomes: self.outcomes.iter().map(|o| o.letter()).collect(),
                 episodes: self.episodes.clone(),
                 actors: self.actor_states.values().cloned().collect(),
                 exact: self.exact,
@@ -238,8 +272,12 @@ impl Trainer {
         })
     }
 
-    fn save_checkpoint(&self) -> anyhow::Result<()> {
+    fn save_checkpoint(&mut self) -> anyhow::Result<()> {
         if let Some(dir) = &self.checkpoint_dir {
+            // The rows the checkpoint counts as logged are on disk before it is.
+            if let Some(log) = &mut self.episode_log {
+                log.sync()?;
+            }
             self.checkpoint()?.save(dir)?;
         }
         Ok(())
@@ -261,9 +299,36 @@ impl Trainer {
             .encode()
     }
 
-    /// Episodes finished so far, in order.
+    /// The finished episodes not yet written to the episode log, in order: every episode
+    /// of the run when there is no log ([`Trainer::log_episodes_to`]).
     pub fn episodes(&self) -> &[EpisodeReport] {
         &self.episodes
+    }
+
+    /// How many of the run's episodes the episode log should already hold: those before
+    /// [`Trainer::episodes`].
+    pub fn logged_episodes(&self) -> u64 {
+        (self.outcomes.len() - self.episodes.len()) as u64
+    }
+
+    /// Writes every finished episode to `log` (opened holding
+    /// [`Trainer::logged_episodes`] rows) after each update instead of keeping it: the
+    /// trainer's memory and its checkpoints then stay the same size however long it runs.
+    /// The episodes held so far go first.
+    pub fn log_episodes_to(&mut self, log: EpisodeLog) -> Result<(), RunDirError> {
+        self.episode_log = Some(log);
+        self.flush_episode_log()
+    }
+
+    /// Appends the held episodes to the log, if there is one. On failure (a full disk) they
+    /// stay held — in memory and in checkpoints — and the next update tries again.
+    pub fn flush_episode_log(&mut self) -> Result<(), RunDirError> {
+        let Some(log) = &mut self.episode_log else {
+            return Ok(());
+        };
+        log.append(&self.episodes)?;
+        self.episodes.clear();
+        Ok(())
     }
 
     /// How much of the budget is spent, in [0, 1]: the larger of the episode and step
@@ -546,6 +611,10 @@ impl Trainer {
                 let (episodes_before, steps_before) = (self.episodes.len(), self.env_steps);
                 self.count_refusals(source.hub(), base);
                 let it = self.iterate(&mut chunks)?;
+                let fresh = self.episodes[episodes_before..].to_vec();
+                if let Err(e) = self.flush_episode_log() {
+                    tracing::warn!(error = %e, "writing episodes.csv failed; the episodes stay held");
+                }
                 let every = self.cfg.checkpoint_every;
                 if every > 0
                     && self.version.is_multiple_of(every)
@@ -559,11 +628,7 @@ impl Trainer {
                 }
                 source.publish(self.policy_update());
                 last = self.progress(start, it.explained_variance, it.stats, it.update_seconds);
-                recorder.record(
-                    &last,
-                    &self.episodes[episodes_before..],
-                    self.env_steps - steps_before,
-                );
+                recorder.record(&last, &fresh, self.env_steps - steps_before);
                 on_update(&last);
             }
             Ok(())
