@@ -184,3 +184,21 @@ fn resuming_a_finished_run_reports_it_as_it_stands() {
     }
     assert!(weights(&a) == weights(&b));
 }
+
+/// A checkpoint written before outcomes were kept apart holds every episode and no
+/// `outcomes`: it resumes with the same Table 3. Outcome letters other than A, C and T are
+/// refused by name.
+#[test]
+fn a_checkpoint_without_outcome_letters_resumes_from_its_episodes() {
+    let mut a = Trainer::new(config(2 * UPDATE)).unwrap();
+    run(&mut a);
+    let mut old = a.checkpoint().unwrap();
+    assert_eq!(old.state.outcomes.len(), old.state.episodes.len());
+    old.state.outcomes.clear();
+    let b = Trainer::resume(old.clone(), None, None).unwrap();
+    assert_eq!(b.checkpoint().unwrap().state, a.checkpoint().unwrap().state);
+
+    old.state.outcomes = "AXT".into();
+    let e = Trainer::resume(old, None, None).err().unwrap().to_string();
+    assert!(e.contains("`X`"), "{e}");
+}
