@@ -143,6 +143,62 @@ fn train_writes_a_run_directory_and_eval_reads_it() {
     assert!(err.contains("config.toml"), "{err}");
 }
 
+/// A run that validates writes the policy validation chose as `policy.blob` (what `eval`,
+/// `serve` and sweeps read) and its last policy beside it; `summary.json` and
+/// `updates.jsonl` say which validations there were.
+#[test]
+fn a_validating_run_writes_the_selected_policy_and_the_last_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let config = dir.path().join("run.toml");
+    std::fs::write(
+        &config,
+        "env = 1\nsteps = 4096\nenvs_per_actor = 8\nhorizon = 64\npreset = \"16\"\n\
+         transport = \"inproc\"\nvalidation_episodes = 4\nvalidate_every = 3\nseed = 5\n",
+    )
+    .unwrap();
+    let o = learner(&[
+        "train",
+        "--quiet",
+        "--config",
+        config.to_str().unwrap(),
+        "--run-dir",
+        run.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("summary.json")).unwrap()).unwrap();
+    let chosen = summary["selected"]["version"].as_u64().unwrap();
+    let updates = std::fs::read_to_string(run.join("updates.jsonl")).unwrap();
+    let validated: Vec<u64> = updates
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter_map(|u| u["validation"]["version"].as_u64())
+        .collect();
+    assert_eq!(validated, [3, 6, 8], "every third update and the last of 8");
+    assert!(validated.contains(&chosen));
+    assert_ne!(
+        chosen, 8,
+        "this seed's best validation is an earlier policy than its last"
+    );
+    let version = |file: &str| {
+        let o = learner(&[
+            "eval",
+            "--checkpoint",
+            run.join(file).to_str().unwrap(),
+            "--episodes",
+            "1",
+            "--json",
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        serde_json::from_slice::<serde_json::Value>(&o.stdout).unwrap()["policy_version"]
+            .as_u64()
+            .unwrap()
+    };
+    assert_eq!(version("policy.blob"), chosen);
+    assert_eq!(version("policy-final.blob"), 8);
+}
+
 #[test]
 fn bench_reports_the_breakdown_as_json() {
     let o = learner(&[

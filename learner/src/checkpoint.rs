@@ -8,6 +8,7 @@
 //! | `model.bpk` | actor and critic weights (burnpack, with their parameter ids) |
 //! | `optimizer.bpk` | Adam's moments and step counts, keyed by those ids (burnpack) |
 //! | `policy.blob` | the current policy, loadable by `learner eval` and actors |
+//! | `selected.blob` | only in runs that validate: the best validated policy so far |
 //!
 //! It is written to `<dir>.tmp`, synced, and swapped in only once complete; the one it
 //! replaces stays as `<dir>.old`, the last good checkpoint, which `load` falls back to when
@@ -22,6 +23,7 @@ use policy::ObsNormalizer;
 use proto::EpisodeReport;
 
 use crate::config::TrainConfig;
+use crate::progress::Validation;
 use crate::reward_scale::RewardScaler;
 
 /// Version of the checkpoint layout; a checkpoint of another version is refused.
@@ -64,9 +66,12 @@ pub struct LearnerState {
     /// True when `actors` match the learner exactly (synchronous runs); false when actors ran
     /// ahead of the last update, so a resume continues them from their latest state.
     pub exact: bool,
+    /// The best validation so far, of the policy in `selected.blob` (runs that validate).
+    #[serde(default)]
+    pub selected: Option<Validation>,
 }
 
-/// A checkpoint in memory: the state and the three binary parts.
+/// A checkpoint in memory: the state and the binary parts.
 #[derive(Clone, Debug)]
 pub struct Checkpoint {
     /// `learner.json`.
@@ -77,6 +82,8 @@ pub struct Checkpoint {
     pub optimizer: Vec<u8>,
     /// `policy.blob`.
     pub policy: Vec<u8>,
+    /// `selected.blob`, present exactly when `state.selected` is.
+    pub selected: Option<Vec<u8>>,
 }
 
 /// Why a checkpoint could not be saved or loaded.
@@ -156,7 +163,10 @@ impl Checkpoint {
             ("model.bpk", &self.model),
             ("optimizer.bpk", &self.optimizer),
             ("policy.blob", &self.policy),
-        ] {
+        ]
+        .into_iter()
+        .chain(self.selected.as_ref().map(|b| ("selected.blob", b)))
+        {
             let path = tmp.join(name);
             write_synced(&path, bytes)?;
         }
@@ -235,12 +245,17 @@ impl Checkpoint {
                 });
             }
         }
-        let state = serde_json::from_slice(&json).map_err(corrupt)?;
+        let state: LearnerState = serde_json::from_slice(&json).map_err(corrupt)?;
+        let selected = match state.selected {
+            Some(_) => Some(read("selected.blob")?),
+            None => None,
+        };
         Ok(Self {
             state,
             model: read("model.bpk")?,
             optimizer: read("optimizer.bpk")?,
             policy: read("policy.blob")?,
+            selected,
         })
     }
 }

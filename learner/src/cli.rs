@@ -550,7 +550,14 @@ fn train(args: TrainArgs) -> Result<()> {
     // Episodes an update could not write (a full disk) are tried once more; a failure now
     // is an error, and the checkpoint still holds them.
     trainer.flush_episode_log()?;
-    dir.write_policy(&trainer.policy_blob())?;
+    dir.write_policy(&trainer.selected_policy_blob())?;
+    if let Some(v) = &summary.selected {
+        dir.write_final_policy(&trainer.policy_blob())?;
+        println!(
+            "policy: v{} chosen by validation (arrived {} crashed {} of {}); the last policy is in policy-final.blob",
+            v.version, v.arrived, v.crashed, v.episodes
+        );
+    }
     dir.write_summary(&summary)?;
     let t = &summary.table3;
     println!(

@@ -51,6 +51,15 @@ pub struct TrainConfig {
     pub max_policy_lag: u64,
     /// Save a checkpoint every this many updates (0: only when the run ends).
     pub checkpoint_every: u64,
+    /// Policy selection: every `validate_every` updates, and at the end, the policy drives
+    /// this many validation episodes with its mean action (layouts of their own, drawn from
+    /// the run's seed, never the test episodes'), and the run's policy is the one with the
+    /// best score A − C (the later on a tie), not simply the last. 0: off, the last policy
+    /// is the run's. Validation steps train nothing and count in no budget. See
+    /// docs/learner.md.
+    pub validation_episodes: usize,
+    /// Updates between two validations.
+    pub validate_every: u64,
     /// PPO hyperparameters.
     pub ppo: PpoConfig,
     /// World and reward.
@@ -74,6 +83,8 @@ impl Default for TrainConfig {
             seed: 1,
             max_policy_lag: 0,
             checkpoint_every: 25,
+            validation_episodes: 0,
+            validate_every: 10,
             ppo: PpoConfig::default(),
             sim: SimConfig::default(),
         }
@@ -103,6 +114,10 @@ impl TrainConfig {
             self.init_log_std.is_finite() && (-5.0..=2.0).contains(&self.init_log_std),
             "init_log_std must be in [-5, 2] (σ from 0.007 to 7.4 action units), not {}",
             self.init_log_std
+        );
+        anyhow::ensure!(
+            self.validation_episodes <= 10_000 && self.validate_every >= 1,
+            "validation_episodes must be at most 10000 and validate_every at least 1"
         );
         self.encoding.check(STATE_DIM)?;
         self.sim.world.validate()?;

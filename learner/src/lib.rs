@@ -46,5 +46,5 @@ pub mod train;
 pub use checkpoint::{CHECKPOINT_VERSION, Checkpoint, CheckpointError, LearnerState};
 pub use config::{LocalTransport, TrainConfig};
 pub use ppo::{Batch, PpoConfig, UpdateStats};
-pub use progress::{Iteration, Progress, RunSummary};
+pub use progress::{Iteration, Progress, RunSummary, Validation};
 pub use train::{Source, Trainer};

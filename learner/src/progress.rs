@@ -36,6 +36,9 @@ pub struct Progress {
     pub update: UpdateStats,
     /// Seconds spent in the PPO update.
     pub update_seconds: f64,
+    /// This update's validation, in runs that validate and when one was due.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub validation: Option<Validation>,
 }
 
 /// What one [`crate::Trainer::iterate`] did.
@@ -60,6 +63,29 @@ pub struct RunSummary {
     pub last: Progress,
     /// Wall-clock seconds.
     pub seconds: f64,
+    /// The policy validation chose, when the run validates (`validation_episodes` > 0).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub selected: Option<Validation>,
+}
+
+/// One validation of a policy: its mean action on the run's validation episodes.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Validation {
+    /// The policy's version.
+    pub version: u64,
+    /// Validation episodes driven.
+    pub episodes: u32,
+    /// Arrivals among them.
+    pub arrived: u32,
+    /// Crashes among them.
+    pub crashed: u32,
+}
+
+impl Validation {
+    /// S = A − C, what selection ranks by.
+    pub fn score(&self) -> i64 {
+        i64::from(self.arrived) - i64::from(self.crashed)
+    }
 }
 
 /// Arrival rate, crash rate (fractions) and S = A − C over the last [`WINDOW`] of `outcomes`.

@@ -7,7 +7,8 @@
 //! | `checkpoint/` | every `checkpoint_every` updates and at the end | [`crate::Checkpoint`] |
 //! | `updates.jsonl` | after every update (appended across resumes) | one [`crate::Progress`] per line |
 //! | `episodes.csv` | after every update (appended across resumes) | every training episode, in order |
-//! | `policy.blob` | at the end | the trained policy |
+//! | `policy.blob` | at the end | the run's policy: the last, or the best validated one when the run validates |
+//! | `policy-final.blob` | at the end, in runs that validate | the last policy |
 //! | `summary.json` | at the end (also when stopped by a signal) | [`RunSummary`] |
 //! | `learner.addr` | once actors can connect | the gRPC address the learner bound |
 
@@ -211,6 +212,12 @@ impl RunDir {
             writeln!(log.file, "{EPISODES_HEADER}").map_err(io(&log.path))?;
         }
         Ok(log)
+    }
+
+    /// Writes `policy-final.blob`: the last policy of a run whose `policy.blob` is the
+    /// one validation chose.
+    pub fn write_final_policy(&self, blob: &[u8]) -> Result<(), RunDirError> {
+        write(&self.path.join("policy-final.blob"), blob)
     }
 
     /// Writes `policy.blob`.

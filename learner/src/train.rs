@@ -22,10 +22,11 @@ use std::time::{Duration, Instant};
 
 use actor::ActorResume;
 use policy::{
-    ActorCritic, Device, ObsNormalizer, PolicyBlob, PolicyHeader, Preset, flat_parameters,
+    ActorCritic, Device, LoadedPolicy, ObsNormalizer, PolicyBlob, PolicyHeader, Preset,
+    flat_parameters,
 };
 use proto::{EpisodeOutcome, EpisodeReport, PolicyUpdate, RolloutChunk};
-use sim_core::{ACTION_DIM, Outcome, STATE_DIM, table3};
+use sim_core::{ACTION_DIM, EnvKind, Outcome, RewardModel, STATE_DIM, World, table3};
 
 use crate::checkpoint::{CHECKPOINT_VERSION, Checkpoint, LearnerState};
 use crate::config::{LocalTransport, TrainConfig};
@@ -33,11 +34,15 @@ use crate::gae::{boundaries, explained_variance, gae, next_values};
 use crate::health::{Component, Heartbeat, TRAINER_STALL};
 use crate::hub::{Hub, RejectReason};
 use crate::ppo::{self, Batch, PpoConfig, UpdateStats};
-use crate::progress::{Iteration, Progress, RunSummary, last_window};
+use crate::progress::{Iteration, Progress, RunSummary, Validation, last_window};
 use crate::reward_scale::RewardScaler;
 use crate::run_dir::{EpisodeLog, RunDirError};
 
 mod inproc;
+
+/// Seed stream of the validation episodes, apart from the run's others (and from the test
+/// seeds `learner eval` is given).
+const VALIDATION_SEED: u64 = 0x7A11_DA7E;
 
 /// Where an update's chunks come from and where its policies go.
 pub trait Source {
@@ -77,6 +82,8 @@ pub struct Trainer {
     exact: bool,
     checkpoint_dir: Option<PathBuf>,
     heartbeat: Arc<Heartbeat>,
+    /// The best validated policy so far and its validation (runs that validate).
+    selected: Option<(Validation, Vec<u8>)>,
 }
 
 /// The outcomes of a checkpoint's `outcomes` letters.
@@ -133,6 +140,7 @@ impl Trainer {
             exact: true,
             checkpoint_dir: None,
             heartbeat: Heartbeat::new(None),
+            selected: None,
             cfg,
         })
     }
@@ -162,6 +170,11 @@ impl Trainer {
             s.episodes.iter().map(|e| outcome(e.outcome)).collect()
         } else {
             parse_outcomes(&s.outcomes)?
+        };
+        let selected = match (s.selected.clone(), ckpt.selected) {
+            (Some(v), Some(blob)) => Some((v, blob)),
+            (None, None) => None,
+            _ => anyhow::bail!("checkpoint: selected.blob and its validation come together"),
         };
         anyhow::ensure!(
             outcomes.len() >= s.episodes.len(),
@@ -209,6 +222,7 @@ impl Trainer {
             exact: s.exact,
             checkpoint_dir: None,
             heartbeat: Heartbeat::new(None),
+            selected,
             cfg: s.config,
         })
     }
@@ -265,10 +279,12 @@ impl Trainer {
                 episodes: self.episodes.clone(),
                 actors: self.actor_states.values().cloned().collect(),
                 exact: self.exact,
+                selected: self.selected.as_ref().map(|(v, _)| v.clone()),
             },
             model: model.to_vec(),
             optimizer: optimizer.to_vec(),
             policy: self.policy_blob(),
+            selected: self.selected.as_ref().map(|(_, b)| b.clone()),
         })
     }
 
@@ -504,6 +520,7 @@ impl Trainer {
             explained_variance: ev,
             update,
             update_seconds,
+            validation: None,
         }
     }
 
@@ -615,6 +632,7 @@ impl Trainer {
                 if let Err(e) = self.flush_episode_log() {
                     tracing::warn!(error = %e, "writing episodes.csv failed; the episodes stay held");
                 }
+                let validation = self.validate_if_due()?;
                 let every = self.cfg.checkpoint_every;
                 if every > 0
                     && self.version.is_multiple_of(every)
@@ -628,6 +646,7 @@ impl Trainer {
                 }
                 source.publish(self.policy_update());
                 last = self.progress(start, it.explained_variance, it.stats, it.update_seconds);
+                last.validation = validation;
                 recorder.record(&last, &fresh, self.env_steps - steps_before);
                 on_update(&last);
             }
@@ -654,6 +673,61 @@ impl Trainer {
             table3: table3(&self.outcomes[..e], 100),
             last,
             seconds: start.elapsed().as_secs_f64(),
+            selected: self.selected.as_ref().map(|(v, _)| v.clone()),
+        }
+    }
+
+    /// Validates the current policy when a validation is due (every `validate_every`
+    /// updates and when the budget is spent) and keeps it when it scores at least as well
+    /// as the best so far; returns the validation when there was one.
+    fn validate_if_due(&mut self) -> anyhow::Result<Option<Validation>> {
+        let episodes = self.cfg.validation_episodes;
+        if episodes == 0 || !(self.version.is_multiple_of(self.cfg.validate_every) || self.done()) {
+            return Ok(None);
+        }
+        let blob = self.policy_blob();
+        let device = Device::default();
+        let policy = LoadedPolicy::from_blob(&blob, STATE_DIM, ACTION_DIM, &device)?;
+        let mut world = World::new(
+            Arc::new(self.cfg.sim.world.clone()),
+            Arc::new(RewardModel::new(self.cfg.sim.reward.clone())?),
+            EnvKind::from_number(self.cfg.env)?,
+            1,
+        )?;
+        let seed = sim_core::derive_seed(self.cfg.seed, VALIDATION_SEED);
+        let summaries = sim_core::evaluate(&mut world, episodes, seed, |s| {
+            let m = policy.means(s, &device);
+            [m[0], m[1]]
+        })?;
+        let count = |o: Outcome| summaries.iter().filter(|e| e.outcome == o).count() as u32;
+        let v = Validation {
+            version: self.version,
+            episodes: episodes as u32,
+            arrived: count(Outcome::Arrived),
+            crashed: count(Outcome::Crashed),
+        };
+        tracing::info!(
+            version = v.version,
+            arrived = v.arrived,
+            crashed = v.crashed,
+            "validated"
+        );
+        if self
+            .selected
+            .as_ref()
+            .is_none_or(|(best, _)| v.score() >= best.score())
+        {
+            self.selected = Some((v.clone(), blob));
+        }
+        Ok(Some(v))
+    }
+
+    /// The run's policy as an encoded blob: the best validated one in a run that
+    /// validates, else the current one.
+    pub fn selected_policy_blob(&self) -> Vec<u8> {
+        match &self.selected {
+            Some((_, blob)) => blob.clone(),
+            None => self.policy_blob(),
         }
     }
 

@@ -202,3 +202,45 @@ fn a_checkpoint_without_outcome_letters_resumes_from_its_episodes() {
     let e = Trainer::resume(old, None, None).err().unwrap().to_string();
     assert!(e.contains("`X`"), "{e}");
 }
+
+fn validating(cfg: TrainConfig) -> TrainConfig {
+    TrainConfig {
+        validation_episodes: 3,
+        validate_every: 2,
+        ..cfg
+    }
+}
+
+/// A run that validates keeps the policy of its best validation — the latest of the best
+/// scores — and reports it; the selection is part of the checkpoint, so a resumed run
+/// selects as the uninterrupted one does.
+#[test]
+fn validation_selects_the_best_scoring_policy_and_resumes_with_it() {
+    let mut t = Trainer::new(validating(config(7 * UPDATE))).unwrap();
+    let mut seen = Vec::new();
+    let summary = t
+        .run(&AtomicBool::new(false), |p| {
+            seen.extend(p.validation.clone())
+        })
+        .unwrap();
+    // Every second update and the last: versions 2, 4, 6 and 7.
+    assert_eq!(
+        seen.iter().map(|v| v.version).collect::<Vec<_>>(),
+        [2, 4, 6, 7]
+    );
+    let best = seen.iter().map(|v| v.score()).max().unwrap();
+    let want = seen.iter().rev().find(|v| v.score() == best).unwrap();
+    assert_eq!(summary.selected.as_ref(), Some(want));
+    let blob = policy::PolicyBlob::decode(&t.selected_policy_blob()).unwrap();
+    assert_eq!(blob.header.version, want.version);
+
+    let (whole, second) = whole_and_resumed(validating(config(7 * UPDATE)), 7 * UPDATE, None);
+    assert_resumed_equals_whole(&whole, &second);
+    // By value: blob encodings carry random parameter ids.
+    let selected = |t: &Trainer| {
+        let blob = policy::PolicyBlob::decode(&t.selected_policy_blob()).unwrap();
+        let actor = blob.actor(&policy::Device::default()).unwrap();
+        (blob.header.version, flat_parameters(&actor))
+    };
+    assert!(selected(&whole) == selected(&second));
+}
