@@ -199,6 +199,61 @@ fn a_validating_run_writes_the_selected_policy_and_the_last_one() {
     assert_eq!(version("policy-final.blob"), 8);
 }
 
+/// `learner soak` for half a minute with a remote actor SIGKILLed every 3 s: training goes
+/// on through the churn, and nothing a departed actor held stays behind — open files,
+/// threads and metric series are what they were after the warm-up, the checkpoint does not
+/// grow with the episodes, and resident memory stays within a bound set from measurement
+/// (+1.7 % over 40 s here; an hour's figures are in docs/operations.md).
+#[test]
+fn a_soak_with_churning_actors_leaks_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("soak");
+    let o = learner(&[
+        "soak",
+        "--seconds",
+        "30",
+        "--churn-seconds",
+        "3",
+        "--sample-seconds",
+        "2",
+        "--remote-actors",
+        "2",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("soak.json")).unwrap()).unwrap();
+    let (warm, last) = (&s["warm"], &s["last"]);
+    let n = |v: &serde_json::Value, k: &str| v[k].as_u64().unwrap();
+    assert!(n(&s, "actors_killed") >= 5, "{s}");
+    assert!(
+        n(last, "version") > n(warm, "version") + 10,
+        "training stalled: {s}"
+    );
+    assert!(n(last, "fds") <= n(warm, "fds") + 4, "open files grew: {s}");
+    assert!(
+        n(last, "threads") <= n(warm, "threads") + 2,
+        "threads grew: {s}"
+    );
+    assert_eq!(
+        n(last, "series"),
+        n(warm, "series"),
+        "metric series grew: {s}"
+    );
+    assert!(
+        n(last, "checkpoint_bytes") < n(warm, "checkpoint_bytes") + (16 << 10),
+        "the checkpoint grew with the episodes: {s}"
+    );
+    assert!(s["rss_growth_percent"].as_f64().unwrap() < 50.0, "{s}");
+    let samples = std::fs::read_to_string(out.join("soak.jsonl")).unwrap();
+    assert!(samples.lines().count() >= 10, "{samples}");
+    // A second soak into the same directory is refused: nothing stored is overwritten.
+    let o = learner(&["soak", "--seconds", "10", "--out", out.to_str().unwrap()]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("already holds"));
+}
+
 #[test]
 fn bench_reports_the_breakdown_as_json() {
     let o = learner(&[

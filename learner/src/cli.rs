@@ -54,6 +54,10 @@ enum Command {
     /// variants × seeds) trained and tested as parallel processes; finished trials are
     /// skipped when restarted. Writes results.csv/.json, summary.md and curves.png.
     Sweep(SweepArgs),
+    /// Run a training cluster for a set time with remote actors SIGKILLed and replaced,
+    /// sampling RSS, open files, threads, metric series and checkpoint size (soak.jsonl,
+    /// soak.json).
+    Soak(crate::soak::SoakArgs),
     /// Print a sweep's results beside the paper's Table 4 and the baseline, as Markdown.
     Summarize {
         /// The sweep's output directory (its results.json).
@@ -1014,6 +1018,14 @@ fn sweep(args: SweepArgs) -> Result<()> {
 pub fn main() -> Result<()> {
     match Cli::parse().command {
         Command::Sweep(a) => sweep(a),
+        Command::Soak(a) => {
+            init_logging("warn");
+            let out = a.out.clone();
+            let s = crate::soak::run(a)?;
+            println!("{}", serde_json::to_string_pretty(&s)?);
+            println!("samples: {}", out.join("soak.jsonl").display());
+            Ok(())
+        }
         Command::Actor(a) => actor(a),
         Command::Serve(a) => serve(a),
         Command::Train(a) => train(*a),

@@ -8,7 +8,8 @@
 //! chunk takes ([`hub`]), the gRPC `Learner` service ([`grpc`]), gRPC health that follows
 //! the trainer and the inference thread ([`health`]), iceoryx2 shared memory ([`shm`]),
 //! supervised actor processes ([`supervise`]) tied together by [`cluster`], with Prometheus
-//! metrics ([`metrics`]). The `learner` command line ([`cli`]): `train` spawns and
+//! metrics ([`metrics`]); a soak mode that runs such a cluster with churning actors and
+//! samples what could leak ([`soak`]). The `learner` command line ([`cli`]): `train` spawns and
 //! supervises actors and shows progress; `eval` tests a trained policy with the paper's
 //! Table 4.
 //!
@@ -39,6 +40,7 @@ pub mod report;
 pub mod reward_scale;
 pub mod run_dir;
 pub mod shm;
+pub mod soak;
 pub mod supervise;
 pub mod sweep;
 pub mod train;
