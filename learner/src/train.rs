@@ -165,6 +165,14 @@ impl Trainer {
         s.config.encoding = header.encoding;
         s.config.activation = header.preset.activation;
         let preset = s.config.validate()?;
+        // The blob's widths are checked against its weights; the config's are only text, and
+        // the zeroed model below is allocated from them.
+        anyhow::ensure!(
+            preset.hidden == header.preset.hidden,
+            "checkpoint: learner.json names the network {:?}, policy.blob holds {:?}",
+            preset.hidden,
+            header.preset.hidden
+        );
         let outcomes = if s.outcomes.is_empty() {
             // Written before outcomes were kept apart: `episodes` holds every episode.
             s.episodes.iter().map(|e| outcome(e.outcome)).collect()

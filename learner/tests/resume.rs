@@ -199,8 +199,17 @@ fn a_checkpoint_without_outcome_letters_resumes_from_its_episodes() {
     assert_eq!(b.checkpoint().unwrap().state, a.checkpoint().unwrap().state);
 
     old.state.outcomes = "AXT".into();
-    let e = Trainer::resume(old, None, None).err().unwrap().to_string();
+    let e = Trainer::resume(old.clone(), None, None)
+        .err()
+        .unwrap()
+        .to_string();
     assert!(e.contains("`X`"), "{e}");
+
+    // A learner.json naming a network its policy does not hold is refused before a model
+    // of that size is allocated (16 layers of 65 536 units would be 256 GB).
+    old.state.config.preset = vec!["65536"; 16].join(",");
+    let e = Trainer::resume(old, None, None).err().unwrap().to_string();
+    assert!(e.contains("policy.blob holds"), "{e}");
 }
 
 fn validating(cfg: TrainConfig) -> TrainConfig {
