@@ -32,8 +32,11 @@ use proto::shm::{decode_policy, decode_rollout};
 use proto::{RolloutChunk, pb};
 use sim_core::{ACTION_DIM, FuzzyReward, MamdaniEngine, STATE_DIM, Scenario, SimConfig};
 
+/// A fuzz target: arbitrary bytes in, nothing out, never a panic.
+pub type Target = fn(&[u8]);
+
 /// Every target, by name, for the replay and the corpus writer.
-pub const TARGETS: [(&str, fn(&[u8])); 8] = [
+pub const TARGETS: [(&str, Target); 8] = [
     ("rollout_chunk", rollout_chunk),
     ("shm_frames", shm_frames),
     ("policy_blob", policy_blob),
