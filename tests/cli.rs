@@ -307,6 +307,23 @@ fn bad_flags_and_configs_are_refused() {
         "{}",
         String::from_utf8_lossy(&o.stderr)
     );
+    // A curriculum over actor processes is refused before a run directory is made.
+    let run = std::env::temp_dir().join(format!("learner-bad-run-{}", std::process::id()));
+    std::fs::write(&cfg, "warmup_episodes = 10\n").unwrap();
+    let o = learner(&[
+        "train",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--run-dir",
+        run.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("inproc"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(!run.exists(), "a refused run leaves nothing behind");
 }
 
 #[test]

@@ -474,6 +474,7 @@ fn train(args: TrainArgs) -> Result<()> {
     let cfg = trainer.config().clone();
     if cfg.transport != crate::LocalTransport::Inproc {
         args.access.check(&args.grpc, "the run")?;
+        cfg.check_actor_processes()?;
     }
     dir.create(&cfg)?;
     trainer.checkpoint_to(dir.checkpoint());

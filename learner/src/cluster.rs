@@ -118,6 +118,7 @@ pub fn run(
         cfg.transport != LocalTransport::Inproc,
         "in-process actors run with Trainer::run"
     );
+    cfg.check_actor_processes()?;
     anyhow::ensure!(
         cfg.actors <= proto::shm::MAX_ACTORS,
         "--actors {}: one learner takes at most {} local actors (give each more --envs-per-actor)",

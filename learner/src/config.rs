@@ -60,6 +60,13 @@ pub struct TrainConfig {
     pub validation_episodes: usize,
     /// Updates between two validations.
     pub validate_every: u64,
+    /// Curriculum: the run's first `warmup_episodes` episodes are collected in Environment
+    /// `warmup_env`, the rest in `env`; both count in the episode budget and in Table 3.
+    /// 0: none. In-process actors only (`transport = "inproc"`; `Trainer::run` always
+    /// is). See docs/learner.md.
+    pub warmup_episodes: u64,
+    /// The curriculum's first environment, 1–4.
+    pub warmup_env: u8,
     /// PPO hyperparameters.
     pub ppo: PpoConfig,
     /// World and reward.
@@ -85,6 +92,8 @@ impl Default for TrainConfig {
             checkpoint_every: 25,
             validation_episodes: 0,
             validate_every: 10,
+            warmup_episodes: 0,
+            warmup_env: 1,
             ppo: PpoConfig::default(),
             sim: SimConfig::default(),
         }
@@ -119,9 +128,26 @@ impl TrainConfig {
             self.validation_episodes <= 10_000 && self.validate_every >= 1,
             "validation_episodes must be at most 10000 and validate_every at least 1"
         );
+        if self.warmup_episodes > 0 {
+            EnvKind::from_number(self.warmup_env)?;
+            anyhow::ensure!(
+                self.episodes.is_some_and(|e| e > self.warmup_episodes),
+                "warmup_episodes ({}) must be fewer than the episode budget",
+                self.warmup_episodes
+            );
+        }
         self.encoding.check(STATE_DIM)?;
         self.sim.world.validate()?;
         Ok(preset)
+    }
+
+    /// What a run over actor processes (shared memory, gRPC) cannot do.
+    pub fn check_actor_processes(&self) -> anyhow::Result<()> {
+        anyhow::ensure!(
+            self.warmup_episodes == 0,
+            "a curriculum (warmup_episodes > 0) runs with transport = \"inproc\": actor processes keep one environment"
+        );
+        Ok(())
     }
 
     /// Whether a run with `episodes` finished episodes and `env_steps` environment steps has
@@ -164,7 +190,7 @@ mod tests {
     #[test]
     fn each_bad_setting_is_refused_with_its_name() {
         type Spoil = fn(&mut TrainConfig);
-        let bad: [(&str, Spoil); 13] = [
+        let bad: [(&str, Spoil); 15] = [
             ("env", |c| c.env = 5),
             ("ppo.learning_rate", |c| c.ppo.learning_rate = f64::NAN),
             ("ppo.learning_rate", |c| c.ppo.learning_rate = 0.0),
@@ -184,6 +210,11 @@ mod tests {
                 c.transport = LocalTransport::Inproc;
             }),
             ("`wide`", |c| c.preset = "wide".into()),
+            ("warmup_episodes", |c| c.warmup_episodes = 1000),
+            ("env", |c| {
+                c.warmup_episodes = 10;
+                c.warmup_env = 0;
+            }),
         ];
         for (name, spoil) in bad {
             let mut cfg = TrainConfig::default();

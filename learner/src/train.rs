@@ -382,6 +382,17 @@ impl Trainer {
         ppo
     }
 
+    /// The environment the run collects in now: the curriculum's first until its warm-up
+    /// episodes are done, then the run's.
+    pub fn phase_env(&self) -> u8 {
+        let c = &self.cfg;
+        if c.warmup_episodes > 0 && (self.outcomes.len() as u64) < c.warmup_episodes {
+            c.warmup_env
+        } else {
+            c.env
+        }
+    }
+
     fn done(&self) -> bool {
         self.cfg
             .budget_reached(self.outcomes.len() as u64, self.env_steps)
@@ -614,8 +625,9 @@ impl Trainer {
         let mut last = self.progress(start, 0.0, UpdateStats::default(), 0.0);
         let target = self.batch_transitions();
         let base = (self.stale_dropped, self.rejected);
+        let phase = self.phase_env();
         let result = (|| -> anyhow::Result<()> {
-            while !self.done() && !stop.load(Ordering::Relaxed) {
+            while !self.done() && self.phase_env() == phase && !stop.load(Ordering::Relaxed) {
                 let mut chunks: Vec<RolloutChunk> = Vec::new();
                 let mut transitions = 0;
                 while transitions < target {

@@ -253,3 +253,56 @@ fn validation_selects_the_best_scoring_policy_and_resumes_with_it() {
     };
     assert!(selected(&whole) == selected(&second));
 }
+
+/// A curriculum collects its first episodes in the warm-up environment and the rest in the
+/// run's, and a run stopped during the warm-up resumes into the same run.
+#[test]
+fn a_curriculum_warms_up_in_its_environment_then_moves_on_and_resumes_exactly() {
+    let cfg = TrainConfig {
+        episodes: Some(40),
+        steps: None,
+        warmup_env: 1,
+        warmup_episodes: 12,
+        ..config(0)
+    };
+    let mut t = Trainer::new(cfg.clone()).unwrap();
+    assert_eq!(t.phase_env(), 1);
+    run(&mut t);
+    assert_eq!(t.phase_env(), 4);
+    let envs: Vec<u8> = t.episodes().iter().map(|e| e.env).collect();
+    let warm = envs.iter().take_while(|&&e| e == 1).count();
+    assert!(warm >= 12, "{envs:?}");
+    assert!(
+        envs[warm..].iter().all(|&e| e == 4) && envs.len() > warm,
+        "{envs:?}"
+    );
+
+    let (whole, second) = whole_and_resumed_by_episodes(cfg);
+    assert_eq!(whole.episodes(), second.episodes());
+    assert!(
+        weights(&whole) == weights(&second),
+        "resumed weights differ"
+    );
+    assert!(whole.checkpoint().unwrap().state == second.checkpoint().unwrap().state);
+}
+
+/// [`whole_and_resumed`] for an episode budget: stopped after 3 updates, resumed to the end.
+fn whole_and_resumed_by_episodes(cfg: TrainConfig) -> (Trainer, Trainer) {
+    let mut whole = Trainer::new(cfg.clone()).unwrap();
+    run(&mut whole);
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = dir.path().join("checkpoint");
+    let mut first = Trainer::new(cfg).unwrap();
+    first.checkpoint_to(&ckpt);
+    let stop = AtomicBool::new(false);
+    first
+        .run(&stop, |p| {
+            if p.version == 3 {
+                stop.store(true, std::sync::atomic::Ordering::Relaxed);
+            }
+        })
+        .unwrap();
+    let mut second = Trainer::resume(Checkpoint::load(&ckpt).unwrap(), None, None).unwrap();
+    run(&mut second);
+    (whole, second)
+}

@@ -51,9 +51,35 @@ impl Source for Threads<'_> {
 
 impl Trainer {
     /// Trains until the episode or step budget is spent or `stop` is set, calling
-    /// `on_update` after every update. Actors run as threads over the in-process transport.
+    /// `on_update` after every update. Actors run as threads over the in-process transport;
+    /// a curriculum's warm-up runs first, in its environment, and the run's environment's
+    /// actors then start afresh.
     pub fn run(
         &mut self,
+        stop: &AtomicBool,
+        mut on_update: impl FnMut(&Progress),
+    ) -> anyhow::Result<RunSummary> {
+        let start = Instant::now();
+        loop {
+            let env = self.phase_env();
+            // Actors saved in the warm-up's environment (a run stopped at the switch) start
+            // afresh in the run's.
+            let kind = EnvKind::from_number(env)?;
+            self.actor_states
+                .retain(|_, a| a.envs.worlds.iter().all(|w| w.env == kind));
+            let mut summary = self.run_phase(env, stop, &mut on_update)?;
+            if self.phase_env() == env || stop.load(std::sync::atomic::Ordering::Relaxed) {
+                summary.seconds = start.elapsed().as_secs_f64();
+                return Ok(summary);
+            }
+        }
+    }
+
+    /// [`Trainer::run`] in environment `env` until the budget is spent, `stop` is set or
+    /// the curriculum moves on.
+    fn run_phase(
+        &mut self,
+        env: u8,
         stop: &AtomicBool,
         on_update: impl FnMut(&Progress),
     ) -> anyhow::Result<RunSummary> {
@@ -70,7 +96,7 @@ impl Trainer {
         }
         let world = Arc::new(self.cfg.sim.world.clone());
         let rewards = Arc::new(RewardModel::new(self.cfg.sim.reward.clone())?);
-        let env = EnvKind::from_number(self.cfg.env)?;
+        let env = EnvKind::from_number(env)?;
         let end = in_process(self.cfg.actors * 2);
         let hub = Hub::new(HubConfig::for_run(&self.cfg, self.cfg.actors as u32)?);
         let mut handles = Vec::new();
