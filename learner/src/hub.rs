@@ -599,6 +599,13 @@ impl Hub {
         fresh
     }
 
+    /// Counts a chunk admitted earlier that the trainer found implausible: actions and
+    /// log-probabilities that the policy it names did not produce
+    /// ([`crate::Trainer`] checks chunks of its current policy).
+    pub fn refuse_for_update(&self) {
+        self.count_reject(RejectReason::Implausible);
+    }
+
     /// Admits `chunk` and queues it for the trainer, waiting while the queue is full (the
     /// backpressure that reaches the actor); for callers outside the async runtime.
     pub fn ingest_blocking(&self, chunk: RolloutChunk, via: Via) -> Result<(), RejectReason> {

@@ -40,6 +40,10 @@ use crate::run_dir::{EpisodeLog, RunDirError};
 
 mod inproc;
 
+/// Relative difference allowed between a log π(a | s) an actor reported and the learner's
+/// recomputation: the same network in the same precision, batched differently.
+const LOG_PROB_TOLERANCE: f32 = 1e-3;
+
 /// Seed stream of the validation episodes, apart from the run's others (and from the test
 /// seeds `learner eval` is given).
 const VALIDATION_SEED: u64 = 0x7A11_DA7E;
@@ -382,6 +386,27 @@ impl Trainer {
         ppo
     }
 
+    /// Whether `chunk`'s actions and log-probabilities could come from the policy it
+    /// names: for a chunk of `current` (this trainer's policy: every chunk of a synchronous
+    /// run), each log π(a | s) recomputed from its state and action must match what the
+    /// actor reported, to float rounding. A chunk of an older policy, whose weights are
+    /// gone, passes: the update's ratio clip and its non-finite-step guard bound it.
+    fn produced_by(&self, current: &LoadedPolicy, chunk: &RolloutChunk) -> bool {
+        if chunk.policy_version != self.version {
+            return true;
+        }
+        let means = current.means(&chunk.observations, &Device::default());
+        let log_std = current.log_std();
+        means
+            .chunks_exact(ACTION_DIM)
+            .zip(chunk.actions.chunks_exact(ACTION_DIM))
+            .zip(&chunk.log_probs)
+            .all(|((mean, action), &reported)| {
+                let lp = policy::gaussian::log_prob_f32(mean, log_std, action);
+                (lp - reported).abs() <= LOG_PROB_TOLERANCE * (1.0 + lp.abs())
+            })
+    }
+
     /// The environment the run collects in now: the curriculum's first until its warm-up
     /// episodes are done, then the run's.
     pub fn phase_env(&self) -> u8 {
@@ -628,6 +653,12 @@ impl Trainer {
         let phase = self.phase_env();
         let result = (|| -> anyhow::Result<()> {
             while !self.done() && self.phase_env() == phase && !stop.load(Ordering::Relaxed) {
+                let current = LoadedPolicy::from_blob(
+                    &self.policy_blob(),
+                    STATE_DIM,
+                    ACTION_DIM,
+                    &Device::default(),
+                )?;
                 let mut chunks: Vec<RolloutChunk> = Vec::new();
                 let mut transitions = 0;
                 while transitions < target {
@@ -638,6 +669,10 @@ impl Trainer {
                     // A chunk fresh when it arrived can go stale while it waits for the update.
                     if let Some(chunk) = source.next(Duration::from_millis(200))?
                         && source.hub().fresh_for_update(&chunk, self.version)
+                        && (self.produced_by(&current, &chunk) || {
+                            source.hub().refuse_for_update();
+                            false
+                        })
                     {
                         transitions += chunk.len();
                         chunks.push(chunk);
@@ -822,6 +857,35 @@ mod tests {
         assert_ne!(t.policy_blob(), before, "the update changed the policy");
         // Actors of the new version normalise with the statistics as of this update.
         assert_eq!(t.snapshots.keys().copied().collect::<Vec<_>>(), [1]);
+    }
+
+    #[test]
+    fn a_chunk_of_the_current_policy_must_hold_the_log_probs_that_policy_gives() {
+        let t = trainer(10);
+        let device = Device::default();
+        let current =
+            LoadedPolicy::from_blob(&t.policy_blob(), STATE_DIM, ACTION_DIM, &device).unwrap();
+        let mut honest = chunk();
+        let means = current.means(&honest.observations, &device);
+        honest.log_probs = means
+            .chunks_exact(ACTION_DIM)
+            .zip(honest.actions.chunks_exact(ACTION_DIM))
+            .map(|(m, a)| policy::gaussian::log_prob_f32(m, current.log_std(), a))
+            .collect();
+        assert!(t.produced_by(&current, &honest));
+        // A log-probability of −10 000 makes the ratio e^10 000: refused.
+        let mut forged = honest.clone();
+        forged.log_probs[2] = -1e4;
+        assert!(!t.produced_by(&current, &forged));
+        // So is an action the policy would practically never sample beside its log-prob.
+        let mut far = honest.clone();
+        far.actions[0] = 1e3;
+        assert!(!t.produced_by(&current, &far));
+        // A chunk of an older policy cannot be recomputed and passes to the update's guards.
+        forged.policy_version = 5;
+        let mut t = t;
+        t.version = 6;
+        assert!(t.produced_by(&current, &forged));
     }
 
     #[test]
