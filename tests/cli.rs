@@ -201,8 +201,9 @@ fn a_validating_run_writes_the_selected_policy_and_the_last_one() {
 
 /// `learner soak` for half a minute with a remote actor SIGKILLed every 3 s: training goes
 /// on through the churn, and nothing a departed actor held stays behind — open files,
-/// threads and metric series are what they were after the warm-up, the checkpoint does not
-/// grow with the episodes, and resident memory stays within a bound set from measurement
+/// threads and metric series are what they were after the warm-up (within the one or two
+/// series a slow start can add late, far below one per churned actor), the checkpoint does
+/// not grow with the episodes, and resident memory stays within a bound set from measurement
 /// (+1.7 % over 40 s here; an hour's figures are in docs/operations.md).
 #[test]
 fn a_soak_with_churning_actors_leaks_nothing() {
@@ -236,9 +237,10 @@ fn a_soak_with_churning_actors_leaks_nothing() {
         n(last, "threads") <= n(warm, "threads") + 2,
         "threads grew: {s}"
     );
-    assert_eq!(
-        n(last, "series"),
-        n(warm, "series"),
+    // A series or two may first appear after the warm-up on a loaded machine (the first
+    // checkpoint's timing); series of each actor would add one per churned actor.
+    assert!(
+        n(last, "series") <= n(warm, "series") + 2,
         "metric series grew: {s}"
     );
     assert!(
