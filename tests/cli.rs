@@ -202,8 +202,8 @@ fn a_validating_run_writes_the_selected_policy_and_the_last_one() {
 /// `learner soak` for half a minute with a remote actor SIGKILLed every 3 s: training goes
 /// on through the churn, and nothing a departed actor held stays behind — open files,
 /// threads and metric series are what they were after the warm-up (within the one or two
-/// series a slow start can add late, far below one per churned actor), the checkpoint does
-/// not grow with the episodes, and resident memory stays within a bound set from measurement
+/// series a slow start can add late, far below one per churned actor), the checkpoint grows
+/// by no more than its one letter per episode, and resident memory stays within a bound set from measurement
 /// (+1.7 % over 40 s here; an hour's figures are in docs/operations.md).
 #[test]
 fn a_soak_with_churning_actors_leaks_nothing() {
@@ -245,7 +245,7 @@ fn a_soak_with_churning_actors_leaks_nothing() {
     );
     assert!(
         n(last, "checkpoint_bytes") < n(warm, "checkpoint_bytes") + (16 << 10),
-        "the checkpoint grew with the episodes: {s}"
+        "the checkpoint grew by more than a letter per episode: {s}"
     );
     assert!(s["rss_growth_percent"].as_f64().unwrap() < 50.0, "{s}");
     let samples = std::fs::read_to_string(out.join("soak.jsonl")).unwrap();
