@@ -622,81 +622,79 @@ fn hostile_clients_neither_stop_nor_exhaust_a_training_learner() {
     });
 }
 
-/// A registered client that uploads chunks of the current policy with plausible states and
-/// rewards but forged log-probabilities (−10 000: a PPO ratio of e^10 000) gets them refused
-/// as implausible by the trainer, which never trains on them and goes on training.
+/// A registered client that uploads a chunk of the current policy with plausible states and
+/// rewards but forged log-probabilities (−10 000: a PPO ratio of e^10 000) gets it refused
+/// as implausible by the trainer, which never trains on it; an honest actor then trains.
+/// The learner has no local actor, so the forged chunk is the only one of its version.
 #[test]
 fn forged_log_probabilities_of_the_current_policy_are_refused() {
     let _learners = beside_other_learners();
     use proto::pb::learner_client::LearnerClient;
     let dir = tempfile::tempdir().unwrap();
     let (grpc, metrics) = (free_port(), free_port());
-    let _learner = learner(dir.path(), grpc, metrics, 1, &[]);
+    let _learner = learner(dir.path(), grpc, metrics, 0, &[]);
     let limit = Duration::from_secs(60);
-    wait_for(metrics, limit, "training", |e| {
-        value(e, "fuzzynav_policy_version") >= 2.0
+    wait_for(metrics, limit, "the learner's metrics", |e| {
+        e.series.contains_key("fuzzynav_policy_version")
     });
-    let implausible = "fuzzynav_rollouts_rejected_total{reason=\"implausible\"}";
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
         .build()
         .unwrap();
-    let refused = runtime.block_on(async {
+    runtime.block_on(async {
         let channel = tonic::transport::Channel::from_shared(format!("http://127.0.0.1:{grpc}"))
             .unwrap()
             .connect()
             .await
             .unwrap();
         let mut client = LearnerClient::new(channel);
-        let id = client
+        let registered = client
             .register(request(register_request("forger"), None))
             .await
             .unwrap()
-            .into_inner()
-            .actor_id;
-        // The trainer checks chunks of the version it is about to update; the forger races
-        // the local actor's updates, so it sends until one lands on the current version.
+            .into_inner();
         let state = [
             1.0f32, -0.5, 1.118, -0.46, 0.3, 0.1, 0.05, 0.5, 0.5, 0.4, 0.5,
         ];
-        for sequence in 0..200u64 {
-            let now = parse(&scrape(metrics).unwrap());
-            if value(&now, implausible) >= 1.0 {
-                return true;
-            }
-            let len = 4 * 32;
-            let chunk = proto::RolloutChunk {
-                format_version: proto::FORMAT_VERSION,
-                actor_id: id,
-                sequence,
-                policy_version: value(&now, "fuzzynav_policy_version") as u64,
-                num_envs: 4,
-                horizon: 32,
-                obs_dim: 11,
-                action_dim: 2,
-                observations: state.repeat(len),
-                actions: vec![0.1; len * 2],
-                log_probs: vec![-1e4; len],
-                rewards: vec![0.5; len],
-                terminated: vec![0; len],
-                truncated: vec![0; len],
-                truncation_index: vec![],
-                truncation_observations: vec![],
-                last_observations: state.repeat(4),
-                episodes: vec![],
-            };
-            let stream = tokio_stream::iter([proto::pb::RolloutChunk::from(chunk)]);
-            let _ = client.upload_rollouts(request(stream, None)).await;
-            tokio::time::sleep(Duration::from_millis(20)).await;
-        }
-        false
+        let len = 4 * 32;
+        let chunk = proto::RolloutChunk {
+            format_version: proto::FORMAT_VERSION,
+            actor_id: registered.actor_id,
+            sequence: 0,
+            policy_version: registered.policy_version,
+            num_envs: 4,
+            horizon: 32,
+            obs_dim: 11,
+            action_dim: 2,
+            observations: state.repeat(len),
+            actions: vec![0.1; len * 2],
+            log_probs: vec![-1e4; len],
+            rewards: vec![0.5; len],
+            terminated: vec![0; len],
+            truncated: vec![0; len],
+            truncation_index: vec![],
+            truncation_observations: vec![],
+            last_observations: state.repeat(4),
+            episodes: vec![],
+        };
+        let stream = tokio_stream::iter([proto::pb::RolloutChunk::from(chunk)]);
+        let acks = client.upload_rollouts(request(stream, None)).await.unwrap();
+        // Admitted by the hub (its states and rewards are plausible) …
+        let ack = acks.into_inner().message().await.unwrap().unwrap();
+        assert!(ack.accepted, "{ack:?}");
     });
-    assert!(refused, "no forged chunk was refused as implausible");
-    let e = parse(&scrape(metrics).unwrap());
-    let version = value(&e, "fuzzynav_policy_version");
-    let after = wait_for(metrics, limit, "training after the forgeries", |e| {
-        value(e, "fuzzynav_policy_version") >= version + 3.0
+    // … and refused by the trainer, which trains on nothing.
+    let e = wait_for(metrics, limit, "the forged chunk refused", |e| {
+        value(
+            e,
+            "fuzzynav_rollouts_rejected_total{reason=\"implausible\"}",
+        ) >= 1.0
+    });
+    assert_eq!(value(&e, "fuzzynav_policy_version"), 0.0);
+    let _honest = Proc(grpc_actor(grpc, None).spawn().unwrap());
+    let after = wait_for(metrics, limit, "training by an honest actor", |e| {
+        value(e, "fuzzynav_policy_version") >= 3.0
     });
     assert_eq!(
         value(&after, "fuzzynav_ppo_skipped_steps_total"),
