@@ -643,11 +643,19 @@ fn forged_log_probabilities_of_the_current_policy_are_refused() {
         .build()
         .unwrap();
     runtime.block_on(async {
-        let channel = tonic::transport::Channel::from_shared(format!("http://127.0.0.1:{grpc}"))
-            .unwrap()
-            .connect()
-            .await
-            .unwrap();
+        // The exporter answers before the gRPC server listens.
+        let endpoint =
+            tonic::transport::Channel::from_shared(format!("http://127.0.0.1:{grpc}")).unwrap();
+        let start = Instant::now();
+        let channel = loop {
+            match endpoint.connect().await {
+                Ok(c) => break c,
+                Err(_) if start.elapsed() < limit => {
+                    tokio::time::sleep(Duration::from_millis(50)).await;
+                }
+                Err(e) => panic!("the learner's gRPC server: {e}"),
+            }
+        };
         let mut client = LearnerClient::new(channel);
         let registered = client
             .register(request(register_request("forger"), None))
