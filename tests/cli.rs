@@ -243,8 +243,11 @@ fn a_soak_with_churning_actors_leaks_nothing() {
         n(last, "series") <= n(warm, "series") + 2,
         "metric series grew: {s}"
     );
+    // One outcome letter per episode, and 1 KiB for numbers printed a digit longer; the
+    // running return of every actor ever seen (≈ 300 bytes each) was the leak this found.
+    let letters = n(last, "episodes") - n(warm, "episodes");
     assert!(
-        n(last, "checkpoint_bytes") < n(warm, "checkpoint_bytes") + (16 << 10),
+        n(last, "checkpoint_bytes") <= n(warm, "checkpoint_bytes") + letters + 1024,
         "the checkpoint grew by more than a letter per episode: {s}"
     );
     assert!(s["rss_growth_percent"].as_f64().unwrap() < 50.0, "{s}");

@@ -71,6 +71,8 @@ pub struct Sample {
     pub version: u64,
     /// Environment steps trained on.
     pub env_steps: u64,
+    /// Training episodes finished.
+    pub episodes: u64,
     /// Remote actors started so far (the first ones and every replacement).
     pub actors_started: u64,
 }
@@ -137,6 +139,7 @@ pub fn run(args: SoakArgs) -> Result<SoakSummary> {
     let start = Instant::now();
     let version = Arc::new(AtomicU64::new(0));
     let env_steps = Arc::new(AtomicU64::new(0));
+    let episodes = Arc::new(AtomicU64::new(0));
     let started = Arc::new(AtomicU64::new(0));
 
     let churn = {
@@ -156,10 +159,11 @@ pub fn run(args: SoakArgs) -> Result<SoakSummary> {
         })
     };
     let sampler = {
-        let (stop, version, env_steps, started) = (
+        let (stop, version, env_steps, episodes, started) = (
             stop.clone(),
             version.clone(),
             env_steps.clone(),
+            episodes.clone(),
             started.clone(),
         );
         let (checkpoint, jsonl) = (dir.checkpoint(), args.out.join("soak.jsonl"));
@@ -194,6 +198,7 @@ pub fn run(args: SoakArgs) -> Result<SoakSummary> {
                     checkpoint_bytes: dir_bytes(&checkpoint),
                     version: version.load(Ordering::Relaxed),
                     env_steps: env_steps.load(Ordering::Relaxed),
+                    episodes: episodes.load(Ordering::Relaxed),
                     actors_started: started.load(Ordering::Relaxed),
                 };
                 writeln!(file, "{}", serde_json::to_string(&s)?)?;
@@ -206,6 +211,7 @@ pub fn run(args: SoakArgs) -> Result<SoakSummary> {
     let trained = crate::cluster::run(&mut trainer, opts, stop.clone(), |p| {
         version.store(p.version, Ordering::Relaxed);
         env_steps.store(p.env_steps, Ordering::Relaxed);
+        episodes.store(p.episodes, Ordering::Relaxed);
     });
     stop.store(true, Ordering::Relaxed);
     let samples = sampler

@@ -682,6 +682,11 @@ impl Trainer {
                 self.take_resume_states(source, &chunks);
                 let (episodes_before, steps_before) = (self.episodes.len(), self.env_steps);
                 self.count_refusals(source.hub(), base);
+                // The running returns of actors the hub has forgotten (gone for good, or
+                // back under another id) would otherwise stay in memory and in every
+                // checkpoint for the rest of the run: one stream per actor ever seen.
+                let known = source.hub().actors();
+                self.scaler.returns.retain(|id, _| known.contains_key(id));
                 let it = self.iterate(&mut chunks)?;
                 let fresh = self.episodes[episodes_before..].to_vec();
                 if let Err(e) = self.flush_episode_log() {
