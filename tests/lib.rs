@@ -7,7 +7,7 @@
 //! | test | what |
 //! | --- | --- |
 //! | `cli` | every `learner` command as a user types it, sweeps with restarts and resumes, a routable address without a token refused, SIGKILL during checkpoint saves, a full disk (tmpfs), a validating run's selected policy, a soak with churning actors |
-//! | `cluster` | shared-memory and gRPC actor processes training one policy, an actor killed and replaced, a learner restarted under its actors, `/metrics`, hostile raw-HTTP/2 clients, which endpoints the token guards, mutual TLS, a partitioned actor (network namespace) |
+//! | `cluster` | shared-memory and gRPC actor processes training one policy, an actor killed and replaced, a learner restarted under its actors, `/metrics`, hostile raw-HTTP/2 clients, forged log-probabilities refused, which endpoints the token guards, mutual TLS, a partitioned actor (network namespace) |
 //! | `grpc` | the `Learner` service over a socket: registration, policies, every reject reason, one actor per upload stream |
 //! | `policy_service` | `learner serve` answering `Act`/`ActBatch`, health and reflection, TLS with a token |
 //! | `deploy` | Prometheus, its rules, the dashboards' queries, compose and Kubernetes files |
