@@ -311,6 +311,20 @@ impl Trainer {
         Ok(())
     }
 
+    /// The current policy, ready to act as its actors act, from the trainer's own weights
+    /// (no blob encoded and decoded).
+    fn current_policy(&self) -> anyhow::Result<LoadedPolicy> {
+        let actor = self.model.as_ref().expect("model").actor.valid();
+        Ok(LoadedPolicy::from_parts(
+            actor,
+            self.cfg.encoding,
+            self.normalizer.clone(),
+            self.version,
+            STATE_DIM,
+            ACTION_DIM,
+        )?)
+    }
+
     /// The current policy as an encoded blob.
     pub fn policy_blob(&self) -> Vec<u8> {
         let actor = self.model.as_ref().expect("model").actor.valid();
@@ -653,12 +667,7 @@ impl Trainer {
         let phase = self.phase_env();
         let result = (|| -> anyhow::Result<()> {
             while !self.done() && self.phase_env() == phase && !stop.load(Ordering::Relaxed) {
-                let current = LoadedPolicy::from_blob(
-                    &self.policy_blob(),
-                    STATE_DIM,
-                    ACTION_DIM,
-                    &Device::default(),
-                )?;
+                let current = self.current_policy()?;
                 let mut chunks: Vec<RolloutChunk> = Vec::new();
                 let mut transitions = 0;
                 while transitions < target {
@@ -745,9 +754,8 @@ impl Trainer {
         if episodes == 0 || !(self.version.is_multiple_of(self.cfg.validate_every) || self.done()) {
             return Ok(None);
         }
-        let blob = self.policy_blob();
         let device = Device::default();
-        let policy = LoadedPolicy::from_blob(&blob, STATE_DIM, ACTION_DIM, &device)?;
+        let policy = self.current_policy()?;
         let mut world = World::new(
             Arc::new(self.cfg.sim.world.clone()),
             Arc::new(RewardModel::new(self.cfg.sim.reward.clone())?),
@@ -777,7 +785,7 @@ impl Trainer {
             .as_ref()
             .is_none_or(|(best, _)| v.score() >= best.score())
         {
-            self.selected = Some((v.clone(), blob));
+            self.selected = Some((v.clone(), self.policy_blob()));
         }
         Ok(Some(v))
     }
@@ -868,8 +876,15 @@ mod tests {
     fn a_chunk_of_the_current_policy_must_hold_the_log_probs_that_policy_gives() {
         let t = trainer(10);
         let device = Device::default();
-        let current =
+        let current = t.current_policy().unwrap();
+        // The same policy as the one its actors load from the published blob.
+        let loaded =
             LoadedPolicy::from_blob(&t.policy_blob(), STATE_DIM, ACTION_DIM, &device).unwrap();
+        let probe = chunk().observations;
+        assert_eq!(
+            current.means(&probe, &device),
+            loaded.means(&probe, &device)
+        );
         let mut honest = chunk();
         let means = current.means(&honest.observations, &device);
         honest.log_probs = means

@@ -44,6 +44,27 @@ impl LoadedPolicy {
             )));
         }
         let actor = blob.actor(device)?;
+        let h = blob.header;
+        Self::from_parts(
+            actor,
+            h.encoding,
+            h.normalizer,
+            h.version,
+            state_dim,
+            action_dim,
+        )
+    }
+
+    /// A policy of an actor in memory (a trainer's own), without encoding it into a blob:
+    /// `actor` reads `encoding`'s features of `state_dim` values, normalised by `normalizer`.
+    pub fn from_parts(
+        actor: Actor,
+        encoding: Encoding,
+        normalizer: ObsNormalizer,
+        version: u64,
+        state_dim: usize,
+        action_dim: usize,
+    ) -> Result<Self, PolicyError> {
         let log_std = actor
             .log_std()
             .into_data()
@@ -51,9 +72,9 @@ impl LoadedPolicy {
             .map_err(|e| PolicyError::Record(format!("{e:?}")))?;
         Ok(Self {
             actor,
-            encoding: blob.header.encoding,
-            normalizer: blob.header.normalizer,
-            version: blob.header.version,
+            encoding,
+            normalizer,
+            version,
             state_dim,
             action_dim,
             log_std,
