@@ -662,30 +662,10 @@ fn forged_log_probabilities_of_the_current_policy_are_refused() {
             .await
             .unwrap()
             .into_inner();
-        let state = [
-            1.0f32, -0.5, 1.118, -0.46, 0.3, 0.1, 0.05, 0.5, 0.5, 0.4, 0.5,
-        ];
-        let len = 4 * 32;
-        let chunk = proto::RolloutChunk {
-            format_version: proto::FORMAT_VERSION,
-            actor_id: registered.actor_id,
-            sequence: 0,
-            policy_version: registered.policy_version,
-            num_envs: 4,
-            horizon: 32,
-            obs_dim: 11,
-            action_dim: 2,
-            observations: state.repeat(len),
-            actions: vec![0.1; len * 2],
-            log_probs: vec![-1e4; len],
-            rewards: vec![0.5; len],
-            terminated: vec![0; len],
-            truncated: vec![0; len],
-            truncation_index: vec![],
-            truncation_observations: vec![],
-            last_observations: state.repeat(4),
-            episodes: vec![],
-        };
+        let mut chunk = learner::bench_transport::synthetic_chunk(4, 32);
+        chunk.actor_id = registered.actor_id;
+        chunk.policy_version = registered.policy_version;
+        chunk.log_probs.fill(-1e4);
         let stream = tokio_stream::iter([proto::pb::RolloutChunk::from(chunk)]);
         let acks = client.upload_rollouts(request(stream, None)).await.unwrap();
         // Admitted by the hub (its states and rewards are plausible) …

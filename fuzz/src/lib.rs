@@ -182,37 +182,21 @@ fn base_checkpoint() -> &'static Checkpoint {
     })
 }
 
-/// A valid chunk of actor 0: two environments × three steps of the world's shapes, the
-/// second environment's episode crashing at its last step.
+/// A valid chunk of actor 0 (the transport benchmark's), two environments × three steps,
+/// the second environment's episode crashing at its last step — so that the seed carries
+/// an episode report.
 fn sample_chunk() -> RolloutChunk {
-    let state = [1.0, -0.5, 1.118, -0.46, 0.3, 0.1, 0.05, 0.5, 0.5, 0.4, 0.5];
-    let (n, h) = (2usize, 3usize);
-    RolloutChunk {
-        format_version: proto::FORMAT_VERSION,
-        actor_id: 0,
-        sequence: 0,
-        policy_version: 0,
-        num_envs: n as u32,
-        horizon: h as u32,
-        obs_dim: STATE_DIM as u32,
-        action_dim: ACTION_DIM as u32,
-        observations: state.repeat(n * h),
-        actions: vec![0.1; n * h * ACTION_DIM],
-        log_probs: vec![-1.5; n * h],
-        rewards: vec![0.5, 0.5, 0.5, 0.5, 0.5, -1000.0],
-        terminated: vec![0, 0, 0, 0, 0, 1],
-        truncated: vec![0; n * h],
-        truncation_index: vec![],
-        truncation_observations: vec![],
-        last_observations: state.repeat(n),
-        episodes: vec![proto::EpisodeReport {
-            env: 1,
-            outcome: proto::EpisodeOutcome::Crashed,
-            crash_cause: Some("contact".into()),
-            episode_return: -998.0,
-            length: 3,
-            arrival_time: None,
-            distance_travelled: 0.05,
-        }],
-    }
+    let mut chunk = learner::bench_transport::synthetic_chunk(2, 3);
+    chunk.rewards[5] = -1000.0;
+    chunk.terminated[5] = 1;
+    chunk.episodes.push(proto::EpisodeReport {
+        env: 1,
+        outcome: proto::EpisodeOutcome::Crashed,
+        crash_cause: Some("contact".into()),
+        episode_return: -998.0,
+        length: 3,
+        arrival_time: None,
+        distance_travelled: 0.05,
+    });
+    chunk
 }

@@ -72,23 +72,10 @@ fn whole_and_resumed(
     .unwrap();
     run(&mut whole);
 
-    let dir = tempfile::tempdir().unwrap();
-    let ckpt = dir.path().join("checkpoint");
-    let mut first = Trainer::new(TrainConfig {
+    let saved = stopped_after_three_updates(TrainConfig {
         steps: Some(first_budget),
         ..cfg
-    })
-    .unwrap();
-    first.checkpoint_to(&ckpt);
-    let stop = AtomicBool::new(false);
-    first
-        .run(&stop, |p| {
-            if p.version == 3 {
-                stop.store(true, std::sync::atomic::Ordering::Relaxed);
-            }
-        })
-        .unwrap();
-    let saved = Checkpoint::load(&ckpt).unwrap();
+    });
     assert_eq!(saved.state.version, 3);
     assert!(saved.state.exact);
     assert_eq!(saved.state.actors.len(), 2);
@@ -290,6 +277,13 @@ fn a_curriculum_warms_up_in_its_environment_then_moves_on_and_resumes_exactly() 
 fn whole_and_resumed_by_episodes(cfg: TrainConfig) -> (Trainer, Trainer) {
     let mut whole = Trainer::new(cfg.clone()).unwrap();
     run(&mut whole);
+    let mut second = Trainer::resume(stopped_after_three_updates(cfg), None, None).unwrap();
+    run(&mut second);
+    (whole, second)
+}
+
+/// The checkpoint a run of `cfg` writes when Ctrl-C's flag stops it after 3 updates.
+fn stopped_after_three_updates(cfg: TrainConfig) -> Checkpoint {
     let dir = tempfile::tempdir().unwrap();
     let ckpt = dir.path().join("checkpoint");
     let mut first = Trainer::new(cfg).unwrap();
@@ -302,7 +296,5 @@ fn whole_and_resumed_by_episodes(cfg: TrainConfig) -> (Trainer, Trainer) {
             }
         })
         .unwrap();
-    let mut second = Trainer::resume(Checkpoint::load(&ckpt).unwrap(), None, None).unwrap();
-    run(&mut second);
-    (whole, second)
+    Checkpoint::load(&ckpt).unwrap()
 }
