@@ -176,18 +176,9 @@ pub fn run(args: SoakArgs) -> Result<SoakSummary> {
                 .with_context(|| format!("creating {}", jsonl.display()))?;
             let mut samples = Vec::new();
             let mut next = start + every;
-            loop {
-                let now = Instant::now();
-                if now - start >= total {
-                    break;
-                }
-                std::thread::sleep(
-                    next.saturating_duration_since(now)
-                        .min(total - (now - start)),
-                );
-                if Instant::now() < next {
-                    continue;
-                }
+            // Until the time is up, or sooner when training ended (an error) and set `stop`.
+            while next <= start + total && !stop.load(Ordering::Relaxed) {
+                std::thread::sleep(next.saturating_duration_since(Instant::now()));
                 next += every;
                 let s = Sample {
                     seconds: start.elapsed().as_secs_f64(),
