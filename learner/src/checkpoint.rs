@@ -58,8 +58,8 @@ pub struct LearnerState {
     #[serde(default)]
     pub outcomes: String,
     /// The episodes not yet in the run's `episodes.csv`, in order: the last of `outcomes`.
-    /// Empty when the trainer writes an episode log (what `learner train` does), so the
-    /// checkpoint does not grow with the run; every episode when it does not.
+    /// Empty when the trainer writes an episode log (what `learner train` does), so episode
+    /// reports do not pile up in checkpoints; every episode when it does not.
     pub episodes: Vec<EpisodeReport>,
     /// Each actor's state as of its last consumed chunk.
     pub actors: Vec<ActorResume>,

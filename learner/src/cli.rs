@@ -905,14 +905,7 @@ fn draw_test_episode(
     // The training reward's return says what the run paid for the drawn behaviour (a
     // stall in front of an obstacle, say) against what an arrival pays.
     let kind = sim.reward.kind;
-    let paid: f32 = trace
-        .steps
-        .iter()
-        .map(|s| match kind {
-            sim_core::RewardKind::Fuzzy => s.info.reward_fuzzy,
-            sim_core::RewardKind::Classic => s.info.reward_classic,
-        })
-        .sum();
+    let paid: f32 = trace.steps.iter().map(|s| s.info.reward(kind)).sum();
     let title = format!(
         "Env {env} — {driver}, test episode {episode} (seed {seed}): {} after {} steps, {} return {paid:+.0}",
         trace.outcome().as_str(),

@@ -354,9 +354,9 @@ impl Trainer {
     }
 
     /// Writes every finished episode to `log` (opened holding
-    /// [`Trainer::logged_episodes`] rows) after each update instead of keeping it: the
-    /// trainer's memory and its checkpoints then stay the same size however long it runs.
-    /// The episodes held so far go first.
+    /// [`Trainer::logged_episodes`] rows) after each update instead of keeping it: episode
+    /// reports then no longer pile up in memory and in checkpoints (one outcome letter per
+    /// episode stays, for Table 3). The episodes held so far go first.
     pub fn log_episodes_to(&mut self, log: EpisodeLog) -> Result<(), RunDirError> {
         self.episode_log = Some(log);
         self.flush_episode_log()

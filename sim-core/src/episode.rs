@@ -6,7 +6,6 @@ use rand_pcg::Pcg64Mcg;
 
 use crate::error::ConfigError;
 use crate::geometry::{Pose, Vec2};
-use crate::reward::RewardKind;
 use crate::vec_env::{EpisodeSummary, derive_seed};
 use crate::world::{ACTION_DIM, Outcome, STATE_DIM, StepInfo, World};
 
@@ -118,10 +117,7 @@ pub fn evaluate(
             world.step(&actions, &mut infos);
             for (ret, info) in returns.iter_mut().zip(&infos) {
                 if info.active {
-                    *ret += match kind {
-                        RewardKind::Fuzzy => info.reward_fuzzy,
-                        RewardKind::Classic => info.reward_classic,
-                    };
+                    *ret += info.reward(kind);
                 }
             }
         }

@@ -205,10 +205,7 @@ impl VecEnv {
         for (i, (world, action)) in self.worlds.iter_mut().zip(actions).enumerate() {
             world.step(std::slice::from_ref(action), &mut self.scratch);
             let info = &self.scratch[0];
-            let reward = match self.kind {
-                RewardKind::Fuzzy => info.reward_fuzzy,
-                RewardKind::Classic => info.reward_classic,
-            };
+            let reward = info.reward(self.kind);
             self.returns[i] += reward;
             out.rewards[i] = reward;
             out.terminated[i] = info.outcome.is_terminal();

@@ -10,7 +10,7 @@ use crate::config::WorldConfig;
 use crate::error::{ConfigError, LayoutError};
 use crate::geometry::{Pose, Vec2, wrap_angle};
 use crate::lidar::{Circle, Lidar, NoiseKey, SECTORS, ScanInput};
-use crate::reward::{Progress, RewardModel};
+use crate::reward::{Progress, RewardKind, RewardModel};
 use crate::robot::{Velocity, integrate_pose, step_velocity};
 
 /// Length of the state vector S(k) (Eq. 3–8).
@@ -252,6 +252,16 @@ pub struct StepInfo {
     pub crash_cause: Option<CrashCause>,
     /// False when the robot was already done before this step (nothing happened to it).
     pub active: bool,
+}
+
+impl StepInfo {
+    /// This step's reward of `kind`: the one the run trains on.
+    pub fn reward(&self, kind: RewardKind) -> f32 {
+        match kind {
+            RewardKind::Fuzzy => self.reward_fuzzy,
+            RewardKind::Classic => self.reward_classic,
+        }
+    }
 }
 
 impl Default for StepInfo {
