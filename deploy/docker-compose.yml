@@ -12,12 +12,22 @@
 # than actors produce (docs/transports.md: ≈ 1 800 chunks/s against ≈ 2.5 per actor).
 # Shared memory is used where it pays, between the learner and its local actor in one container.
 #
-# Every port is published on loopback only. FUZZYNAV_TOKEN must be set (in the environment or
-# an .env file): the learner listens on 0.0.0.0 inside its network and refuses to do so
-# without a token, and there is no well-known default.
+# Images: `fuzzynav:latest` is built from deploy/Dockerfile (`--build`); Prometheus and
+# Grafana are the public images. FUZZYNAV_IMAGE, PROMETHEUS_IMAGE and GRAFANA_IMAGE name
+# others: on machines without a registry, deploy/images makes the first two from Debian's
+# packages (docs/operations.md).
+#
+# Every port is published on loopback only, on the ports below unless FUZZYNAV_GRPC_PORT,
+# FUZZYNAV_METRICS_PORT, PROMETHEUS_PORT or GRAFANA_PORT say otherwise. FUZZYNAV_TOKEN must
+# be set (in the environment or an .env file): the learner listens on 0.0.0.0 inside its
+# network and refuses to do so without a token, and there is no well-known default.
+#
+# Restarts: a container whose process dies (a crash, the OOM killer) is restarted, and the
+# learner continues from its checkpoint volume. `docker kill` and `docker stop` are a user's
+# stop, which Docker's restart policy respects; `docker compose up -d` starts it again.
 
 x-image: &image
-  image: fuzzynav:latest
+  image: ${FUZZYNAV_IMAGE:-fuzzynav:latest}
   build:
     context: ..
     dockerfile: deploy/Dockerfile
@@ -43,8 +53,8 @@ services:
     volumes:
       - runs:/data
     ports:
-      - "127.0.0.1:50051:50051"   # gRPC: actors, policy queries, health, reflection
-      - "127.0.0.1:9464:9464"     # Prometheus metrics
+      - "127.0.0.1:${FUZZYNAV_GRPC_PORT:-50051}:50051"   # gRPC: actors, policy queries, health, reflection
+      - "127.0.0.1:${FUZZYNAV_METRICS_PORT:-9464}:9464"    # Prometheus metrics
     stop_grace_period: 30s        # SIGTERM: checkpoint, stop the local actor
 
   actor:
@@ -75,7 +85,7 @@ services:
       - learner
 
   prometheus:
-    image: prom/prometheus:v2.53.2
+    image: ${PROMETHEUS_IMAGE:-prom/prometheus:v2.53.2}
     restart: unless-stopped
     command:
       - --config.file=/etc/prometheus/prometheus.yml
@@ -85,12 +95,12 @@ services:
       - ./prometheus:/etc/prometheus:ro
       - prometheus:/prometheus
     ports:
-      - "127.0.0.1:9090:9090"
+      - "127.0.0.1:${PROMETHEUS_PORT:-9090}:9090"
     depends_on:
       - learner
 
   grafana:
-    image: grafana/grafana-oss:11.2.2
+    image: ${GRAFANA_IMAGE:-grafana/grafana-oss:11.2.2}
     restart: unless-stopped
     environment:
       GF_AUTH_ANONYMOUS_ENABLED: "true"
@@ -102,7 +112,7 @@ services:
       - ./grafana/dashboards:/etc/grafana/dashboards:ro
       - grafana:/var/lib/grafana
     ports:
-      - "127.0.0.1:3000:3000"
+      - "127.0.0.1:${GRAFANA_PORT:-3000}:3000"
     depends_on:
       - prometheus
 

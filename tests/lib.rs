@@ -11,6 +11,7 @@
 //! | `grpc` | the `Learner` service over a socket: registration, policies, every reject reason, one actor per upload stream |
 //! | `policy_service` | `learner serve` answering `Act`/`ActBatch`, health and reflection, TLS with a token |
 //! | `deploy` | Prometheus, its rules, the dashboards' queries, compose and Kubernetes files |
+//! | `compose` | the compose cluster on the Docker Engine with images made from Debian's packages: Prometheus scraping every replica, scaling, an actor killed, crashed and partitioned, the learner killed and resumed, a wrong token, `down -v` leaving nothing |
 //! | `shared_build` | `cargo run -p learner` and the test build share one build of burn |
 //!
 //! Library-level tests stay beside their code (unit tests) and in each crate's own `tests/`.

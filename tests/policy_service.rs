@@ -59,6 +59,11 @@ fn metric(text: &str, name: &str) -> f64 {
         .unwrap_or(0.0)
 }
 
+/// Actions as the simulator applies them, and as the service answers them.
+fn clipped(actions: Vec<f32>) -> Vec<f32> {
+    actions.into_iter().map(|a| a.clamp(-1.0, 1.0)).collect()
+}
+
 fn state(k: usize) -> Vec<f32> {
     (0..11)
         .map(|i| ((i + 3 * k) % 7) as f32 * 0.3 - 0.5)
@@ -122,7 +127,7 @@ async fn the_policy_service_answers_like_the_library_and_batches_under_load() {
             .await
             .unwrap()
             .into_inner();
-        let want = library.means(&s, &policy::Device::default());
+        let want = clipped(library.means(&s, &policy::Device::default()));
         assert_eq!(got.robot_id, Some(7));
         assert_eq!(got.policy_version, library.version);
         assert_eq!(got.action.len(), 2);
@@ -154,11 +159,28 @@ async fn the_policy_service_answers_like_the_library_and_batches_under_load() {
         .await
         .unwrap()
         .into_inner();
-    let want = library.means(&batch, &policy::Device::default());
+    let want = clipped(library.means(&batch, &policy::Device::default()));
     assert_eq!(got.actions.len(), 6);
     for (g, w) in got.actions.iter().zip(&want) {
         assert!((g - w).abs() < 1e-5);
     }
+    // Samples of this untrained policy (σ = 1) often fall outside [-1, 1]; a robot gets
+    // them clipped, as the simulator applies them.
+    let many: Vec<f32> = (0..64).flat_map(|k| state(k % 5)).collect();
+    let sampled = client
+        .act_batch(pb::ActBatchRequest {
+            states: many,
+            count: 64,
+            sample: true,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(
+        sampled.actions.iter().all(|a| (-1.0..=1.0).contains(a)),
+        "{:?}",
+        sampled.actions
+    );
 
     // Bad states: INVALID_ARGUMENT, and the server stays up.
     let short = client

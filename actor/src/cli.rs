@@ -313,6 +313,28 @@ impl RemoteTransport for ShmTransport {
     }
 }
 
+/// fuzzynav's actor: simulators and batched inference feeding a learner.
+#[derive(clap::Parser)]
+#[command(name = "actor", version, about)]
+struct Cli {
+    #[command(flatten)]
+    args: ActorArgs,
+}
+
+/// The `actor` binary: parses its command line, logs to stderr and runs until Ctrl-C or
+/// SIGTERM.
+pub fn main() -> Result<()> {
+    let cli = <Cli as clap::Parser>::parse();
+    init_logging();
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        ctrlc::set_handler(move || stop.store(true, Ordering::Relaxed))
+            .context("installing the Ctrl-C handler")?;
+    }
+    run(cli.args, stop)
+}
+
 /// Logs to stderr, filtered by `RUST_LOG` (default `info`).
 pub fn init_logging() {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
@@ -320,6 +342,8 @@ pub fn init_logging() {
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
+        // Colour codes only for a terminal: not in `docker logs`, journald or a file.
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .try_init();
 }
 

@@ -449,6 +449,11 @@ fn start(args: &TrainArgs) -> Result<(Trainer, RunDir)> {
         let dir = RunDir::new(path);
         let ckpt = Checkpoint::load(&dir.checkpoint())?;
         let trainer = Trainer::resume(ckpt, args.episodes, args.steps)?;
+        tracing::info!(
+            run = %dir.path().display(),
+            policy_version = trainer.version(),
+            "resuming the run from its checkpoint"
+        );
         return Ok((trainer, dir));
     }
     let cfg = resolve(&args.settings, args.episodes, args.steps)?;
@@ -471,6 +476,9 @@ fn train(args: TrainArgs) -> Result<()> {
         crate::metrics::install(addr).with_context(|| format!("serving metrics on {addr}"))?;
     }
     let (mut trainer, dir) = start(&args)?;
+    // A resumed run reads as its own version from the first scrape, not as 0 until its
+    // first update.
+    crate::metrics::starting_version(trainer.version());
     let cfg = trainer.config().clone();
     if cfg.transport != crate::LocalTransport::Inproc {
         args.access.check(&args.grpc, "the run")?;
@@ -948,6 +956,8 @@ fn init_logging(default: &str) {
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
+        // Colour codes only for a terminal: not in `docker logs`, journald or a file.
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .try_init();
 }
 

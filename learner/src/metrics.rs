@@ -55,6 +55,11 @@ pub fn install(addr: SocketAddr) -> Result<(), BuildError> {
     Ok(())
 }
 
+/// Publishes the policy version a run starts from: a resumed run's own, not 0.
+pub fn starting_version(version: u64) {
+    gauge!(names::POLICY_VERSION).set(version as f64);
+}
+
 /// Per-environment windows of the last [`WINDOW`] outcomes.
 #[derive(Default)]
 pub struct Recorder {

@@ -5,7 +5,8 @@
 //! waiting (up to [`MAX_BATCH_ROWS`] states), runs one forward pass and answers each. No
 //! request waits for a batch to fill: under light load a request is answered alone; under
 //! load, requests that arrive during one forward pass form the next batch. Actions are the
-//! Gaussian's mean unless a request asks for a sample. The policy is whatever was published
+//! Gaussian's mean unless a request asks for a sample, clipped to [-1, 1] as the simulator
+//! clips them before it scales them. The policy is whatever was published
 //! last — the newest during training, a pinned checkpoint for `learner serve` — and each
 //! answer names its version. An action that is not finite is never sent: the request gets
 //! `INTERNAL` and the service's health turns `NOT_SERVING` until a new policy loads.
@@ -269,6 +270,9 @@ fn infer(
                 }
             }
             if actions.iter().all(|a| a.is_finite()) {
+                // What the simulator would apply: its actions are clipped to [-1, 1]
+                // (sim-core's world), and a robot must not get a larger increment.
+                actions.iter_mut().for_each(|a| *a = a.clamp(-1.0, 1.0));
                 let _ = job.reply.send(Ok((actions, policy.version)));
             } else {
                 // A robot must never be sent NaN or an infinite velocity.

@@ -1,5 +1,5 @@
 //! What the process tests share: free ports, child processes killed on drop, plain HTTP GETs,
-//! a throwaway certificate authority.
+//! metrics scrapes and Prometheus queries, a throwaway certificate authority.
 // Each test crate uses its own subset.
 #![allow(dead_code)]
 
@@ -78,6 +78,38 @@ pub fn scrape(port: u16) -> Option<String> {
         (200, body) => Some(body),
         _ => None,
     }
+}
+
+/// The value of `series` (name and labels, exactly as exposed) in a Prometheus text
+/// exposition; 0 when it is absent.
+pub fn metric(text: &str, series: &str) -> f64 {
+    text.lines()
+        .find_map(|l| l.strip_prefix(series)?.strip_prefix(' ')?.parse().ok())
+        .unwrap_or(0.0)
+}
+
+/// Percent-encodes a query-string value.
+pub fn encode(s: &str) -> String {
+    s.bytes()
+        .map(|b| match b {
+            b'A'..=b'Z' | b'a'..=b'z' | b'0'..=b'9' | b'-' | b'_' | b'.' | b'~' => {
+                (b as char).to_string()
+            }
+            _ => format!("%{b:02X}"),
+        })
+        .collect()
+}
+
+/// An instant query against Prometheus: the `data` of a successful answer, or the error.
+pub fn query(port: u16, expr: &str) -> Result<serde_json::Value, String> {
+    let (code, body) = http_get(port, &format!("/api/v1/query?query={}", encode(expr)))
+        .ok_or_else(|| "Prometheus did not answer".to_string())?;
+    let v: serde_json::Value =
+        serde_json::from_str(&body).map_err(|e| format!("HTTP {code}: {e}: {body}"))?;
+    if v["status"] != "success" {
+        return Err(format!("HTTP {code}: {body}"));
+    }
+    Ok(v["data"].clone())
 }
 
 /// Runs `openssl` with `args` in `dir`, failing with its output unless it succeeds.
