@@ -9,15 +9,26 @@
 //!
 //! In a synchronous run (the default) actors wait for each policy, so the phases do not
 //! overlap and the breakdown adds up to the loop's time.
+//!
+//! Beside them, a **bound**: forward and backward passes of the same two networks over one
+//! large batch ([`BOUND_BATCH`] rows) on the same backend, the arithmetic a PPO update
+//! cannot avoid with none of its per-minibatch costs. Each epoch passes every env step
+//! through both networks once, so the bound on env-steps/s is that rate over the epochs, and
+//! the loop's share of it judges a change on one machine without trusting absolute figures.
 
 use serde::Serialize;
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 use std::time::Instant;
 
+use burn::optim::GradientsParams;
+use burn::tensor::{Tensor, TensorData};
+use rand::{RngExt, SeedableRng};
+use rand_pcg::Pcg64Mcg;
+
 use actor::{ActorConfig, ActorLoop, in_process};
-use policy::{Device, flat_parameters};
-use sim_core::{EnvKind, RewardModel};
+use policy::{ActorCritic, Device, flat_parameters};
+use sim_core::{ACTION_DIM, EnvKind, RewardModel, STATE_DIM};
 
 use crate::config::TrainConfig;
 use crate::train::Trainer;
@@ -84,6 +95,44 @@ pub struct ThroughputReport {
     pub micros_per_env_step: Breakdown,
     /// Env-steps/s of [`Trainer::run`] on the same config (actor threads), when measured.
     pub loop_env_steps_per_second: Option<f64>,
+    /// Rows per second through forward and backward passes of both networks at
+    /// [`BOUND_BATCH`] rows.
+    pub network_rows_per_second: f64,
+    /// The compute bound on env-steps/s: `network_rows_per_second / epochs`.
+    pub bound_env_steps_per_second: f64,
+    /// The loop's (else the breakdown run's) env-steps/s over the bound.
+    pub share_of_bound: f64,
+}
+
+/// Rows per pass of the bound: large enough that per-operation overhead is small.
+pub const BOUND_BATCH: usize = 2048;
+
+/// Rows per second through a forward and a backward pass of `cfg`'s actor and critic
+/// together, `batch` rows at a time, on the training backend, for at least `seconds`.
+pub fn network_throughput(cfg: &TrainConfig, batch: usize, seconds: f64) -> anyhow::Result<f64> {
+    let preset = cfg.validate()?;
+    let device = Device::default().autodiff();
+    let width = cfg.encoding.width(STATE_DIM);
+    let model = ActorCritic::new(&preset, width, ACTION_DIM, cfg.seed, &device);
+    let mut rng = Pcg64Mcg::seed_from_u64(cfg.seed);
+    let rows: Vec<f32> = (0..batch * width)
+        .map(|_| rng.random_range(-1.0..1.0))
+        .collect();
+    let obs = Tensor::<2>::from_data(TensorData::new(rows, [batch, width]), &device);
+    let pass = || {
+        let loss = model.actor.forward(obs.clone()).sum() + model.value(obs.clone()).sum();
+        let grads = GradientsParams::from_grads(loss.clone().backward(), &model);
+        // Reading the loss waits for the pass on a backend that queues work.
+        std::hint::black_box((loss.into_scalar::<f32>(), grads.len()));
+    };
+    pass();
+    let start = Instant::now();
+    let mut passes = 0usize;
+    while passes < 3 || start.elapsed().as_secs_f64() < seconds {
+        pass();
+        passes += 1;
+    }
+    Ok((batch * passes) as f64 / start.elapsed().as_secs_f64())
 }
 
 /// Measures `updates` updates of `cfg` (one actor), then, when `whole_loop`, the same number
@@ -148,6 +197,9 @@ pub fn throughput(
     } else {
         None
     };
+    let network_rows_per_second = network_throughput(&cfg, BOUND_BATCH, 2.0)?;
+    let bound = network_rows_per_second / cfg.ppo.epochs.max(1) as f64;
+    let achieved = loop_rate.unwrap_or(steps / wall);
     Ok(ThroughputReport {
         preset: cfg.preset.clone(),
         parameters: flat_parameters(&trainer.model()).len(),
@@ -163,6 +215,9 @@ pub fn throughput(
         micros_per_env_step: seconds.scaled(1e6 / steps),
         seconds,
         loop_env_steps_per_second: loop_rate,
+        network_rows_per_second,
+        bound_env_steps_per_second: bound,
+        share_of_bound: achieved / bound,
     })
 }
 
@@ -205,5 +260,9 @@ mod tests {
         assert!((sum - 1.0).abs() < 1e-9, "{sum}");
         assert!(r.seconds.simulation > 0.0 && r.seconds.update > 0.0);
         assert!(r.loop_env_steps_per_second.is_some_and(|v| v > 0.0));
+        assert!(r.network_rows_per_second > 0.0);
+        assert_eq!(r.bound_env_steps_per_second, r.network_rows_per_second);
+        let share = r.loop_env_steps_per_second.unwrap() / r.bound_env_steps_per_second;
+        assert!((r.share_of_bound - share).abs() < 1e-12);
     }
 }

@@ -697,6 +697,20 @@ fn bench(args: BenchArgs) -> Result<()> {
     if let Some(v) = r.loop_env_steps_per_second {
         println!("  training loop: {v:.0} env-steps/s");
     }
+    println!(
+        "  bound: {:.0} rows/s forward+backward of both networks at {} rows, / {} epochs = \
+         {:.0} env-steps/s; {} at {:.1} % of it",
+        r.network_rows_per_second,
+        crate::bench::BOUND_BATCH,
+        r.epochs,
+        r.bound_env_steps_per_second,
+        if r.loop_env_steps_per_second.is_some() {
+            "the loop"
+        } else {
+            "the breakdown run"
+        },
+        100.0 * r.share_of_bound
+    );
     Ok(())
 }
 
