@@ -67,6 +67,8 @@ impl Breakdown {
 /// What the benchmark measured.
 #[derive(Clone, Debug, Serialize)]
 pub struct ThroughputReport {
+    /// The device the learner's networks ran on (burn's name for it).
+    pub device: String,
     /// Network preset.
     pub preset: String,
     /// Parameters of actor and critic together.
@@ -201,6 +203,7 @@ pub fn throughput(
     let bound = network_rows_per_second / cfg.ppo.epochs.max(1) as f64;
     let achieved = loop_rate.unwrap_or(steps / wall);
     Ok(ThroughputReport {
+        device: format!("{:?}", Device::default()),
         preset: cfg.preset.clone(),
         parameters: flat_parameters(&trainer.model()).len(),
         env: cfg.env,

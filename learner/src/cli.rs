@@ -23,8 +23,38 @@ use sim_core::{
 #[derive(Parser)]
 #[command(name = "learner", version, about)]
 struct Cli {
+    /// Where the networks run: `cpu` (burn's flex backend), `cuda` (an NVIDIA GPU; a build
+    /// with `--features cuda`) or `wgpu` (a GPU through Vulkan/Metal; `--features wgpu`).
+    /// Actor processes the learner starts infer on the CPU.
+    #[arg(long, global = true, value_enum, default_value_t = Backend::Cpu)]
+    device: Backend,
     #[command(subcommand)]
     command: Command,
+}
+
+/// A compute backend `--device` names.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+enum Backend {
+    Cpu,
+    Cuda,
+    Wgpu,
+}
+
+impl Backend {
+    /// The `BURN_DEVICE` value that makes burn's `Device::default()` this backend.
+    fn burn_device(self) -> Result<&'static str> {
+        let (name, built) = match self {
+            Backend::Cpu => return Ok("flex"),
+            Backend::Cuda => ("cuda", cfg!(feature = "cuda")),
+            Backend::Wgpu => ("wgpu", cfg!(feature = "wgpu")),
+        };
+        anyhow::ensure!(
+            built,
+            "--device {name}: this learner was built without it; build it with \
+             `cargo build --release -p learner --features {name}`"
+        );
+        Ok(name)
+    }
 }
 
 #[derive(Subcommand)]
@@ -674,8 +704,8 @@ fn bench(args: BenchArgs) -> Result<()> {
         return Ok(());
     }
     println!(
-        "preset {} ({} parameters), Env {}, {} envs × {} steps, {} updates",
-        r.preset, r.parameters, r.env, r.envs, r.horizon, r.updates
+        "preset {} ({} parameters) on {}, Env {}, {} envs × {} steps, {} updates",
+        r.preset, r.parameters, r.device, r.env, r.envs, r.horizon, r.updates
     );
     println!(
         "  breakdown run: {:.0} env-steps/s",
@@ -1034,7 +1064,12 @@ fn sweep(args: SweepArgs) -> Result<()> {
 
 /// Parses the command line and runs the command.
 pub fn main() -> Result<()> {
-    match Cli::parse().command {
+    let cli = Cli::parse();
+    let device = cli.device.burn_device()?;
+    // SAFETY: nothing else runs yet (no thread is started before this), and every device
+    // in this process comes from `Device::default()`, which reads BURN_DEVICE.
+    unsafe { std::env::set_var("BURN_DEVICE", device) };
+    match cli.command {
         Command::Sweep(a) => sweep(a),
         Command::Soak(a) => {
             init_logging("warn");
