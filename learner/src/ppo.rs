@@ -144,13 +144,13 @@ pub fn value_loss(
 
 struct SquaredNorm<'a> {
     grads: &'a GradientsParams,
-    sum: f64,
+    sums: Vec<Tensor<1>>,
 }
 
 impl ModuleVisitor for SquaredNorm<'_> {
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
         if let Some(g) = self.grads.get::<D>(param.id) {
-            self.sum += g.powf_scalar(2.0).sum().into_scalar::<f32>() as f64;
+            self.sums.push(g.powf_scalar(2.0).sum());
         }
     }
 }
@@ -170,9 +170,21 @@ impl ModuleVisitor for Scale<'_> {
 
 /// ‖g‖₂ over every parameter of `module` together.
 pub fn global_grad_norm<M: Module>(module: &M, grads: &GradientsParams) -> f64 {
-    let mut v = SquaredNorm { grads, sum: 0.0 };
+    let mut v = SquaredNorm {
+        grads,
+        sums: Vec::new(),
+    };
     module.visit(&mut v);
-    v.sum.sqrt()
+    if v.sums.is_empty() {
+        return 0.0;
+    }
+    // One read of every parameter's sum, added in f64 in parameter order.
+    Tensor::cat(v.sums, 0)
+        .into_data()
+        .iter::<f32>()
+        .map(f64::from)
+        .sum::<f64>()
+        .sqrt()
 }
 
 /// Scales all gradients by min(1, max_norm / ‖g‖) — the global clip of
@@ -327,21 +339,22 @@ pub fn update(
             let loss = pg.clone() + v.clone().mul_scalar(cfg.vf_coef)
                 - ent.clone().mul_scalar(cfg.ent_coef);
 
-            let kl = ((ratio.clone() - 1.0) - log_ratio)
-                .mean()
-                .into_scalar::<f32>() as f64;
+            let kl = ((ratio.clone() - 1.0) - log_ratio).mean();
             let clipped = (ratio - 1.0)
                 .abs()
                 .greater_elem(cfg.clip_eps)
                 .float()
-                .mean()
-                .into_scalar::<f32>() as f64;
+                .mean();
             let mut grads = GradientsParams::from_grads(loss.backward(), &model);
             let norm = clip_global_grad_norm(&model, &mut grads, cfg.max_grad_norm);
-            let (pg, v) = (
-                pg.into_scalar::<f32>() as f64,
-                v.into_scalar::<f32>() as f64,
-            );
+            // The diagnostics in one read rather than one per value.
+            let read = Tensor::cat(vec![pg, v, kl, clipped, ent], 0).into_data();
+            let [pg, v, kl, clipped, ent] = read
+                .as_slice::<f32>()
+                .expect("f32 diagnostics")
+                .try_into()
+                .map(|d: [f32; 5]| d.map(f64::from))
+                .expect("five diagnostics");
             if !(norm.is_finite() && pg.is_finite() && v.is_finite() && kl.is_finite()) {
                 // One NaN step would poison the weights, every policy published after it and
                 // every chunk collected with them: leave the weights, count the step.
@@ -352,7 +365,7 @@ pub fn update(
 
             stats.policy_loss += pg;
             stats.value_loss += v;
-            stats.entropy += ent.into_scalar::<f32>() as f64;
+            stats.entropy += ent;
             stats.approx_kl += kl;
             stats.clip_fraction += clipped;
             stats.grad_norm += norm;
