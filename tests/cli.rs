@@ -55,6 +55,27 @@ fn train_writes_a_run_directory_and_eval_reads_it() {
         8,
         "4096 steps / (8 envs × 64 steps) = 8 updates"
     );
+    // Without --quiet a user sees the progress bar and the tables, not the local actor's
+    // INFO lines.
+    let interactive = tempfile::tempdir().unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_fuzzynav-learner"))
+        .args([
+            "train",
+            "--env",
+            "1",
+            "--steps",
+            "1024",
+            "--envs-per-actor",
+            "8",
+        ])
+        .args(["--horizon", "64", "--run-dir"])
+        .arg(interactive.path().join("run"))
+        .env_remove("RUST_LOG")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(!err.contains(" INFO "), "{err}");
     let last: serde_json::Value = serde_json::from_str(updates.lines().last().unwrap()).unwrap();
     assert_eq!(last["version"], 8);
     let saved: toml::Value =

@@ -501,7 +501,14 @@ fn start(args: &TrainArgs) -> Result<(Trainer, RunDir)> {
 }
 
 fn train(args: TrainArgs) -> Result<()> {
-    init_logging(if args.quiet { "info" } else { "warn" });
+    let level = if args.quiet { "info" } else { "warn" };
+    if std::env::var_os("RUST_LOG").is_none() {
+        // The local actor processes inherit the level: at their own default (info) their
+        // lines would cut through the progress bar.
+        // SAFETY: no other thread runs yet (`main` calls this first).
+        unsafe { std::env::set_var("RUST_LOG", level) };
+    }
+    init_logging(level);
     if let Some(addr) = args.metrics {
         crate::metrics::install(addr).with_context(|| format!("serving metrics on {addr}"))?;
     }
