@@ -294,3 +294,90 @@ async fn the_learner_service_registers_streams_policies_and_validates_chunks() {
     };
     assert!(other.heartbeat(authed(ok)).await.is_ok());
 }
+
+/// The Learner service for `hub` on `addr` (port 0: any), on a runtime of its own: dropping
+/// the runtime ends the learner process's every connection, as its death would. Tokio's
+/// listener reuses the address, so a successor binds it at once.
+fn learner_process(
+    hub: Arc<Hub>,
+    addr: std::net::SocketAddr,
+) -> (tokio::runtime::Runtime, std::net::SocketAddr) {
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let listener = rt.block_on(tokio::net::TcpListener::bind(addr)).unwrap();
+    let addr = listener.local_addr().unwrap();
+    rt.spawn(async move {
+        let svc = LearnerService::new(hub).into_server();
+        learner::grpc::server()
+            .add_service(tonic::service::interceptor::InterceptedService::new(
+                svc,
+                token_interceptor(Some(TOKEN.into())),
+            ))
+            .serve_with_incoming(learner::grpc::incoming(listener))
+            .await
+            .unwrap();
+    });
+    (rt, addr)
+}
+
+fn wait_until(what: &str, mut done: impl FnMut() -> bool) {
+    let start = std::time::Instant::now();
+    while !done() {
+        assert!(
+            start.elapsed().as_secs() < 20,
+            "timed out waiting for {what}"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+}
+
+/// A learner restarted on the same address (resumed, say) counts its versions again: a
+/// chunk an actor queued for the old learner process must not reach the new one, where its
+/// version would name another policy. The real actor transport against two real learner
+/// services, one after the other on one port.
+#[test]
+fn a_chunk_queued_for_a_learner_that_is_gone_does_not_reach_its_successor() {
+    use actor::{GrpcTransport, RemoteConfig, Transport};
+    let policy = |byte| PolicyUpdate {
+        version: 3,
+        blob: Arc::new(vec![byte; 64]),
+    };
+    let (first, _first_chunks) = env4_hub();
+    first.publish(policy(1));
+    let (first_process, addr) = learner_process(first.clone(), "127.0.0.1:0".parse().unwrap());
+
+    let mut cfg = RemoteConfig::new(format!("http://{addr}"), register("a").env.unwrap());
+    cfg.token = Some(TOKEN.into());
+    cfg.initial_backoff = std::time::Duration::from_millis(50);
+    let stopped = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let mut transport = GrpcTransport::connect(cfg, stopped.clone()).unwrap();
+    assert_eq!(transport.wait_policy(None).unwrap(), policy(1));
+
+    // The first learner dies; a second one, with its own version 3, takes the address.
+    first_process.shutdown_background();
+    let (second, mut second_chunks) = env4_hub();
+    second.publish(policy(2));
+    let _second_process = learner_process(second.clone(), addr);
+
+    // A chunk of the first learner's version 3, sent while or after the session moves over.
+    let chunk = |id| RolloutChunk::try_from(chunk(id, 3)).unwrap();
+    transport.send(chunk(0)).unwrap();
+    wait_until("the actor registered with the second learner", || {
+        transport
+            .remote()
+            .current()
+            .is_some_and(|r| r.learner_session == second.session())
+    });
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    assert!(
+        second_chunks.try_recv().is_err(),
+        "the second learner took a chunk of the first one's policy"
+    );
+
+    // With the second learner's policy, the same actor's chunks arrive.
+    assert_eq!(transport.wait_policy(Some(3)).unwrap(), policy(2));
+    transport.send(chunk(0)).unwrap();
+    wait_until("the chunk of the second learner's policy", || {
+        second_chunks.try_recv().is_ok()
+    });
+    stopped.store(true, std::sync::atomic::Ordering::Relaxed);
+}

@@ -6,7 +6,7 @@ use std::sync::atomic::AtomicBool;
 
 use proto::pb;
 
-use crate::remote::{Remote, RemoteConfig};
+use crate::remote::{PolicySource, Remote, RemoteConfig};
 use proto::PolicyUpdate;
 
 use crate::{Transport, TransportError};
@@ -14,8 +14,11 @@ use crate::{Transport, TransportError};
 /// The gRPC transport.
 pub struct GrpcTransport {
     remote: Remote,
-    seen: Option<(u64, u64)>,
+    /// The policy handed to the actor loop last: where it came from and its version.
+    seen: Option<(PolicySource, u64)>,
     sent_session: u64,
+    /// The learner process whose policy collected the last chunk sent.
+    sent_for: Option<u64>,
 }
 
 impl GrpcTransport {
@@ -27,6 +30,7 @@ impl GrpcTransport {
             remote: Remote::start(cfg, stopped)?,
             seen: None,
             sent_session: 0,
+            sent_for: None,
         })
     }
 
@@ -40,26 +44,33 @@ impl Transport for GrpcTransport {
     fn send(&mut self, chunk: proto::RolloutChunk) -> Result<(), TransportError> {
         let reg = self.remote.registration()?;
         self.sent_session = reg.session;
-        self.remote.send(pb::RolloutChunk::from(chunk))
+        // The chunk was collected with the policy handed out last.
+        let collected_for = self.seen.map(|(source, _)| source.learner_session);
+        self.sent_for = collected_for;
+        self.remote
+            .send(pb::RolloutChunk::from(chunk), collected_for)
     }
 
     fn try_policy(&mut self) -> Option<PolicyUpdate> {
-        let (session, update) = self.remote.newest_policy()?;
-        if self.seen == Some((session, update.version)) {
+        let (source, update) = self.remote.newest_policy()?;
+        if self.seen == Some((source, update.version)) {
             return None;
         }
-        self.seen = Some((session, update.version));
+        self.seen = Some((source, update.version));
         Some(update)
     }
 
     fn wait_policy(&mut self, version: Option<u64>) -> Result<PolicyUpdate, TransportError> {
-        let sent = self.sent_session;
-        // A policy of another learner session counts as new whatever its version: a
-        // restarted learner may count from 0 again.
-        let (session, update) = self.remote.wait_policy(|session, p| {
-            version.is_none_or(|v| p.version > v) || (sent != 0 && session != sent)
+        let (sent, sent_for) = (self.sent_session, self.sent_for);
+        // A policy of another session, or of another learner process than the one whose
+        // policy collected the last chunk, counts as new whatever its version: a restarted
+        // learner may count from 0 again, and that chunk never reached it.
+        let (source, update) = self.remote.wait_policy(|source, p| {
+            version.is_none_or(|v| p.version > v)
+                || (sent != 0 && source.session != sent)
+                || sent_for.is_some_and(|l| l != source.learner_session)
         })?;
-        self.seen = Some((session, update.version));
+        self.seen = Some((source, update.version));
         Ok(update)
     }
 }

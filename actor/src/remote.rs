@@ -89,6 +89,8 @@ pub struct Registration {
     pub session: u64,
     /// This actor's id in that session.
     pub actor_id: u32,
+    /// The learner process's random session id (`RegisterResponse.learner_session`).
+    pub learner_session: u64,
     /// The learner's resolved run config (TOML).
     pub run_config_toml: String,
     /// The learner's `max_policy_lag`.
@@ -101,13 +103,28 @@ pub struct Registration {
 struct State {
     registration: Option<Registration>,
     sessions: u64,
-    policy: Option<(u64, PolicyUpdate)>,
+    /// The newest policy, with the session it arrived in (see [`Remote::newest_policy`]).
+    policy: Option<(PolicySource, PolicyUpdate)>,
     closed: bool,
     last_error: Option<String>,
     fatal: Option<String>,
 }
 
 type Shared = Arc<(Mutex<State>, Condvar)>;
+
+/// Where a policy came from: the registration it arrived in and the learner process behind
+/// it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct PolicySource {
+    /// [`Registration::session`].
+    pub session: u64,
+    /// [`Registration::learner_session`].
+    pub learner_session: u64,
+}
+
+/// A chunk on its way to the rollout stream, with the learner process whose policy
+/// collected it (none: not known).
+type Queued = (Option<u64>, pb::RolloutChunk);
 
 /// What the actor loop hands a session for its heartbeats.
 #[derive(Debug, Default)]
@@ -120,7 +137,7 @@ pub struct RemoteCounters {
 pub struct Remote {
     runtime: tokio::runtime::Runtime,
     shared: Shared,
-    chunks: mpsc::Sender<pb::RolloutChunk>,
+    chunks: mpsc::Sender<Queued>,
     stop: watch::Sender<bool>,
     stopped: Arc<AtomicBool>,
     counters: Arc<RemoteCounters>,
@@ -198,8 +215,16 @@ impl Remote {
 
     /// Queues a chunk for the rollout stream (waits while two are in flight or the learner is
     /// away). The session writes its actor id into the chunk.
-    pub fn send(&self, chunk: pb::RolloutChunk) -> Result<(), TransportError> {
-        let mut chunk = chunk;
+    ///
+    /// `collected_for` names the learner process whose policy collected the chunk: a chunk
+    /// still queued when the session re-registers with another learner process is dropped
+    /// there, not delivered — its policy version would name another learner's policy.
+    pub fn send(
+        &self,
+        chunk: pb::RolloutChunk,
+        collected_for: Option<u64>,
+    ) -> Result<(), TransportError> {
+        let mut chunk = (collected_for, chunk);
         loop {
             if self.is_stopped() {
                 return Err(TransportError::Disconnected);
@@ -218,25 +243,25 @@ impl Remote {
     }
 
     /// The newest policy received over gRPC and the session it came in.
-    pub fn newest_policy(&self) -> Option<(u64, PolicyUpdate)> {
+    pub fn newest_policy(&self) -> Option<(PolicySource, PolicyUpdate)> {
         self.shared.0.lock().expect("remote").policy.clone()
     }
 
-    /// Waits until `accept(session, policy)` holds for the newest policy; fails when stopped.
+    /// Waits until `accept(source, policy)` holds for the newest policy; fails when stopped.
     pub fn wait_policy(
         &self,
-        mut accept: impl FnMut(u64, &PolicyUpdate) -> bool,
-    ) -> Result<(u64, PolicyUpdate), TransportError> {
+        mut accept: impl FnMut(&PolicySource, &PolicyUpdate) -> bool,
+    ) -> Result<(PolicySource, PolicyUpdate), TransportError> {
         let (lock, cvar) = &*self.shared;
         let mut s = lock.lock().expect("remote");
         loop {
             if s.closed || self.stopped.load(Ordering::Relaxed) {
                 return Err(TransportError::Disconnected);
             }
-            if let Some((session, p)) = &s.policy
-                && accept(*session, p)
+            if let Some((source, p)) = &s.policy
+                && accept(source, p)
             {
-                return Ok((*session, p.clone()));
+                return Ok((*source, p.clone()));
             }
             s = cvar
                 .wait_timeout(s, Duration::from_millis(100))
@@ -298,7 +323,7 @@ fn jittered(d: Duration, rng: &mut rand_pcg::Pcg64Mcg) -> Duration {
 async fn session_loop(
     cfg: RemoteConfig,
     shared: Shared,
-    mut chunks: mpsc::Receiver<pb::RolloutChunk>,
+    mut chunks: mpsc::Receiver<Queued>,
     mut stop: watch::Receiver<bool>,
     counters: Arc<RemoteCounters>,
 ) {
@@ -357,7 +382,7 @@ async fn session_loop(
 async fn session(
     cfg: &RemoteConfig,
     shared: &Shared,
-    chunks: &mut mpsc::Receiver<pb::RolloutChunk>,
+    chunks: &mut mpsc::Receiver<Queued>,
     previous_id: &mut Option<u32>,
     counters: &RemoteCounters,
 ) -> Result<(), SessionError> {
@@ -414,6 +439,7 @@ async fn session(
         s.registration = Some(Registration {
             session,
             actor_id: reg.actor_id,
+            learner_session: reg.learner_session,
             run_config_toml: reg.run_config_toml,
             max_policy_lag: reg.max_policy_lag,
             shm_namespace: reg.shm_namespace,
@@ -425,13 +451,17 @@ async fn session(
         if !cfg.subscribe {
             return std::future::pending().await;
         }
-        subscribe(client.clone(), shared, session, actor_id).await
+        let source = PolicySource {
+            session,
+            learner_session,
+        };
+        subscribe(client.clone(), shared, source, actor_id).await
     };
     let uploads = async {
         if !cfg.upload {
             return std::future::pending().await;
         }
-        upload(client.clone(), chunks, actor_id).await
+        upload(client.clone(), chunks, actor_id, learner_session).await
     };
     let heartbeats = async {
         let mut tick = tokio::time::interval(HEARTBEAT_EVERY);
@@ -488,7 +518,7 @@ type Client = LearnerClient<
 async fn subscribe(
     mut client: Client,
     shared: &Shared,
-    session: u64,
+    source: PolicySource,
     actor_id: u32,
 ) -> Result<(), SessionError> {
     let mut stream = client
@@ -546,15 +576,16 @@ async fn subscribe(
             blob: Arc::new(std::mem::take(&mut blob)),
         };
         debug!(version = update.version, "policy received");
-        notify(shared, |s| s.policy = Some((session, update)));
+        notify(shared, |s| s.policy = Some((source, update)));
     }
     Err(SessionError::Protocol("the policy stream ended".into()))
 }
 
 async fn upload(
     mut client: Client,
-    chunks: &mut mpsc::Receiver<pb::RolloutChunk>,
+    chunks: &mut mpsc::Receiver<Queued>,
     actor_id: u32,
+    learner_session: u64,
 ) -> Result<(), SessionError> {
     let (tx, rx) = mpsc::channel(2);
     let mut acks = client
@@ -564,7 +595,14 @@ async fn upload(
     loop {
         tokio::select! {
             chunk = chunks.recv() => {
-                let Some(mut chunk) = chunk else { return Ok(()) };
+                let Some((collected_for, mut chunk)) = chunk else { return Ok(()) };
+                if collected_for.is_some_and(|l| l != learner_session) {
+                    // Queued for a learner process that is gone: here its version would
+                    // alias one of this learner's own policies.
+                    metrics::counter!(proto::metrics::ACTOR_CHUNKS_REJECTED, "reason" => "another_learner").increment(1);
+                    debug!(version = chunk.policy_version, "chunk of another learner's policy dropped");
+                    continue;
+                }
                 chunk.actor_id = actor_id;
                 if tx.send(chunk).await.is_err() {
                     return Err(SessionError::Protocol("the rollout stream closed".into()));
