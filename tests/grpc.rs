@@ -1,7 +1,8 @@
 //! The gRPC `Learner` service over a real socket: register, subscribe to policies, upload
 //! rollouts, and every bad chunk refused with the right reason and counted; a call without
 //! the token is refused with UNAUTHENTICATED; a heartbeat from another learner's session is
-//! refused with NOT_FOUND.
+//! refused with NOT_FOUND; the actor's transport keeps a chunk queued for a learner that
+//! died from the learner that took its address.
 
 use std::sync::Arc;
 

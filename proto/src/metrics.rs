@@ -117,7 +117,7 @@ metrics! {
         "Times this actor lost its learner and registered again.";
     /// Label: reason.
     ACTOR_CHUNKS_REJECTED = "fuzzynav_actor_chunks_rejected_total", Counter,
-        "Chunks the learner refused, by reason.";
+        "Chunks the learner refused, by reason (another_learner: dropped by the actor, queued for a learner process that is gone).";
 }
 
 /// Registers the HELP text of every metric with the installed recorder.
