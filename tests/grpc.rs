@@ -16,20 +16,23 @@ use tonic::transport::Channel;
 
 const TOKEN: &str = "s3cret";
 
+/// The Learner service for `hub` on `listener`, behind the token, until dropped.
+async fn learner_service(hub: Arc<Hub>, listener: tokio::net::TcpListener) {
+    let svc = LearnerService::new(hub).into_server();
+    learner::grpc::server()
+        .add_service(tonic::service::interceptor::InterceptedService::new(
+            svc,
+            token_interceptor(Some(TOKEN.into())),
+        ))
+        .serve_with_incoming(learner::grpc::incoming(listener))
+        .await
+        .unwrap();
+}
+
 async fn serve(hub: Arc<Hub>) -> String {
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();
-    let svc = LearnerService::new(hub).into_server();
-    tokio::spawn(async move {
-        learner::grpc::server()
-            .add_service(tonic::service::interceptor::InterceptedService::new(
-                svc,
-                token_interceptor(Some(TOKEN.into())),
-            ))
-            .serve_with_incoming(learner::grpc::incoming(listener))
-            .await
-            .unwrap();
-    });
+    tokio::spawn(learner_service(hub, listener));
     format!("http://{addr}")
 }
 
@@ -306,17 +309,7 @@ fn learner_process(
     let rt = tokio::runtime::Runtime::new().unwrap();
     let listener = rt.block_on(tokio::net::TcpListener::bind(addr)).unwrap();
     let addr = listener.local_addr().unwrap();
-    rt.spawn(async move {
-        let svc = LearnerService::new(hub).into_server();
-        learner::grpc::server()
-            .add_service(tonic::service::interceptor::InterceptedService::new(
-                svc,
-                token_interceptor(Some(TOKEN.into())),
-            ))
-            .serve_with_incoming(learner::grpc::incoming(listener))
-            .await
-            .unwrap();
-    });
+    rt.spawn(learner_service(hub, listener));
     (rt, addr)
 }
 
