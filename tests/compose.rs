@@ -56,22 +56,15 @@ fn docker(args: &[&str]) -> String {
 /// guards dropped (a CI timeout, SIGKILL) leaves its project behind, and the next run takes
 /// it down.
 fn take_down_stale_projects() {
-    let mut projects: Vec<String> = ["ps -a", "network ls", "volume ls"]
-        .iter()
-        .flat_map(|what| {
-            let mut args: Vec<&str> = what.split(' ').collect();
-            args.extend([
-                "--filter",
-                "label=com.docker.compose.project",
-                "--format",
-                "{{.Label \"com.docker.compose.project\"}}",
-            ]);
-            docker(&args)
-                .lines()
-                .map(str::to_string)
-                .collect::<Vec<_>>()
-        })
-        .collect();
+    let mut projects: Vec<String> = compose_resources(&[
+        "--filter",
+        "label=com.docker.compose.project",
+        "--format",
+        "{{.Label \"com.docker.compose.project\"}}",
+    ])
+    .into_iter()
+    .map(|(_, project)| project)
+    .collect();
     projects.sort_unstable();
     projects.dedup();
     for project in projects {
@@ -256,14 +249,23 @@ impl Drop for Cluster {
 /// What of the project is left: containers, networks and volumes carrying its label.
 fn leftovers(project: &str) -> Vec<String> {
     let label = format!("label=com.docker.compose.project={project}");
+    compose_resources(&["-q", "--filter", &label])
+        .into_iter()
+        .map(|(what, id)| format!("{what}: {id}"))
+        .collect()
+}
+
+/// Each line `docker ps -a` / `network ls` / `volume ls` print with `args`, and which list
+/// it came from.
+fn compose_resources(args: &[&str]) -> Vec<(&'static str, String)> {
     ["ps -a", "network ls", "volume ls"]
-        .iter()
+        .into_iter()
         .flat_map(|what| {
-            let mut args: Vec<&str> = what.split(' ').collect();
-            args.extend(["-q", "--filter", &label]);
-            docker(&args)
+            let mut cmd: Vec<&str> = what.split(' ').collect();
+            cmd.extend(args);
+            docker(&cmd)
                 .lines()
-                .map(|id| format!("{what}: {id}"))
+                .map(|line| (what, line.to_string()))
                 .collect::<Vec<_>>()
         })
         .collect()
