@@ -3,7 +3,8 @@
 //! keeps training; nothing of the run is left in /dev/shm afterwards; gRPC and shared-memory
 //! actors started by hand find a learner that was killed and started again; an actor without the token is refused; and
 //! `/metrics` parses and carries every metric the docs list; the training learner answers
-//! policy queries with its newest policy.
+//! policy queries with its newest policy; a policy that does not fit in a full /dev/shm goes
+//! out once there is room.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -16,6 +17,15 @@ use common::{Proc, certificates, free_port, scrape};
 const BIN: &str = env!("CARGO_BIN_EXE_fuzzynav-learner");
 
 fn learner(dir: &Path, grpc: u16, metrics: u16, actors: usize, extra: &[&str]) -> Proc {
+    Proc(
+        learner_command(dir, grpc, metrics, actors, extra)
+            .spawn()
+            .unwrap(),
+    )
+}
+
+/// `learner train` in Env 1 for ever (until signalled), quiet, with `actors` local actors.
+fn learner_command(dir: &Path, grpc: u16, metrics: u16, actors: usize, extra: &[&str]) -> Command {
     let mut cmd = Command::new(BIN);
     cmd.args(["train", "--env", "1", "--steps", "100000000", "--quiet"])
         .args(["--actors", &actors.to_string()])
@@ -27,7 +37,7 @@ fn learner(dir: &Path, grpc: u16, metrics: u16, actors: usize, extra: &[&str]) -
         .args(extra)
         .env("RUST_LOG", "warn")
         .stdout(Stdio::null());
-    Proc(cmd.spawn().unwrap())
+    cmd
 }
 
 fn grpc_actor(grpc: u16, token: Option<&str>) -> Command {
@@ -406,6 +416,76 @@ fn the_next_learner_removes_what_a_killed_learner_left_in_shared_memory() {
     assert!(next.0.wait().unwrap().success());
     assert_eq!(shm_leftovers(next_pid), Vec::<String>::new());
 }
+
+/// A learner whose /dev/shm (a tmpfs of its own mount namespace) is too small for its first
+/// policy: the broadcast fails, is counted and turns the learner's health `NOT_SERVING`, and
+/// the synchronous actor waits; once the tmpfs is grown from outside, the pending policy
+/// goes out at the next try and training goes on.
+#[test]
+fn a_policy_that_does_not_fit_in_shared_memory_goes_out_once_there_is_room() {
+    let _learners = beside_other_learners();
+    let dir = tempfile::tempdir().unwrap();
+    let (grpc, metrics) = (free_port(), free_port());
+    // A 1024 × 1024 network's blob (≈ 4.3 MB) does not fit in the tmpfs; the run's other
+    // segments (≈ 0.2 MB with one actor) do.
+    let train = learner_command(dir.path(), grpc, metrics, 1, &["--preset", "1024,1024"]);
+    let mut cmd = Command::new("unshare");
+    cmd.args(["--mount", "--propagation", "private", "sh", "-c"])
+        .arg(format!(
+            "mount -t tmpfs -o size={SMALL_SHM} tmpfs /dev/shm && exec \"$0\" \"$@\""
+        ))
+        .arg(train.get_program())
+        .args(train.get_args())
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::null());
+    let mut run = Proc(cmd.spawn().unwrap());
+    let pid = run.0.id();
+    let failures = "fuzzynav_policy_broadcast_failures_total{transport=\"shm\"}";
+    let serving = "fuzzynav_health_serving{service=\"fuzzynav.v1.Learner\"}";
+    let limit = Duration::from_secs(60);
+    wait_for(metrics, limit, "a failed broadcast, reported", |e| {
+        value(e, failures) >= 1.0 && e.series.get(serving) == Some(&0.0)
+    });
+    // Tried again and again, but held back: the actor has no policy to collect with.
+    std::thread::sleep(Duration::from_secs(2));
+    let held = parse(&scrape(metrics).unwrap());
+    assert_eq!(received(&held, "shm"), 0.0);
+    assert_eq!(value(&held, "fuzzynav_policy_version"), 0.0);
+    assert_eq!(
+        value(&held, failures),
+        1.0,
+        "one policy failed, however often it was tried"
+    );
+    // What a failed try had taken of the tmpfs it gave back: the actor did not die of SIGBUS.
+    assert_eq!(value(&held, "fuzzynav_actor_restarts_total"), 0.0);
+    let grown = Command::new("nsenter")
+        .args([
+            "--target",
+            &pid.to_string(),
+            "--mount",
+            "mount",
+            "-o",
+            "remount,size=256m",
+        ])
+        .arg("/dev/shm")
+        .output()
+        .unwrap();
+    assert!(
+        grown.status.success(),
+        "{}",
+        String::from_utf8_lossy(&grown.stderr)
+    );
+    wait_for(metrics, limit, "training once the policy went out", |e| {
+        received(e, "shm") > 0.0
+            && value(e, "fuzzynav_policy_version") >= 2.0
+            && e.series.get(serving) == Some(&1.0)
+    });
+    signal(pid, libc::SIGINT);
+    assert!(run.0.wait().unwrap().success());
+}
+
+/// What the test above gives its learner's /dev/shm at first.
+const SMALL_SHM: &str = "3m";
 
 /// Every learner removes at start what dead learners left in shared memory, so a test that
 /// looks at what a killed learner left must not run beside tests that start learners: they

@@ -12,7 +12,7 @@
 //! Every actor registers over gRPC (loopback for local ones), which hands out ids, the run
 //! config and the shared-memory namespace. The same server answers policy queries
 //! (`fuzzynav.v1.Policy`, always the newest policy), gRPC health (the trainer's and the
-//! inference thread's, [`crate::health`]) and reflection; the token guards the `Learner`
+//! inference thread's and the shared-memory broadcast's, [`crate::health`]) and reflection; the token guards the `Learner`
 //! service, and the `Policy` service too with `guard_policy`; health and reflection stay open
 //! for probes. The server binds where `grpc` says — loopback unless told otherwise (the
 //! command line refuses a routable address without a token unless `--insecure`).
@@ -153,8 +153,9 @@ pub fn run(
     let outer = crate::grpc::server_for(opts.tls.as_ref())?;
     let (shutdown, _) = tokio::sync::watch::channel(false);
     let policy = PolicyService::start(cfg.seed).context("starting the policy service")?;
-    let (health, reflection) =
-        runtime.block_on(standard_services(vec![trainer.health(), policy.health()]))?;
+    let mut components = vec![trainer.health(), policy.health()];
+    components.extend(shm.as_ref().map(ShmHub::health));
+    let (health, reflection) = runtime.block_on(standard_services(components))?;
     let learner_svc = InterceptedService::new(
         LearnerService::new(hub.clone()).into_server(),
         token_interceptor(opts.token.clone()),

@@ -7,6 +7,7 @@
 //! |---|---|---|
 //! | `fuzzynav.v1.Learner` | the trainer thread | no beat for [`TRAINER_STALL`] (it beats at every chunk wait and every PPO minibatch step), or its last update skipped every step |
 //! | `fuzzynav.v1.Policy` | the inference thread | no beat for [`INFERENCE_STALL`] (it beats at least every 100 ms), no policy loaded, the thread stopped, or the policy produced a non-finite action |
+//! | `fuzzynav.v1.Learner` | the shared-memory ingest thread (with local actors) | the thread stopped, or the newest policy could not be broadcast over shared memory (a full `/dev/shm`: retried until it goes out) |
 //! | `""` (the server) | all of the above | any of them is not serving |
 //!
 //! A training run waiting for actors still beats: starved is not stalled.
@@ -118,7 +119,7 @@ pub async fn standard_services(
     >,
 )> {
     let (reporter, health) = tonic_health::server::health_reporter();
-    let mut shown = vec![None; components.len() + 1];
+    let mut shown = vec![None; served_names(&components).len() + 1];
     update(&reporter, &components, &mut shown).await;
     tokio::spawn(async move {
         let mut tick = tokio::time::interval(CHECK_EVERY);
@@ -133,24 +134,42 @@ pub async fn standard_services(
     Ok((health, reflection))
 }
 
-/// Sets each component's status and the server's; logs and exports every change.
+/// Sets each served name's status — serving while every component behind it is — and the
+/// server's; logs and exports every change.
 async fn update(
     reporter: &tonic_health::server::HealthReporter,
     components: &[Component],
     shown: &mut [Option<bool>],
 ) {
     let mut all = true;
-    for (i, c) in components.iter().enumerate() {
-        let state = c.heartbeat.check(c.stall);
+    for (i, service) in served_names(components).into_iter().enumerate() {
+        let state = components
+            .iter()
+            .filter(|c| c.service == service)
+            .map(|c| c.heartbeat.check(c.stall))
+            .find(Result::is_err)
+            .unwrap_or(Ok(()));
         all &= state.is_ok();
-        set(reporter, c.service, state, &mut shown[i]).await;
+        set(reporter, service, state, &mut shown[i]).await;
     }
     let server = if all {
         Ok(())
     } else {
         Err("a service is not serving".to_string())
     };
-    set(reporter, "", server, &mut shown[components.len()]).await;
+    let last = shown.len() - 1;
+    set(reporter, "", server, &mut shown[last]).await;
+}
+
+/// The served names of `components`, each once, in the order they first appear.
+fn served_names(components: &[Component]) -> Vec<&'static str> {
+    let mut names: Vec<&'static str> = Vec::new();
+    for c in components {
+        if !names.contains(&c.service) {
+            names.push(c.service);
+        }
+    }
+    names
 }
 
 async fn set(
@@ -232,10 +251,16 @@ mod tests {
         use tonic_health::pb::health_client::HealthClient;
         let trainer = Heartbeat::new(None);
         let policy = Heartbeat::new(Some("no policy loaded yet"));
+        let broadcast = Heartbeat::new(None);
         let (health, _) = standard_services(vec![
             Component {
                 service: "fuzzynav.v1.Learner",
                 heartbeat: trainer.clone(),
+                stall: Duration::from_secs(60),
+            },
+            Component {
+                service: "fuzzynav.v1.Learner",
+                heartbeat: broadcast.clone(),
                 stall: Duration::from_secs(60),
             },
             Component {
@@ -288,6 +313,19 @@ mod tests {
             ServingStatus::Serving as i32
         );
         assert_eq!(status("").await, ServingStatus::Serving as i32);
+        // Two components behind one name: it serves only while both do.
+        broadcast.fail("the shared-memory broadcast failed");
+        tokio::time::sleep(3 * CHECK_EVERY).await;
+        assert_eq!(
+            status("fuzzynav.v1.Learner").await,
+            ServingStatus::NotServing as i32
+        );
+        broadcast.recover();
+        tokio::time::sleep(3 * CHECK_EVERY).await;
+        assert_eq!(
+            status("fuzzynav.v1.Learner").await,
+            ServingStatus::Serving as i32
+        );
         trainer.fail("update 7 skipped every minibatch step");
         tokio::time::sleep(3 * CHECK_EVERY).await;
         assert_eq!(

@@ -5,6 +5,12 @@
 //! chunk goes to the hub, which admits it as it admits every chunk. While the hub's queue is full the
 //! thread waits with the sample in hand, so actors' publishes wait in turn (backpressure).
 //! On shutdown the ports close and the resources of actors that died are removed.
+//!
+//! A policy that cannot be broadcast — a full `/dev/shm` when the publisher must grow its
+//! segment for the first blob, say — is counted (`fuzzynav_policy_broadcast_failures_total`),
+//! turns the learner's health `NOT_SERVING` with the reason, and stays pending: the ingest
+//! thread tries again every [`RETRY_EVERY`] until it goes out (or a newer policy replaces
+//! it), so synchronous actors waiting for it resume once there is room.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -15,7 +21,7 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::AllocationStrategy;
-use tracing::{debug, warn};
+use tracing::{debug, info, warn};
 
 use proto::PolicyUpdate;
 use proto::shm::{
@@ -23,7 +29,11 @@ use proto::shm::{
     publish_policy,
 };
 
+use crate::health::{Component, Heartbeat, StopGuard};
 use crate::hub::{Hub, RejectReason, Via};
+
+/// How often a policy that could not be broadcast is tried again.
+pub const RETRY_EVERY: Duration = Duration::from_millis(500);
 
 struct PolicyPorts {
     publisher: Publisher<Svc, [u8], ()>,
@@ -32,10 +42,72 @@ struct PolicyPorts {
     _node: iceoryx2::node::Node<Svc>,
 }
 
+impl PolicyPorts {
+    fn send(&self, update: &PolicyUpdate) -> Result<(), ShmError> {
+        publish_policy(&self.publisher, update.version, &update.blob)?;
+        self.notifier
+            .notify()
+            .map_err(|e| shm_error("policy notify", e))?;
+        Ok(())
+    }
+}
+
+/// The policy's way to the local actors: the ports, the newest policy while it has not gone
+/// out, and the health that reports a failed broadcast.
+struct Broadcast {
+    ports: Mutex<Option<PolicyPorts>>,
+    pending: Mutex<Option<PolicyUpdate>>,
+    health: Arc<Heartbeat>,
+}
+
+impl Broadcast {
+    /// Sends `update` — given none, the policy still pending from a failed try — to every
+    /// shared-memory actor; on failure it stays pending.
+    fn send(&self, update: Option<&PolicyUpdate>) -> Result<(), ShmError> {
+        let mut pending = self.pending.lock().expect("pending policy");
+        let retry = update.is_none();
+        if let Some(u) = update {
+            *pending = Some(u.clone());
+        }
+        let Some(next) = pending.as_ref() else {
+            return Ok(());
+        };
+        let ports = self.ports.lock().expect("policy ports");
+        let Some(ports) = ports.as_ref() else {
+            return Ok(());
+        };
+        match ports.send(next) {
+            Ok(()) => {
+                if retry {
+                    info!(
+                        version = next.version,
+                        "the shared-memory policy broadcast went out after failing"
+                    );
+                }
+                *pending = None;
+                self.health.recover();
+                Ok(())
+            }
+            Err(e) => {
+                if !retry {
+                    metrics::counter!(proto::metrics::POLICY_BROADCAST_FAILURES, "transport" => "shm")
+                        .increment(1);
+                }
+                self.health.fail(format!(
+                    "policy version {} could not be broadcast: {e}; trying again every {} ms",
+                    next.version,
+                    RETRY_EVERY.as_millis()
+                ));
+                Err(e)
+            }
+        }
+    }
+}
+
 /// Shared memory of one learner: the ingest thread and the policy publisher.
 pub struct ShmHub {
     namespace: String,
-    policy: Arc<Mutex<Option<PolicyPorts>>>,
+    broadcast: Arc<Broadcast>,
     stop: Arc<AtomicBool>,
     thread: Option<JoinHandle<()>>,
 }
@@ -143,19 +215,25 @@ impl ShmHub {
             .create()
             .map_err(|e| shm_error("policy notifier", e))?;
         let stop = Arc::new(AtomicBool::new(false));
-        let policy = Arc::new(Mutex::new(Some(PolicyPorts {
+        let ports = Mutex::new(Some(PolicyPorts {
             publisher,
             notifier,
             _node: pub_node,
-        })));
+        }));
+        let broadcast = Arc::new(Broadcast {
+            ports,
+            pending: Mutex::new(None),
+            health: Heartbeat::new(None),
+        });
         let (ready_tx, ready_rx) = std::sync::mpsc::channel();
         let thread = {
             let (namespace, names, stop) = (namespace.to_string(), names.clone(), stop.clone());
-            let policy = policy.clone();
+            let broadcast = broadcast.clone();
             std::thread::Builder::new()
                 .name("fuzzynav-shm-ingest".into())
                 .spawn(move || {
-                    let r = ingest_loop(&namespace, &names, &hub, &policy, &stop, &ready_tx);
+                    let _stopped = StopGuard(broadcast.health.clone());
+                    let r = ingest_loop(&namespace, &names, &hub, &broadcast, &stop, &ready_tx);
                     if let Err(e) = r {
                         let _ = ready_tx.send(Err(e));
                     }
@@ -169,7 +247,7 @@ impl ShmHub {
         }
         Ok(Self {
             namespace: namespace.to_string(),
-            policy,
+            broadcast,
             stop,
             thread: Some(thread),
         })
@@ -180,18 +258,22 @@ impl ShmHub {
         &self.namespace
     }
 
-    /// Publishes a policy to every shared-memory actor (late joiners get the newest).
+    /// Publishes a policy to every shared-memory actor (late joiners get the newest). On
+    /// failure the policy stays pending and the ingest thread tries again.
     pub fn publish(&self, update: &PolicyUpdate) -> Result<(), ShmError> {
-        let guard = self.policy.lock().expect("policy ports");
-        let Some(ports) = guard.as_ref() else {
-            return Ok(());
-        };
-        publish_policy(&ports.publisher, update.version, &update.blob)?;
-        ports
-            .notifier
-            .notify()
-            .map_err(|e| shm_error("policy notify", e))?;
-        Ok(())
+        self.broadcast.send(Some(update))
+    }
+
+    /// The learner's health as the broadcast sees it: `NOT_SERVING` while a policy could not
+    /// go out, or once the ingest thread has stopped.
+    pub fn health(&self) -> Component {
+        Component {
+            service: "fuzzynav.v1.Learner",
+            heartbeat: self.broadcast.health.clone(),
+            // Only faults count: the thread waits with a chunk in hand for as long as an
+            // update takes.
+            stall: Duration::MAX,
+        }
     }
 
     /// Stops the ingest thread, closes the ports and removes what dead actors left.
@@ -200,7 +282,7 @@ impl ShmHub {
         if let Some(t) = self.thread.take() {
             let _ = t.join();
         }
-        self.policy.lock().expect("policy ports").take();
+        self.broadcast.ports.lock().expect("policy ports").take();
         match cleanup_dead_nodes(&self.namespace) {
             Ok(0) => {}
             Ok(n) => debug!(nodes = n, "removed resources of dead actors"),
@@ -231,7 +313,7 @@ fn ingest_loop(
     namespace: &str,
     names: &ShmNames,
     hub: &Hub,
-    policy: &Mutex<Option<PolicyPorts>>,
+    broadcast: &Broadcast,
     stop: &AtomicBool,
     ready: &std::sync::mpsc::Sender<Result<(), ShmError>>,
 ) -> Result<(), ShmError> {
@@ -249,16 +331,23 @@ fn ingest_loop(
         .map_err(|e| shm_error("rollout listener", e))?;
     hub.offer_shm(namespace);
     let _ = ready.send(Ok(()));
+    let mut last_try = std::time::Instant::now();
     while !stop.load(Ordering::Relaxed) {
         // Events only wake the thread; the samples themselves are drained below, so a
         // missed or merged event costs at most one timeout.
         let _ = listener.timed_wait(|_| {}, Duration::from_millis(20));
         // A publisher hands its history (the newest policy) to subscribers that joined since
         // it last sent only when it updates its connections: do that for late joiners.
-        if let Some(p) = policy.lock().expect("policy ports").as_ref()
+        if let Some(p) = broadcast.ports.lock().expect("policy ports").as_ref()
             && let Err(e) = p.publisher.update_connections()
         {
             debug!(error = ?e, "updating policy connections");
+        }
+        if last_try.elapsed() >= RETRY_EVERY {
+            last_try = std::time::Instant::now();
+            if let Err(e) = broadcast.send(None) {
+                debug!(error = %e, "the policy broadcast failed again");
+            }
         }
         loop {
             let sample = match subscriber.receive() {

@@ -75,6 +75,9 @@ metrics! {
         "PPO minibatch steps skipped because their loss or gradient was not finite.";
     CHECKPOINT_FAILURES = "fuzzynav_checkpoint_failures_total", Counter,
         "Periodic checkpoints that could not be written (the run goes on from the last good one).";
+    /// Label: transport.
+    POLICY_BROADCAST_FAILURES = "fuzzynav_policy_broadcast_failures_total", Counter,
+        "Policies that could not be broadcast at the first try, by transport (shm: tried again until they go out).";
     /// Label: service.
     HEALTH_SERVING = "fuzzynav_health_serving", Gauge,
         "1 while the gRPC health service reports the service SERVING, 0 while NOT_SERVING (server: all of them).";

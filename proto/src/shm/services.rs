@@ -50,6 +50,14 @@ pub struct ShmError {
 }
 
 impl ShmError {
+    /// An error of `what`, described by `detail`.
+    pub fn new(what: &'static str, detail: impl Into<String>) -> Self {
+        Self {
+            what,
+            detail: detail.into(),
+        }
+    }
+
     /// An error of `what`, described by iceoryx2's debug output of `e`.
     pub fn from_debug(what: &'static str, e: impl std::fmt::Debug) -> Self {
         Self {
@@ -211,12 +219,68 @@ fn publish_with(
     len: usize,
     write: impl FnOnce(&mut [u8]),
 ) -> Result<usize, ShmError> {
-    let sample = publisher
+    let mut sample = publisher
         .loan_slice_uninit(len)
         .map_err(|e| ShmError::from_debug("loan", e))?;
+    back_with_memory(sample.payload_mut())?;
     let mut sample = sample.write_from_fn(|_| 0u8);
     write(sample.payload_mut());
     sample.send().map_err(|e| ShmError::from_debug("send", e))
+}
+
+/// Has the kernel back every page of `sample` before it is first written. A segment grows
+/// as a sparse file of /dev/shm; when the tmpfs is full, the first write to a page of it
+/// raises SIGBUS and kills the process. Faulting the pages in with `MADV_POPULATE_WRITE`
+/// (Linux 5.14) turns that into this error, and the caller tries again later.
+#[cfg(target_os = "linux")]
+fn back_with_memory(sample: &mut [std::mem::MaybeUninit<u8>]) -> Result<(), ShmError> {
+    if sample.is_empty() {
+        return Ok(());
+    }
+    // SAFETY: sysconf has no preconditions.
+    let page = unsafe { libc::sysconf(libc::_SC_PAGESIZE) }.max(1) as usize;
+    let start = sample.as_mut_ptr() as usize;
+    let first_page = start - start % page;
+    let len = start + sample.len() - first_page;
+    // SAFETY: the range covers the pages of the loaned sample, which stay mapped (shared,
+    // writable) while the sample lives; MADV_POPULATE_WRITE faults them in and writes
+    // nothing, so a neighbouring sample that shares a page with this one is not changed.
+    let rc = unsafe {
+        libc::madvise(
+            first_page as *mut libc::c_void,
+            len,
+            libc::MADV_POPULATE_WRITE,
+        )
+    };
+    if rc == 0 {
+        return Ok(());
+    }
+    let err = std::io::Error::last_os_error();
+    if err.raw_os_error() == Some(libc::EINVAL) {
+        // A kernel without MADV_POPULATE_WRITE: the write itself is the only check left.
+        return Ok(());
+    }
+    // The pages populated before it ran out stay in the tmpfs, where every other process
+    // (the actors first) needs them: give back those that only this sample uses.
+    let inner = start.div_ceil(page) * page;
+    let end = (start + sample.len()) / page * page;
+    if end > inner {
+        // SAFETY: whole pages inside the loaned sample, whose content is dropped unsent;
+        // MADV_REMOVE frees their tmpfs backing and they read as zeros afterwards.
+        unsafe { libc::madvise(inner as *mut libc::c_void, end - inner, libc::MADV_REMOVE) };
+    }
+    Err(ShmError::new(
+        "loan",
+        format!(
+            "/dev/shm is full: no memory for a {}-byte sample ({err})",
+            sample.len()
+        ),
+    ))
+}
+
+#[cfg(not(target_os = "linux"))]
+fn back_with_memory(_sample: &mut [std::mem::MaybeUninit<u8>]) -> Result<(), ShmError> {
+    Ok(())
 }
 
 /// Publishes a policy frame (version and blob), written straight into the loaned sample;
