@@ -224,7 +224,7 @@ fn a_validating_run_writes_the_selected_policy_and_the_last_one() {
 /// on through the churn, and nothing a departed actor held stays behind — open files,
 /// threads and metric series are what they were after the warm-up (within the one or two
 /// series a slow start can add late, far below one per churned actor), the checkpoint grows
-/// by no more than its one letter per episode, and resident memory stays within a bound set from measurement
+/// by no more than the digits of its growing numbers, and resident memory stays within a bound set from measurement
 /// (+1.7 % over 40 s here; an hour's figures are in docs/operations.md).
 #[test]
 fn a_soak_with_churning_actors_leaks_nothing() {
@@ -264,12 +264,12 @@ fn a_soak_with_churning_actors_leaks_nothing() {
         n(last, "series") <= n(warm, "series") + 2,
         "metric series grew: {s}"
     );
-    // One outcome letter per episode, and 1 KiB for numbers printed a digit longer; the
-    // running return of every actor ever seen (≈ 300 bytes each) was the leak this found.
-    let letters = n(last, "episodes") - n(warm, "episodes");
+    // 1 KiB for numbers printed a digit longer and Table 3's last 100 outcomes, which fill
+    // up once; the running return of every actor ever seen (≈ 300 bytes each) and one
+    // outcome letter per episode were what grew before.
     assert!(
-        n(last, "checkpoint_bytes") <= n(warm, "checkpoint_bytes") + letters + 1024,
-        "the checkpoint grew by more than a letter per episode: {s}"
+        n(last, "checkpoint_bytes") <= n(warm, "checkpoint_bytes") + 1024,
+        "the checkpoint grew with the run: {s}"
     );
     assert!(s["rss_growth_percent"].as_f64().unwrap() < 50.0, "{s}");
     let samples = std::fs::read_to_string(out.join("soak.jsonl")).unwrap();
@@ -667,8 +667,8 @@ fn a_run_killed_at_any_point_of_a_checkpoint_save_resumes() {
 }
 
 /// `episodes.csv` after a kill: rows numbered 1, 2, … without a gap or a repeat (a resume
-/// cuts the rows written after its checkpoint), the checkpoint's outcomes their first rows,
-/// and no episode kept in `learner.json` besides its one letter.
+/// cuts the rows written after its checkpoint), the checkpoint's Table 3 that of its first
+/// rows, and no episode kept in `learner.json`.
 fn assert_episodes_csv_continues_the_checkpoint(
     run: &std::path::Path,
     state: &learner::LearnerState,
@@ -685,16 +685,24 @@ fn assert_episodes_csv_continues_the_checkpoint(
         assert_eq!(row[0], (i + 1).to_string(), "row {} of episodes.csv", i + 1);
     }
     assert!(
-        rows.len() >= state.outcomes.len(),
-        "{} rows, {} outcomes",
-        rows.len(),
-        state.outcomes.len()
+        state.outcomes.is_empty(),
+        "outcome letters kept in learner.json"
     );
-    let letters: String = rows[..state.outcomes.len()]
+    let table3 = state.table3.as_ref().expect("Table 3 in learner.json");
+    assert!(
+        rows.len() >= table3.episodes(),
+        "{} rows, {} episodes in Table 3",
+        rows.len(),
+        table3.episodes()
+    );
+    let outcomes: Vec<sim_core::Outcome> = rows[..table3.episodes()]
         .iter()
-        .map(|r| r[2].chars().next().unwrap().to_ascii_uppercase())
+        .map(|r| {
+            let letter = r[2].chars().next().unwrap().to_ascii_uppercase();
+            sim_core::Outcome::from_letter(letter).unwrap()
+        })
         .collect();
-    assert_eq!(letters, state.outcomes);
+    assert_eq!(table3.table(), sim_core::table3(&outcomes, 100));
 }
 
 /// A tmpfs mounted for one test, unmounted (lazily, so a process still in it cannot keep it)

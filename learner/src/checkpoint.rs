@@ -21,13 +21,18 @@ use std::path::{Path, PathBuf};
 use actor::ActorResume;
 use policy::ObsNormalizer;
 use proto::EpisodeReport;
+use sim_core::RunningTable3;
 
 use crate::config::TrainConfig;
 use crate::progress::Validation;
 use crate::reward_scale::RewardScaler;
 
-/// Version of the checkpoint layout; a checkpoint of another version is refused.
-pub const CHECKPOINT_VERSION: u32 = 1;
+/// Version of the checkpoint layout this learner writes. It reads this one and
+/// [`OLDEST_CHECKPOINT_VERSION`] on; a checkpoint of any other version is refused.
+pub const CHECKPOINT_VERSION: u32 = 2;
+
+/// The oldest layout still read: version 1 kept Table 3 as one letter per episode.
+pub const OLDEST_CHECKPOINT_VERSION: u32 = 1;
 
 /// The learner's state besides the tensors (`learner.json`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -52,12 +57,19 @@ pub struct LearnerState {
     pub scaler: RewardScaler,
     /// Minibatch shuffle RNG.
     pub rng: rand_pcg::Pcg64Mcg,
-    /// Every finished episode's outcome, in order, one letter each (`A`rrived, `C`rashed,
-    /// `T`imeout): what Table 3 needs, ≈ 1 kB per 1 000 episodes. Absent in checkpoints
-    /// written before it existed, whose `episodes` then hold every episode.
-    #[serde(default)]
+    /// Table 3 over every episode so far, in the same few hundred bytes however long the
+    /// run. Absent in format-1 checkpoints, which hold `outcomes` instead.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub table3: Option<RunningTable3>,
+    /// Table 3 as it stood when the episode count reached the run's episode budget, when
+    /// the last update finished episodes past it (Table 3 is over the budget's episodes).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub table3_at_budget: Option<RunningTable3>,
+    /// Format 1 only: every finished episode's outcome, in order, one letter each
+    /// (`A`rrived, `C`rashed, `T`imeout) — or, empty there, `episodes` held every episode.
+    #[serde(default, skip_serializing_if = "String::is_empty")]
     pub outcomes: String,
-    /// The episodes not yet in the run's `episodes.csv`, in order: the last of `outcomes`.
+    /// The episodes not yet in the run's `episodes.csv`, in order: the run's last ones.
     /// Empty when the trainer writes an episode log (what `learner train` does), so episode
     /// reports do not pile up in checkpoints; every episode when it does not.
     pub episodes: Vec<EpisodeReport>,
@@ -106,7 +118,9 @@ pub enum CheckpointError {
         reason: String,
     },
     /// A checkpoint of another layout version.
-    #[error("{path}: checkpoint format {found}, this learner reads {CHECKPOINT_VERSION}")]
+    #[error(
+        "{path}: checkpoint format {found}, this learner reads {OLDEST_CHECKPOINT_VERSION} to {CHECKPOINT_VERSION}"
+    )]
     Version {
         /// The file.
         path: PathBuf,
@@ -236,7 +250,7 @@ impl Checkpoint {
         };
         let head: Head = serde_json::from_slice(&json).map_err(corrupt)?;
         match head.format_version {
-            Some(CHECKPOINT_VERSION) => {}
+            Some(OLDEST_CHECKPOINT_VERSION..=CHECKPOINT_VERSION) => {}
             Some(found) => return Err(CheckpointError::Version { path, found }),
             None => {
                 return Err(CheckpointError::Corrupt {

@@ -26,7 +26,7 @@ use policy::{
     flat_parameters,
 };
 use proto::{EpisodeOutcome, EpisodeReport, PolicyUpdate, RolloutChunk};
-use sim_core::{ACTION_DIM, EnvKind, Outcome, RewardModel, STATE_DIM, World, table3};
+use sim_core::{ACTION_DIM, EnvKind, Outcome, RewardModel, RunningTable3, STATE_DIM, World};
 
 use crate::checkpoint::{CHECKPOINT_VERSION, Checkpoint, LearnerState};
 use crate::config::{LocalTransport, TrainConfig};
@@ -34,7 +34,7 @@ use crate::gae::{boundaries, explained_variance, gae, next_values};
 use crate::health::{Component, Heartbeat, TRAINER_STALL};
 use crate::hub::{Hub, RejectReason};
 use crate::ppo::{self, Batch, PpoConfig, UpdateStats};
-use crate::progress::{Iteration, Progress, RunSummary, Validation, last_window};
+use crate::progress::{Iteration, Progress, RunSummary, Validation, WINDOW, last_window};
 use crate::reward_scale::RewardScaler;
 use crate::run_dir::{EpisodeLog, RunDirError};
 
@@ -76,7 +76,11 @@ pub struct Trainer {
     rng: rand_pcg::Pcg64Mcg,
     version: u64,
     env_steps: u64,
-    outcomes: Vec<Outcome>,
+    /// Table 3 over every finished episode.
+    table3: RunningTable3,
+    /// Table 3 as of the episode that reached the episode budget, once episodes past it
+    /// have finished in the same update.
+    table3_at_budget: Option<RunningTable3>,
     /// Episodes not yet in the episode log (all of them when there is none).
     episodes: Vec<EpisodeReport>,
     episode_log: Option<EpisodeLog>,
@@ -90,19 +94,55 @@ pub struct Trainer {
     selected: Option<(Validation, Vec<u8>)>,
 }
 
-/// The outcomes of a checkpoint's `outcomes` letters.
+/// The outcomes of a format-1 checkpoint's `outcomes` letters.
 fn parse_outcomes(letters: &str) -> anyhow::Result<Vec<Outcome>> {
     letters
         .chars()
-        .map(|c| match c {
-            'A' => Ok(Outcome::Arrived),
-            'C' => Ok(Outcome::Crashed),
-            'T' => Ok(Outcome::Timeout),
-            other => Err(anyhow::anyhow!(
-                "checkpoint learner.json: `{other}` in outcomes is not A, C or T"
-            )),
+        .map(|c| {
+            Outcome::from_letter(c).ok_or_else(|| {
+                anyhow::anyhow!("checkpoint learner.json: `{c}` in outcomes is not A, C or T")
+            })
         })
         .collect()
+}
+
+/// The checkpoint's Table 3 — format 2's, checked, or format 1's folded from its letters (or
+/// its episodes) — and its state at the episode budget the checkpoint's run had.
+fn table3_of(s: &mut LearnerState) -> anyhow::Result<(RunningTable3, Option<RunningTable3>)> {
+    if let Some(t) = s.table3.take() {
+        let at_budget = s.table3_at_budget.take();
+        for t in std::iter::once(&t).chain(&at_budget) {
+            t.check()
+                .map_err(|why| anyhow::anyhow!("checkpoint learner.json: {why}"))?;
+            anyhow::ensure!(
+                t.window() == WINDOW,
+                "checkpoint learner.json: Table 3 over windows of {}, not {WINDOW}",
+                t.window()
+            );
+        }
+        anyhow::ensure!(
+            at_budget
+                .as_ref()
+                .is_none_or(|b| b.episodes() <= t.episodes()),
+            "checkpoint learner.json: Table 3 at the budget is ahead of the run's"
+        );
+        return Ok((t, at_budget));
+    }
+    let outcomes = if s.outcomes.is_empty() {
+        // Written before outcomes were kept apart: `episodes` holds every episode.
+        s.episodes.iter().map(|e| outcome(e.outcome)).collect()
+    } else {
+        parse_outcomes(&std::mem::take(&mut s.outcomes))?
+    };
+    let budget = s.config.episodes.filter(|&b| b > 0).map(|b| b as usize);
+    let (mut t, mut at_budget) = (RunningTable3::new(WINDOW), None);
+    for o in outcomes {
+        t.push(o);
+        if Some(t.episodes()) == budget {
+            at_budget = Some(t.clone());
+        }
+    }
+    Ok((t, at_budget))
 }
 
 fn outcome(o: EpisodeOutcome) -> Outcome {
@@ -135,7 +175,8 @@ impl Trainer {
             snapshots,
             version: 0,
             env_steps: 0,
-            outcomes: Vec::new(),
+            table3: RunningTable3::new(WINDOW),
+            table3_at_budget: None,
             episodes: Vec::new(),
             episode_log: None,
             stale_dropped: 0,
@@ -157,6 +198,7 @@ impl Trainer {
         steps: Option<u64>,
     ) -> anyhow::Result<Self> {
         let mut s = ckpt.state;
+        let (table3, at_budget) = table3_of(&mut s)?;
         if episodes.is_some() || steps.is_some() {
             s.config.episodes = episodes;
             s.config.steps = steps;
@@ -177,11 +219,20 @@ impl Trainer {
             preset.hidden,
             header.preset.hidden
         );
-        let outcomes = if s.outcomes.is_empty() {
-            // Written before outcomes were kept apart: `episodes` holds every episode.
-            s.episodes.iter().map(|e| outcome(e.outcome)).collect()
-        } else {
-            parse_outcomes(&s.outcomes)?
+        let done = table3.episodes() as u64;
+        let table3_at_budget = match s.config.episodes.filter(|&b| b > 0) {
+            Some(b) if b > done => None,
+            Some(b) if b == done => Some(table3.clone()),
+            Some(b) => {
+                let kept = at_budget.filter(|t| t.episodes() as u64 == b);
+                anyhow::ensure!(
+                    kept.is_some(),
+                    "the run has trained {done} episodes: a budget of {b} would end it in the \
+                     past (give --episodes {done} or more)"
+                );
+                kept
+            }
+            None => None,
         };
         let selected = match (s.selected.clone(), ckpt.selected) {
             (Some(v), Some(blob)) => Some((v, blob)),
@@ -189,9 +240,9 @@ impl Trainer {
             _ => anyhow::bail!("checkpoint: selected.blob and its validation come together"),
         };
         anyhow::ensure!(
-            outcomes.len() >= s.episodes.len(),
-            "checkpoint learner.json: {} outcomes but {} episodes not yet logged",
-            outcomes.len(),
+            table3.episodes() >= s.episodes.len(),
+            "checkpoint learner.json: {} episodes in Table 3 but {} not yet logged",
+            table3.episodes(),
             s.episodes.len()
         );
         let device = Device::default().autodiff();
@@ -225,7 +276,8 @@ impl Trainer {
             snapshots: s.snapshots,
             version: s.version,
             env_steps: s.env_steps,
-            outcomes,
+            table3,
+            table3_at_budget,
             episodes: s.episodes,
             episode_log: None,
             stale_dropped: s.stale_dropped,
@@ -287,7 +339,9 @@ impl Trainer {
                 snapshots: self.snapshots.clone(),
                 scaler: self.scaler.clone(),
                 rng: self.rng.clone(),
-                outcomes: self.outcomes.iter().map(|o| o.letter()).collect(),
+                table3: Some(self.table3.clone()),
+                table3_at_budget: self.table3_at_budget.clone(),
+                outcomes: String::new(),
                 episodes: self.episodes.clone(),
                 actors: self.actor_states.values().cloned().collect(),
                 exact: self.exact,
@@ -350,13 +404,13 @@ impl Trainer {
     /// How many of the run's episodes the episode log should already hold: those before
     /// [`Trainer::episodes`].
     pub fn logged_episodes(&self) -> u64 {
-        (self.outcomes.len() - self.episodes.len()) as u64
+        (self.table3.episodes() - self.episodes.len()) as u64
     }
 
     /// Writes every finished episode to `log` (opened holding
     /// [`Trainer::logged_episodes`] rows) after each update instead of keeping it: episode
-    /// reports then no longer pile up in memory and in checkpoints (one outcome letter per
-    /// episode stays, for Table 3). The episodes held so far go first.
+    /// reports then no longer pile up in memory and in checkpoints (Table 3 keeps what it
+    /// needs in bounded space). The episodes held so far go first.
     pub fn log_episodes_to(&mut self, log: EpisodeLog) -> Result<(), RunDirError> {
         self.episode_log = Some(log);
         self.flush_episode_log()
@@ -380,7 +434,7 @@ impl Trainer {
             .cfg
             .episodes
             .filter(|&e| e > 0)
-            .map_or(0.0, |e| self.outcomes.len() as f64 / e as f64);
+            .map_or(0.0, |e| self.episodes_done() as f64 / e as f64);
         let steps = self
             .cfg
             .steps
@@ -425,16 +479,30 @@ impl Trainer {
     /// episodes are done, then the run's.
     pub fn phase_env(&self) -> u8 {
         let c = &self.cfg;
-        if c.warmup_episodes > 0 && (self.outcomes.len() as u64) < c.warmup_episodes {
+        if c.warmup_episodes > 0 && self.episodes_done() < c.warmup_episodes {
             c.warmup_env
         } else {
             c.env
         }
     }
 
+    /// Training episodes finished so far.
+    fn episodes_done(&self) -> u64 {
+        self.table3.episodes() as u64
+    }
+
+    /// Counts one finished episode, and keeps Table 3 as it stands when the episode budget
+    /// is reached.
+    fn record(&mut self, o: Outcome) {
+        self.table3.push(o);
+        if self.cfg.episodes.filter(|&b| b > 0) == Some(self.episodes_done()) {
+            self.table3_at_budget = Some(self.table3.clone());
+        }
+    }
+
     fn done(&self) -> bool {
         self.cfg
-            .budget_reached(self.outcomes.len() as u64, self.env_steps)
+            .budget_reached(self.episodes_done(), self.env_steps)
     }
 
     /// Takes the hub's refusals since `base` (the counts when the run started) into the
@@ -550,7 +618,7 @@ impl Trainer {
             self.normalizer.stats.update(&features[..len * width]);
             self.env_steps += len as u64;
             for e in chunk.episodes.drain(..) {
-                self.outcomes.push(outcome(e.outcome));
+                self.record(outcome(e.outcome));
                 self.episodes.push(e);
             }
         }
@@ -564,11 +632,11 @@ impl Trainer {
         update: UpdateStats,
         update_seconds: f64,
     ) -> Progress {
-        let (arrival_rate, crash_rate, score_last100) = last_window(&self.outcomes);
+        let (arrival_rate, crash_rate, score_last100) = last_window(&self.table3.recent());
         Progress {
             version: self.version,
             env_steps: self.env_steps,
-            episodes: self.outcomes.len() as u64,
+            episodes: self.episodes_done(),
             arrival_rate,
             crash_rate,
             score_last100,
@@ -731,15 +799,12 @@ impl Trainer {
     /// What the run reports: Table 3 over its budget's episodes, `last`, the time since
     /// `start`.
     fn summary(&self, start: Instant, last: Progress) -> RunSummary {
-        let e = self
-            .cfg
-            .episodes
-            .filter(|&e| e > 0)
-            .map_or(self.outcomes.len(), |e| {
-                (e as usize).min(self.outcomes.len())
-            });
         RunSummary {
-            table3: table3(&self.outcomes[..e], 100),
+            table3: self
+                .table3_at_budget
+                .as_ref()
+                .unwrap_or(&self.table3)
+                .table(),
             last,
             seconds: start.elapsed().as_secs_f64(),
             selected: self.selected.as_ref().map(|(v, _)| v.clone()),
@@ -864,7 +929,10 @@ mod tests {
         let it = t.iterate(&mut [chunk()]).unwrap();
         assert_eq!(t.version(), 1);
         assert_eq!(t.env_steps, 4);
-        assert_eq!(t.outcomes, [Outcome::Crashed]);
+        assert_eq!(
+            t.table3.table().all,
+            sim_core::table3(&[Outcome::Crashed], 100).all
+        );
         assert_eq!(t.episodes().len(), 1);
         assert!(it.stats.policy_loss.is_finite() && it.stats.value_loss.is_finite());
         assert_ne!(t.policy_blob(), before, "the update changed the policy");
@@ -913,9 +981,13 @@ mod tests {
         let mut t = trainer(4);
         let lr = t.cfg.ppo.learning_rate;
         assert_eq!(t.ppo_now().learning_rate, lr);
-        t.outcomes = vec![Outcome::Timeout; 2];
+        for _ in 0..2 {
+            t.record(Outcome::Timeout);
+        }
         assert!((t.ppo_now().learning_rate - lr / 2.0).abs() < 1e-12);
-        t.outcomes = vec![Outcome::Timeout; 4];
+        for _ in 0..2 {
+            t.record(Outcome::Timeout);
+        }
         assert!((t.ppo_now().learning_rate - lr * 0.01).abs() < 1e-12);
         assert!(t.done());
         t.cfg.ppo.anneal_lr = false;

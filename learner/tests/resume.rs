@@ -132,7 +132,7 @@ fn a_broken_or_foreign_checkpoint_is_a_clear_error() {
     let text = std::fs::read_to_string(&json).unwrap();
     std::fs::write(
         &json,
-        text.replace("\"format_version\":1", "\"format_version\":99"),
+        text.replace("\"format_version\":2", "\"format_version\":99"),
     )
     .unwrap();
     let err = Checkpoint::load(&ckpt).unwrap_err().to_string();
@@ -172,18 +172,27 @@ fn resuming_a_finished_run_reports_it_as_it_stands() {
     assert!(weights(&a) == weights(&b));
 }
 
-/// A checkpoint written before outcomes were kept apart holds every episode and no
-/// `outcomes`: it resumes with the same Table 3. Outcome letters other than A, C and T are
-/// refused by name.
+/// A format-1 checkpoint keeps Table 3 as one letter per episode — or, older still, holds
+/// every episode and no letters: either resumes with the same Table 3 as the format-2
+/// checkpoint of the same run. Letters other than A, C and T, and a format-2 Table 3 whose
+/// counters disagree, are refused by name; so is a budget below the episodes trained.
 #[test]
-fn a_checkpoint_without_outcome_letters_resumes_from_its_episodes() {
+fn an_older_checkpoint_resumes_with_the_same_table3_and_a_forged_one_is_refused() {
     let mut a = Trainer::new(config(2 * UPDATE)).unwrap();
     run(&mut a);
-    let mut old = a.checkpoint().unwrap();
-    assert_eq!(old.state.outcomes.len(), old.state.episodes.len());
+    let now = a.checkpoint().unwrap();
+    let table3 = now.state.table3.clone().unwrap();
+    assert_eq!(table3.episodes(), now.state.episodes.len());
+    assert!(now.state.outcomes.is_empty());
+    let mut old = now.clone();
+    old.state.format_version = 1;
+    old.state.table3 = None;
+    old.state.outcomes = table3_letters(&now);
+    let b = Trainer::resume(old.clone(), None, None).unwrap();
+    assert_eq!(b.checkpoint().unwrap().state, now.state);
     old.state.outcomes.clear();
     let b = Trainer::resume(old.clone(), None, None).unwrap();
-    assert_eq!(b.checkpoint().unwrap().state, a.checkpoint().unwrap().state);
+    assert_eq!(b.checkpoint().unwrap().state, now.state);
 
     old.state.outcomes = "AXT".into();
     let e = Trainer::resume(old.clone(), None, None)
@@ -192,11 +201,45 @@ fn a_checkpoint_without_outcome_letters_resumes_from_its_episodes() {
         .to_string();
     assert!(e.contains("`X`"), "{e}");
 
+    let mut forged = now.clone();
+    let mut json = serde_json::to_value(&forged.state.table3).unwrap();
+    json["episodes"] = serde_json::json!(1_000_000);
+    forged.state.table3 = serde_json::from_value(json).unwrap();
+    let e = Trainer::resume(forged, None, None)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("Table 3"), "{e}");
+
+    let trained = table3.episodes() as u64;
+    if trained > 1 {
+        let e = Trainer::resume(now.clone(), Some(trained - 1), None)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains(&format!("trained {trained} episodes")), "{e}");
+    }
+
     // A learner.json naming a network its policy does not hold is refused before a model
     // of that size is allocated (16 layers of 65 536 units would be 256 GB).
+    old.state.outcomes.clear();
     old.state.config.preset = vec!["65536"; 16].join(",");
     let e = Trainer::resume(old, None, None).err().unwrap().to_string();
     assert!(e.contains("policy.blob holds"), "{e}");
+}
+
+/// The run's outcomes as format-1 letters, from the episodes a run without an episode log
+/// keeps.
+fn table3_letters(c: &Checkpoint) -> String {
+    c.state
+        .episodes
+        .iter()
+        .map(|e| match e.outcome {
+            proto::EpisodeOutcome::Arrived => 'A',
+            proto::EpisodeOutcome::Crashed => 'C',
+            proto::EpisodeOutcome::Timeout => 'T',
+        })
+        .collect()
 }
 
 fn validating(cfg: TrainConfig) -> TrainConfig {

@@ -60,7 +60,7 @@ pub use reward::{
 };
 pub use robot::Velocity;
 pub use scenario::Scenario;
-pub use stats::{Counts, MeanSd, MinMaxMedian, Table3, Table4, table3, table4};
+pub use stats::{Counts, MeanSd, MinMaxMedian, RunningTable3, Table3, Table4, table3, table4};
 pub use vec_env::{EpisodeSummary, StepBatch, VecEnv, VecEnvState, derive_seed};
 pub use world::{
     ACTION_DIM, CrashCause, EnvKind, Layout, Outcome, RobotLayout, STATE_DIM, StepInfo, World,

@@ -18,6 +18,22 @@ pub struct Counts {
 }
 
 impl Counts {
+    /// Adds (`by` = 1) or removes (`by` = −1) one episode's outcome.
+    fn add(&mut self, o: Outcome, by: i64) {
+        let step = |n: &mut u32| *n = (*n as i64 + by) as u32;
+        match o {
+            Outcome::Arrived => step(&mut self.arrivals),
+            Outcome::Crashed => step(&mut self.crashes),
+            _ => {}
+        }
+        self.score = self.arrivals as i64 - self.crashes as i64;
+    }
+
+    /// S = A − C.
+    fn is_consistent(&self) -> bool {
+        self.score == self.arrivals as i64 - self.crashes as i64
+    }
+
     /// Counts over `outcomes`.
     pub fn of(outcomes: &[Outcome]) -> Self {
         let crashes = outcomes.iter().filter(|o| **o == Outcome::Crashed).count() as u32;
@@ -80,49 +96,162 @@ pub struct Table3 {
 
 /// Table 3 from the run's outcomes in episode order, with windows of `window` (paper: 100).
 pub fn table3(outcomes: &[Outcome], window: usize) -> Table3 {
-    assert!(window > 0, "window must be positive");
-    let e = outcomes.len();
-    let w = window.min(e);
-    let last = Counts::of(&outcomes[e - w..]);
-    let (mut best, mut best_start) = (Counts::of(&outcomes[..w]), 0);
-    if e > w {
-        // Slide with running counts: O(E).
-        let (mut a, mut c) = (best.arrivals as i64, best.crashes as i64);
-        for start in 1..=e - w {
-            for (o, d) in [(outcomes[start - 1], -1), (outcomes[start + w - 1], 1)] {
-                match o {
-                    Outcome::Arrived => a += d,
-                    Outcome::Crashed => c += d,
-                    _ => {}
+    let mut t = RunningTable3::new(window);
+    for &o in outcomes {
+        t.push(o);
+    }
+    t.table()
+}
+
+/// Table 3 kept up to date one episode at a time in memory that does not grow with the run
+/// — the last `window` outcomes and a few counters — so a checkpoint stores this instead of
+/// every outcome. [`table3`] folds a slice through it; [`RunningTable3::table`] is exactly
+/// what [`table3`] gives for the outcomes pushed so far.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct RunningTable3 {
+    window: usize,
+    episodes: usize,
+    all: Counts,
+    /// The last `window` outcomes (all of them while fewer), oldest first, one letter each.
+    recent: String,
+    last: Counts,
+    best: Counts,
+    best_start: usize,
+    /// Disjoint windows completed after the first.
+    windows: usize,
+    /// Σ and Σ² over those windows of C, A and S: integers, so the mean and SD are exact up
+    /// to their last rounding.
+    sums: [i64; 3],
+    squares: [i64; 3],
+    /// The disjoint window being filled.
+    current: Counts,
+}
+
+impl RunningTable3 {
+    /// No episodes yet, windows of `window` (paper: 100).
+    pub fn new(window: usize) -> Self {
+        assert!(window > 0, "window must be positive");
+        Self {
+            window,
+            episodes: 0,
+            all: Counts::default(),
+            recent: String::new(),
+            last: Counts::default(),
+            best: Counts::default(),
+            best_start: 0,
+            windows: 0,
+            sums: [0; 3],
+            squares: [0; 3],
+            current: Counts::default(),
+        }
+    }
+
+    /// The window (episodes) of the last, best and disjoint windows.
+    pub fn window(&self) -> usize {
+        self.window
+    }
+
+    /// Episodes pushed so far.
+    pub fn episodes(&self) -> usize {
+        self.episodes
+    }
+
+    /// The last `window` outcomes (all of them while fewer), oldest first.
+    pub fn recent(&self) -> Vec<Outcome> {
+        self.recent
+            .chars()
+            .filter_map(Outcome::from_letter)
+            .collect()
+    }
+
+    /// Adds the next episode's outcome.
+    pub fn push(&mut self, o: Outcome) {
+        let i = self.episodes;
+        self.episodes += 1;
+        self.all.add(o, 1);
+        self.recent.push(o.letter());
+        self.last.add(o, 1);
+        if self.recent.len() > self.window {
+            let gone = Outcome::from_letter(self.recent.remove(0)).expect("letters pushed here");
+            self.last.add(gone, -1);
+        }
+        if self.episodes <= self.window {
+            self.best = self.last;
+        } else if self.last.score > self.best.score {
+            // The earliest window with the highest S is kept on ties.
+            self.best = self.last;
+            self.best_start = self.episodes - self.window;
+        }
+        if i >= self.window {
+            self.current.add(o, 1);
+            if (i + 1) % self.window == 0 {
+                let c = self.current;
+                for (k, x) in [c.crashes as i64, c.arrivals as i64, c.score]
+                    .into_iter()
+                    .enumerate()
+                {
+                    self.sums[k] += x;
+                    self.squares[k] += x * x;
                 }
-            }
-            if a - c > best.score {
-                best = Counts {
-                    crashes: c as u32,
-                    arrivals: a as u32,
-                    score: a - c,
-                };
-                best_start = start;
+                self.windows += 1;
+                self.current = Counts::default();
             }
         }
     }
-    let disjoint: Vec<Counts> = outcomes
-        .get(window..)
-        .unwrap_or(&[])
-        .chunks_exact(window)
-        .map(Counts::of)
-        .collect();
-    let stat = |f: fn(&Counts) -> f64| MeanSd::of(&disjoint.iter().map(f).collect::<Vec<_>>());
-    Table3 {
-        episodes: e,
-        all: Counts::of(outcomes),
-        last,
-        best,
-        best_start,
-        windows: disjoint.len(),
-        window_crashes: stat(|c| c.crashes as f64),
-        window_arrivals: stat(|c| c.arrivals as f64),
-        window_score: stat(|c| c.score as f64),
+
+    /// Table 3 of the episodes pushed so far.
+    pub fn table(&self) -> Table3 {
+        let stat = |k: usize| {
+            if self.windows == 0 {
+                return MeanSd::default();
+            }
+            let n = self.windows as i128;
+            let (sum, sq) = (self.sums[k] as i128, self.squares[k] as i128);
+            MeanSd {
+                mean: sum as f64 / n as f64,
+                sd: ((n * sq - sum * sum) as f64 / (n * n) as f64).sqrt(),
+            }
+        };
+        Table3 {
+            episodes: self.episodes,
+            all: self.all,
+            last: self.last,
+            best: self.best,
+            best_start: self.best_start,
+            windows: self.windows,
+            window_crashes: stat(0),
+            window_arrivals: stat(1),
+            window_score: stat(2),
+        }
+    }
+
+    /// Why a state read back (from a checkpoint, say) cannot be one this type made, if it
+    /// cannot: the counters must agree with each other and with the recent outcomes.
+    pub fn check(&self) -> Result<(), String> {
+        let w = self.window;
+        let recent = self.recent();
+        let ok = w > 0
+            && recent.len() == self.recent.len()
+            && recent.len() == self.episodes.min(w)
+            && Counts::of(&recent) == self.last
+            && self.all.is_consistent()
+            && (self.all.crashes as usize + self.all.arrivals as usize) <= self.episodes
+            && self.best.is_consistent()
+            && self.best.score >= self.last.score
+            && (self.best_start + w.min(self.episodes)) <= self.episodes
+            && self.windows == self.episodes.saturating_sub(w) / w
+            && self.current.is_consistent()
+            && (self.current.crashes + self.current.arrivals) as usize
+                <= self.episodes.saturating_sub(w) % w
+            && (0..3).all(|k| self.squares[k] >= 0 && self.sums[k].abs() <= self.squares[k].max(0));
+        if ok {
+            Ok(())
+        } else {
+            Err(format!(
+                "a Table 3 state whose counters disagree ({} episodes, window {w})",
+                self.episodes
+            ))
+        }
     }
 }
 
@@ -295,6 +424,91 @@ mod tests {
         // Shorter than one window: every figure is over the whole run.
         let t = table3(&[A, C, A], 100);
         assert_eq!((t.last, t.best, t.windows), (t.all, t.all, 0));
+    }
+
+    /// Table 3 by its definition: every sliding window scanned, the disjoint windows cut
+    /// from the slice — what the running version must equal.
+    fn table3_by_scan(outcomes: &[Outcome], window: usize) -> Table3 {
+        let e = outcomes.len();
+        let w = window.min(e);
+        let (mut best, mut best_start) = (Counts::of(&outcomes[..w]), 0);
+        for start in 1..=e - w {
+            let c = Counts::of(&outcomes[start..start + w]);
+            if c.score > best.score {
+                (best, best_start) = (c, start);
+            }
+        }
+        let disjoint: Vec<Counts> = outcomes
+            .get(window..)
+            .unwrap_or(&[])
+            .chunks_exact(window)
+            .map(Counts::of)
+            .collect();
+        let stat = |f: fn(&Counts) -> f64| MeanSd::of(&disjoint.iter().map(f).collect::<Vec<_>>());
+        Table3 {
+            episodes: e,
+            all: Counts::of(outcomes),
+            last: Counts::of(&outcomes[e - w..]),
+            best,
+            best_start,
+            windows: disjoint.len(),
+            window_crashes: stat(|c| c.crashes as f64),
+            window_arrivals: stat(|c| c.arrivals as f64),
+            window_score: stat(|c| c.score as f64),
+        }
+    }
+
+    fn close(a: MeanSd, b: MeanSd) -> bool {
+        (a.mean - b.mean).abs() < 1e-9 && (a.sd - b.sd).abs() < 1e-9
+    }
+
+    proptest::proptest! {
+        #[test]
+        fn the_running_table3_equals_the_scan_after_every_episode(
+            letters in proptest::collection::vec(0u8..3, 0..400),
+            window in 1usize..40,
+        ) {
+            let run: Vec<Outcome> = letters.iter().map(|l| [A, C, T][*l as usize]).collect();
+            let mut running = RunningTable3::new(window);
+            for (i, &o) in run.iter().enumerate() {
+                running.push(o);
+                proptest::prop_assert_eq!(running.check(), Ok(()));
+                let (got, want) = (running.table(), table3_by_scan(&run[..=i], window));
+                proptest::prop_assert_eq!(
+                    (got.episodes, got.all, got.last, got.best, got.best_start, got.windows),
+                    (want.episodes, want.all, want.last, want.best, want.best_start, want.windows)
+                );
+                proptest::prop_assert!(close(got.window_crashes, want.window_crashes));
+                proptest::prop_assert!(close(got.window_arrivals, want.window_arrivals));
+                proptest::prop_assert!(close(got.window_score, want.window_score));
+                let back: RunningTable3 =
+                    serde_json::from_str(&serde_json::to_string(&running).unwrap()).unwrap();
+                proptest::prop_assert_eq!(&back, &running);
+            }
+        }
+    }
+
+    #[test]
+    fn a_running_table3_whose_counters_disagree_is_refused() {
+        let mut t = RunningTable3::new(4);
+        for o in [C, A, A, T, A, C] {
+            t.push(o);
+        }
+        assert_eq!(t.check(), Ok(()));
+        let mut json: serde_json::Value = serde_json::to_value(&t).unwrap();
+        for (key, bad) in [
+            ("recent", serde_json::json!("AAAA")),
+            ("recent", serde_json::json!("AAXT")),
+            ("episodes", serde_json::json!(60)),
+            ("best_start", serde_json::json!(5)),
+            ("windows", serde_json::json!(3)),
+        ] {
+            let good = json[key].clone();
+            json[key] = bad;
+            let forged: RunningTable3 = serde_json::from_value(json.clone()).unwrap();
+            assert!(forged.check().is_err(), "{key}");
+            json[key] = good;
+        }
     }
 
     fn ep(outcome: Outcome, length: u32, dist: f32) -> EpisodeSummary {

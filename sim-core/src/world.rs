@@ -113,6 +113,16 @@ impl Outcome {
         }
     }
 
+    /// The finished outcome a letter of [`Outcome::letter`] names (`A`, `C`, `T`).
+    pub fn from_letter(c: char) -> Option<Self> {
+        match c {
+            'A' => Some(Outcome::Arrived),
+            'C' => Some(Outcome::Crashed),
+            'T' => Some(Outcome::Timeout),
+            _ => None,
+        }
+    }
+
     /// The lowercase name used in JSON and metrics.
     pub fn as_str(self) -> &'static str {
         match self {
