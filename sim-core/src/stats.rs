@@ -184,7 +184,7 @@ impl RunningTable3 {
         }
         if i >= self.window {
             self.current.add(o, 1);
-            if (i + 1) % self.window == 0 {
+            if (i + 1).is_multiple_of(self.window) {
                 let c = self.current;
                 for (k, x) in [c.crashes as i64, c.arrivals as i64, c.score]
                     .into_iter()
