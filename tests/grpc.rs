@@ -2,7 +2,7 @@
 //! rollouts, and every bad chunk refused with the right reason and counted; a call without
 //! the token is refused with UNAUTHENTICATED; a heartbeat from another learner's session is
 //! refused with NOT_FOUND; the actor's transport keeps a chunk queued for a learner that
-//! died from the learner that took its address.
+//! died from the learner that took its address; surplus and silent connections are closed.
 
 use std::sync::Arc;
 
@@ -374,4 +374,83 @@ fn a_chunk_queued_for_a_learner_that_is_gone_does_not_reach_its_successor() {
         second_chunks.try_recv().is_ok()
     });
     stopped.store(true, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// Connections are bounded below the calls: beyond the server's maximum a new connection is
+/// closed at once, a connection that never speaks is closed after the greeting deadline
+/// (which frees its slot), and a client that spoke in time keeps its connection past it.
+/// Small limits here (4 connections, 1 s) stand in for the defaults (1 024, 10 s).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn silent_and_surplus_connections_are_closed_and_a_speaking_client_keeps_its_own() {
+    use std::time::{Duration, Instant};
+    use tokio::io::AsyncReadExt;
+    let limits = learner::connections::Limits {
+        max_connections: 4,
+        greeting_deadline: Duration::from_secs(1),
+    };
+    let (hub, _chunks) = env4_hub();
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    tokio::spawn(
+        learner::grpc::server()
+            .add_service(tonic::service::interceptor::InterceptedService::new(
+                LearnerService::new(hub).into_server(),
+                token_interceptor(Some(TOKEN.into())),
+            ))
+            .serve_with_incoming(learner::connections::accept(listener, limits)),
+    );
+    // A client that speaks at once: tonic's channel sends the preface when it connects.
+    let channel = Channel::from_shared(format!("http://{addr}"))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut speaking = LearnerClient::new(channel);
+    speaking.register(authed(register("first"))).await.unwrap();
+    // Three silent connections fill the server; a fifth is closed as soon as it is accepted.
+    let mut silent = Vec::new();
+    for _ in 0..3 {
+        silent.push(tokio::net::TcpStream::connect(addr).await.unwrap());
+    }
+    // What the server sends (its HTTP/2 SETTINGS) is read and dropped until it closes.
+    async fn closed_within(s: &mut tokio::net::TcpStream, limit: Duration) -> bool {
+        let mut buf = [0; 256];
+        let until_closed = async {
+            while let Ok(n) = s.read(&mut buf).await {
+                if n == 0 {
+                    break;
+                }
+            }
+        };
+        tokio::time::timeout(limit, until_closed).await.is_ok()
+    }
+    let mut surplus = tokio::net::TcpStream::connect(addr).await.unwrap();
+    assert!(
+        closed_within(&mut surplus, Duration::from_millis(500)).await,
+        "the connection beyond the maximum was not closed"
+    );
+    // The silent ones are closed once the deadline has passed, and not before.
+    let start = Instant::now();
+    for s in &mut silent {
+        assert!(
+            closed_within(s, Duration::from_secs(5)).await,
+            "a silent connection stayed open"
+        );
+    }
+    let waited = start.elapsed();
+    assert!(
+        waited > Duration::from_millis(500),
+        "closed after {waited:?}"
+    );
+    // Their slots are free again, and the speaking client's connection outlived the deadline.
+    speaking.register(authed(register("second"))).await.unwrap();
+    let fresh = Channel::from_shared(format!("http://{addr}"))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    LearnerClient::new(fresh)
+        .register(authed(register("third")))
+        .await
+        .unwrap();
 }

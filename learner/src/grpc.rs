@@ -16,6 +16,9 @@
 //! half-open socket) within [`proto::KEEPALIVE_INTERVAL`] + [`proto::KEEPALIVE_TIMEOUT`], which ends its
 //! streams and frees what they held.
 //!
+//! Below the calls, [`incoming`] bounds the connections themselves
+//! ([`crate::connections`]).
+//!
 //! With a token, every call must carry `authorization: Bearer <token>` or is refused with
 //! `UNAUTHENTICATED` ([`token_interceptor`]).
 
@@ -52,14 +55,11 @@ pub const MAX_STREAMS_PER_CONNECTION: u32 = 32;
 /// fit in a fraction of it.
 const MAX_HEADER_BYTES: u32 = 16 << 10;
 
-/// The accepted connections of `listener`, with `TCP_NODELAY` and TCP keepalive. Without
-/// `TCP_NODELAY`, a response that the server writes in several pieces (headers, data,
-/// trailers) waits for the client's delayed ACK — a 40 ms stall per `ActBatch` answer on
-/// loopback, measured by `learner bench-policy`.
-pub fn incoming(listener: tokio::net::TcpListener) -> tonic::transport::server::TcpIncoming {
-    tonic::transport::server::TcpIncoming::from(listener)
-        .with_nodelay(Some(true))
-        .with_keepalive(Some(KEEPALIVE_INTERVAL))
+/// The accepted connections of `listener`: at most [`crate::connections::MAX_CONNECTIONS`]
+/// open, each closed unless its peer starts speaking within
+/// [`crate::connections::GREETING_DEADLINE`], with `TCP_NODELAY` and TCP keepalive.
+pub fn incoming(listener: tokio::net::TcpListener) -> crate::connections::Incoming {
+    crate::connections::accept(listener, crate::connections::Limits::default())
 }
 
 /// The tonic server every fuzzynav endpoint runs on: HTTP/2 keepalive pings, a bound on

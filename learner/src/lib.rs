@@ -5,7 +5,8 @@
 //! and the directory they write ([`run_dir`]), exact checkpoints ([`checkpoint`]), the
 //! paper's training figures ([`report`]), hyperparameter sweeps over seeds ([`sweep`]), the
 //! throughput benchmark ([`bench`]), and the distributed side: the one ingest path every
-//! chunk takes ([`hub`]), the gRPC `Learner` service ([`grpc`]), gRPC health that follows
+//! chunk takes ([`hub`]), the gRPC `Learner` service ([`grpc`]) on bounded connections
+//! ([`connections`]), gRPC health that follows
 //! the trainer and the inference thread ([`health`]), iceoryx2 shared memory ([`shm`]),
 //! supervised actor processes ([`supervise`]) tied together by [`cluster`], with Prometheus
 //! metrics ([`metrics`]); a soak mode that runs such a cluster with churning actors and
@@ -28,6 +29,7 @@ pub mod checkpoint;
 pub mod cli;
 pub mod cluster;
 pub mod config;
+pub mod connections;
 pub mod gae;
 pub mod grpc;
 pub mod health;

@@ -78,6 +78,11 @@ metrics! {
     /// Label: transport.
     POLICY_BROADCAST_FAILURES = "fuzzynav_policy_broadcast_failures_total", Counter,
         "Policies that could not be broadcast at the first try, by transport (shm: tried again until they go out).";
+    GRPC_CONNECTIONS = "fuzzynav_grpc_connections", Gauge,
+        "Connections the process's gRPC server holds open.";
+    /// Label: reason.
+    GRPC_CONNECTIONS_CLOSED = "fuzzynav_grpc_connections_closed_total", Counter,
+        "Connections the gRPC server closed unserved, by reason (over_limit: it held its maximum; silent: no HTTP/2 preface in time).";
     /// Label: service.
     HEALTH_SERVING = "fuzzynav_health_serving", Gauge,
         "1 while the gRPC health service reports the service SERVING, 0 while NOT_SERVING (server: all of them).";
