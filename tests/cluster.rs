@@ -745,6 +745,7 @@ fn forged_log_probabilities_of_the_current_policy_are_refused() {
         let mut chunk = learner::bench_transport::synthetic_chunk(4, 32);
         chunk.actor_id = registered.actor_id;
         chunk.policy_version = registered.policy_version;
+        chunk.learner_session = registered.learner_session;
         chunk.log_probs.fill(-1e4);
         let stream = tokio_stream::iter([proto::pb::RolloutChunk::from(chunk)]);
         let acks = client.upload_rollouts(request(stream, None)).await.unwrap();

@@ -1,8 +1,9 @@
 //! The gRPC `Learner` service over a real socket: register, subscribe to policies, upload
 //! rollouts, and every bad chunk refused with the right reason and counted; a call without
 //! the token is refused with UNAUTHENTICATED; a heartbeat from another learner's session is
-//! refused with NOT_FOUND; the actor's transport keeps a chunk queued for a learner that
-//! died from the learner that took its address; surplus and silent connections are closed.
+//! refused with NOT_FOUND, a chunk of another learner process's policy as `another_learner`;
+//! the actor's transport keeps a chunk queued for a learner that died from the learner that
+//! took its address; surplus and silent connections are closed.
 
 use std::sync::Arc;
 
@@ -72,13 +73,16 @@ fn env4_hub() -> (Arc<Hub>, tokio::sync::mpsc::Receiver<RolloutChunk>) {
 /// ΔEx, ΔEy, ΔE (m), Θ1, Θ2 (rad), Vx (m/s), Wz (rad/s), the four sectors (m).
 const STATE: [f32; 11] = [1.0, -0.5, 1.118, -0.46, 0.3, 0.1, 0.05, 0.5, 0.5, 0.4, 0.5];
 
-fn chunk(actor_id: u32, policy_version: u64) -> pb::RolloutChunk {
+/// A valid chunk of `actor_id`, collected with policy `policy_version` of the learner
+/// process whose `RegisterResponse.learner_session` is `session`.
+fn chunk(actor_id: u32, policy_version: u64, session: u64) -> pb::RolloutChunk {
     let (n, h, d) = (2usize, 2usize, 11usize);
     pb::RolloutChunk::from(RolloutChunk {
         format_version: FORMAT_VERSION,
         actor_id,
         sequence: 0,
         policy_version,
+        learner_session: session,
         num_envs: n as u32,
         horizon: h as u32,
         obs_dim: d as u32,
@@ -145,6 +149,7 @@ async fn the_learner_service_registers_streams_policies_and_validates_chunks() {
         .into_inner();
     assert_eq!(reg.actor_id, 4);
     assert_eq!(reg.policy_version, 3);
+    let s = reg.learner_session;
     let run: TrainConfig = toml::from_str(&reg.run_config_toml).unwrap();
     assert_eq!((run.env, run.max_policy_lag), (4, 1));
     let bad = client
@@ -184,15 +189,15 @@ async fn the_learner_service_registers_streams_policies_and_validates_chunks() {
     assert_eq!((next.version, next.data), (4, vec![1, 2, 3]));
 
     // Chunks: one good, then one of each kind of bad.
-    let mut nan = chunk(4, 4);
+    let mut nan = chunk(4, 4, s);
     nan.rewards[1] = f32::NAN;
-    let mut version = chunk(4, 4);
+    let mut version = chunk(4, 4, s);
     version.format_version = 99;
-    let mut shape = chunk(4, 4);
+    let mut shape = chunk(4, 4, s);
     shape.observations.pop();
-    let mut implausible = chunk(4, 4);
+    let mut implausible = chunk(4, 4, s);
     implausible.observations[5] = 7.0;
-    let mut no_outcome = chunk(4, 4);
+    let mut no_outcome = chunk(4, 4, s);
     no_outcome.episodes.push(pb::EpisodeReport {
         env: 4,
         ..Default::default()
@@ -200,14 +205,15 @@ async fn the_learner_service_registers_streams_policies_and_validates_chunks() {
     let acks = upload(
         &mut client,
         vec![
-            chunk(4, 4),
+            chunk(4, 4, s),
             nan,
             version,
             shape,
-            chunk(4, 2),
-            chunk(4, 7),
+            chunk(4, 2, s),
+            chunk(4, 7, s),
             no_outcome,
             implausible,
+            chunk(4, 4, s ^ 1),
         ],
     )
     .await;
@@ -222,14 +228,15 @@ async fn the_learner_service_registers_streams_policies_and_validates_chunks() {
             "stale",
             "future_version",
             "episodes",
-            "implausible"
+            "implausible",
+            "another_learner"
         ]
     );
     assert!(acks[0].accepted && acks[1..].iter().all(|a| !a.accepted));
     // An unregistered actor's chunk is refused; a stream speaks for one actor only: a chunk
     // for another ends it.
     let mut stream = client
-        .upload_rollouts(authed(tokio_stream::iter([chunk(9, 4), chunk(4, 4)])))
+        .upload_rollouts(authed(tokio_stream::iter([chunk(9, 4, s), chunk(4, 4, s)])))
         .await
         .unwrap()
         .into_inner();
@@ -244,11 +251,12 @@ async fn the_learner_service_registers_streams_policies_and_validates_chunks() {
         "only the good chunk is queued"
     );
     let rejected = hub.rejected();
-    assert_eq!(rejected.values().sum::<u64>(), 8);
+    assert_eq!(rejected.values().sum::<u64>(), 9);
     assert_eq!(rejected[&RejectReason::Stale], 1);
+    assert_eq!(rejected[&RejectReason::AnotherLearner], 1);
 
     // An oversized message is refused by the server, not buffered.
-    let mut huge = chunk(4, 4);
+    let mut huge = chunk(4, 4, s);
     huge.observations = vec![0.0; (learner::grpc::MAX_MESSAGE_BYTES / 4) + 1];
     let status = client
         .upload_rollouts(authed(tokio_stream::iter(vec![huge])))
@@ -353,7 +361,8 @@ fn a_chunk_queued_for_a_learner_that_is_gone_does_not_reach_its_successor() {
     let _second_process = learner_process(second.clone(), addr);
 
     // A chunk of the first learner's version 3, sent while or after the session moves over.
-    let chunk = |id| RolloutChunk::try_from(chunk(id, 3)).unwrap();
+    // The transport names the learner session itself, from the policy it collected with.
+    let chunk = |id| RolloutChunk::try_from(chunk(id, 3, 0)).unwrap();
     transport.send(chunk(0)).unwrap();
     wait_until("the actor registered with the second learner", || {
         transport

@@ -188,6 +188,7 @@ mod tests {
             actor_id: 0,
             sequence: 0,
             policy_version: 0,
+            learner_session: 0,
             num_envs: 0,
             horizon: 0,
             obs_dim: 0,

@@ -41,12 +41,13 @@ impl GrpcTransport {
 }
 
 impl Transport for GrpcTransport {
-    fn send(&mut self, chunk: proto::RolloutChunk) -> Result<(), TransportError> {
+    fn send(&mut self, mut chunk: proto::RolloutChunk) -> Result<(), TransportError> {
         let reg = self.remote.registration()?;
         self.sent_session = reg.session;
         // The chunk was collected with the policy handed out last.
         let collected_for = self.seen.map(|(source, _)| source.learner_session);
         self.sent_for = collected_for;
+        chunk.learner_session = collected_for.unwrap_or(0);
         self.remote
             .send(pb::RolloutChunk::from(chunk), collected_for)
     }

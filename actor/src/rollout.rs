@@ -219,6 +219,7 @@ impl ActorLoop {
             actor_id: self.cfg.actor_id,
             sequence: self.sequence,
             policy_version: self.policy.version,
+            learner_session: 0,
             num_envs: n as u32,
             horizon: h as u32,
             obs_dim: STATE_DIM as u32,

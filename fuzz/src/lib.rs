@@ -124,7 +124,12 @@ pub fn hub_ingest(data: &[u8]) {
         hub.register_in_process(0);
         hub
     });
-    if let Some(chunk) = decode_chunk(data) {
+    if let Some(mut chunk) = decode_chunk(data) {
+        // The hub's session is random; a chunk naming none (the seed's) is given it, so that
+        // the checks behind the session are reached.
+        if chunk.learner_session == 0 {
+            chunk.learner_session = hub.session();
+        }
         let _ = hub.admit(chunk, Via::Grpc);
     }
 }

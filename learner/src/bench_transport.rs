@@ -106,6 +106,7 @@ pub fn synthetic_chunk(n: usize, h: usize) -> RolloutChunk {
         actor_id: 0,
         sequence: 0,
         policy_version: 0,
+        learner_session: 0,
         num_envs: n as u32,
         horizon: h as u32,
         obs_dim: STATE_DIM as u32,

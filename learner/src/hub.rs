@@ -95,6 +95,10 @@ pub enum RejectReason {
     /// From an actor that is not registered (or was forgotten).
     #[error("from an unregistered actor")]
     UnknownActor,
+    /// Collected with a policy of another learner process (its `learner_session`): after a
+    /// restart the same version names another policy.
+    #[error("collected with another learner process's policy")]
+    AnotherLearner,
     /// Collected with a policy version the learner has not published.
     #[error("from a policy version not yet published")]
     FutureVersion,
@@ -108,7 +112,7 @@ pub enum RejectReason {
 
 impl RejectReason {
     /// Every reason, in label order of the rejects counter.
-    pub const ALL: [RejectReason; 11] = [
+    pub const ALL: [RejectReason; 12] = [
         RejectReason::Version,
         RejectReason::Malformed,
         RejectReason::Shape,
@@ -117,6 +121,7 @@ impl RejectReason {
         RejectReason::Episodes,
         RejectReason::Implausible,
         RejectReason::UnknownActor,
+        RejectReason::AnotherLearner,
         RejectReason::FutureVersion,
         RejectReason::Stale,
         RejectReason::LearnerStopped,
@@ -133,6 +138,7 @@ impl RejectReason {
             RejectReason::Episodes => "episodes",
             RejectReason::Implausible => "implausible",
             RejectReason::UnknownActor => "unknown_actor",
+            RejectReason::AnotherLearner => "another_learner",
             RejectReason::FutureVersion => "future_version",
             RejectReason::Stale => "stale",
             RejectReason::LearnerStopped => "learner_stopped",
@@ -642,6 +648,9 @@ impl Hub {
             return Err(RejectReason::Shape);
         }
         self.cfg.limits.check(chunk)?;
+        if chunk.learner_session != self.session {
+            return Err(RejectReason::AnotherLearner);
+        }
         {
             let mut s = self.state.lock().expect("hub");
             let actor = s
@@ -705,8 +714,9 @@ mod tests {
         hub
     }
 
-    /// Two environments, two steps, a timeout in the second step of env 0.
-    fn chunk(policy_version: u64) -> RolloutChunk {
+    /// Two environments, two steps, a timeout in the second step of env 0, collected with
+    /// `hub`'s policy `policy_version`.
+    fn chunk(hub: &Hub, policy_version: u64) -> RolloutChunk {
         let state = [1.0, -0.5, 1.118, -0.46, 0.3, 0.1, 0.05, 0.5, 0.5, 0.4, 0.5];
         let (n, h) = (2usize, 2usize);
         let mut truncated = vec![0; n * h];
@@ -716,6 +726,7 @@ mod tests {
             actor_id: 1,
             sequence: 0,
             policy_version,
+            learner_session: hub.session(),
             num_envs: n as u32,
             horizon: h as u32,
             obs_dim: STATE_DIM as u32,
@@ -744,7 +755,7 @@ mod tests {
     #[test]
     fn a_good_chunk_is_admitted_and_counted_once() {
         let hub = hub(0);
-        hub.admit(chunk(5), Via::InProcess).unwrap();
+        hub.admit(chunk(&hub, 5), Via::InProcess).unwrap();
         assert_eq!((hub.accepted(), hub.rejected().len()), (1, 0));
     }
 
@@ -752,12 +763,12 @@ mod tests {
     fn every_kind_of_bad_chunk_is_refused_with_its_reason_and_counted() {
         let hub = hub(1);
         let with = |f: &dyn Fn(&mut RolloutChunk)| {
-            let mut c = chunk(5);
+            let mut c = chunk(&hub, 5);
             f(&mut c);
             hub.admit(c, Via::Grpc).unwrap_err()
         };
         type Spoil<'a> = &'a dyn Fn(&mut RolloutChunk);
-        let cases: [(RejectReason, Spoil); 10] = [
+        let cases: [(RejectReason, Spoil); 11] = [
             (RejectReason::Version, &|c| c.format_version += 1),
             (RejectReason::Shape, &|c| {
                 c.rewards.pop();
@@ -769,6 +780,7 @@ mod tests {
             (RejectReason::Implausible, &|c| c.observations[5] = 3.0),
             (RejectReason::Implausible, &|c| c.rewards[1] = 1e6),
             (RejectReason::UnknownActor, &|c| c.actor_id = 9),
+            (RejectReason::AnotherLearner, &|c| c.learner_session ^= 1),
             (RejectReason::FutureVersion, &|c| c.policy_version = 6),
             (RejectReason::Stale, &|c| c.policy_version = 3),
         ];
@@ -776,14 +788,14 @@ mod tests {
             assert_eq!(with(f), want);
         }
         // Dimensions not this run's, though self-consistent.
-        let mut c = chunk(5);
+        let mut c = chunk(&hub, 5);
         c.obs_dim = 12;
         c.observations = vec![0.0; 4 * 12];
         c.truncation_observations = vec![0.0; 12];
         c.last_observations = vec![0.0; 2 * 12];
         assert_eq!(hub.admit(c, Via::Shm).unwrap_err(), RejectReason::Shape);
         let rejected = hub.rejected();
-        assert_eq!(rejected.values().sum::<u64>(), 11);
+        assert_eq!(rejected.values().sum::<u64>(), 12);
         assert_eq!(rejected[&RejectReason::Implausible], 2);
         assert_eq!(rejected[&RejectReason::Shape], 2);
         assert_eq!(hub.accepted(), 0);
@@ -792,7 +804,7 @@ mod tests {
     #[test]
     fn a_chunk_can_go_stale_while_it_waits_for_the_update() {
         let hub = hub(1);
-        let c = hub.admit(chunk(4), Via::Grpc).unwrap();
+        let c = hub.admit(chunk(&hub, 4), Via::Grpc).unwrap();
         assert!(hub.fresh_for_update(&c, 5));
         assert!(!hub.fresh_for_update(&c, 6));
         assert_eq!(hub.rejected()[&RejectReason::Stale], 1);
@@ -807,11 +819,11 @@ mod tests {
             version: 5,
             blob: Arc::new(vec![]),
         });
-        hub.ingest(chunk(5), Via::Grpc).await.unwrap();
+        hub.ingest(chunk(&hub, 5), Via::Grpc).await.unwrap();
         assert_eq!(rx.recv().await.unwrap().policy_version, 5);
         rx.close();
         assert_eq!(
-            hub.ingest(chunk(5), Via::Grpc).await.unwrap_err(),
+            hub.ingest(chunk(&hub, 5), Via::Grpc).await.unwrap_err(),
             RejectReason::LearnerStopped
         );
         assert_eq!(hub.accepted(), 1);

@@ -359,7 +359,9 @@ fn ingest_loop(
                 }
             };
             match decode_rollout(sample.payload()) {
-                Ok(chunk) => {
+                Ok(mut chunk) => {
+                    // The namespace is this learner process's own: so is the policy.
+                    chunk.learner_session = hub.session();
                     if let Err(reason) = hub.ingest_blocking(chunk, Via::Shm) {
                         debug!(reason = reason.label(), "shared-memory chunk refused");
                     }

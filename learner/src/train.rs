@@ -897,6 +897,7 @@ mod tests {
             actor_id: 0,
             sequence: 0,
             policy_version: 0,
+            learner_session: 0,
             num_envs: 2,
             horizon: 2,
             obs_dim: STATE_DIM as u32,

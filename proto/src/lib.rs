@@ -73,6 +73,12 @@ pub struct RolloutChunk {
     pub sequence: u64,
     /// Version of the policy that chose the actions.
     pub policy_version: u64,
+    /// `RegisterResponse.learner_session` of the learner process whose policy that is: a
+    /// learner's versions count on across `--resume`, so the version alone does not name
+    /// a policy. A learner refuses a chunk of another session (`another_learner`). Only
+    /// the gRPC message carries it: a shared-memory namespace and the in-process channel
+    /// belong to one learner process, whose ingest fills it in.
+    pub learner_session: u64,
     /// N.
     pub num_envs: u32,
     /// H.
@@ -306,6 +312,7 @@ mod tests {
             actor_id: 1,
             sequence: 0,
             policy_version: 5,
+            learner_session: 0,
             num_envs: n as u32,
             horizon: h as u32,
             obs_dim: d as u32,

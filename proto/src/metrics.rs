@@ -64,7 +64,7 @@ metrics! {
         "Rollout chunks accepted, by transport (grpc, shm, inproc).";
     /// Label: reason.
     ROLLOUTS_REJECTED = "fuzzynav_rollouts_rejected_total", Counter,
-        "Rollout chunks refused or dropped, by reason (version, malformed, shape, non_finite, flag, episodes, implausible, unknown_actor, future_version, stale, learner_stopped).";
+        "Rollout chunks refused or dropped, by reason (version, malformed, shape, non_finite, flag, episodes, implausible, unknown_actor, another_learner, future_version, stale, learner_stopped).";
     /// Label: transport.
     ACTORS_CONNECTED = "fuzzynav_actors_connected", Gauge,
         "Actors heard from in the last 10 s, by transport.";

@@ -32,7 +32,11 @@ impl Source for Threads<'_> {
 
     fn next(&mut self, timeout: Duration) -> anyhow::Result<Option<RolloutChunk>> {
         match self.end.recv_timeout(timeout) {
-            Some(c) => Ok(self.hub.admit(c, Via::InProcess).ok()),
+            Some(mut c) => {
+                // The threads run this learner's policies and no other.
+                c.learner_session = self.hub.session();
+                Ok(self.hub.admit(c, Via::InProcess).ok())
+            }
             None if self.handles.iter().all(|h| h.is_finished()) => {
                 anyhow::bail!("every actor has stopped")
             }
