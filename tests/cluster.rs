@@ -571,8 +571,9 @@ async fn hostile_streams(
 }
 
 /// Hostile clients against a training learner over its real socket: 300 upload streams that
-/// each send the first 256 KiB of a chunk announced as 16 MiB and stall (those past the
-/// learner's bound refused), 100 policy subscriptions never read, a registration flood and
+/// each send the first 256 KiB of a chunk announced just under the run's message bound (1 MiB:
+/// one announced larger is refused at its length prefix) and stall (those past the
+/// learner's bound on streams refused), 100 policy subscriptions never read, a registration flood and
 /// an oversize name. The learner keeps training — versions advance, losses stay finite,
 /// health says SERVING — and its resident memory grows by less than the bound set from
 /// measurement; once the streams close, training goes on.
@@ -598,7 +599,7 @@ fn hostile_clients_neither_stop_nor_exhaust_a_training_learner() {
         .unwrap();
 
     let mut announced = vec![0u8; 5 + (256 << 10)];
-    announced[1..5].copy_from_slice(&((16u32 << 20) - 1).to_be_bytes());
+    announced[1..5].copy_from_slice(&((1u32 << 20) - 1).to_be_bytes());
     let (uploads, refused_uploads) = runtime.block_on(hostile_streams(
         &addr,
         token,
@@ -639,7 +640,8 @@ fn hostile_clients_neither_stop_nor_exhaust_a_training_learner() {
             );
         }
         let seconds = start.elapsed().as_secs_f64();
-        let oversize = client.register(register("x".repeat(1 << 20))).await;
+        // Under the run's message bound, so that the name check itself answers.
+        let oversize = client.register(register("x".repeat(64 << 10))).await;
         (flood, seconds, oversize)
     });
     let taken = flood.iter().filter(|r| r.is_ok()).count();
@@ -660,7 +662,7 @@ fn hostile_clients_neither_stop_nor_exhaust_a_training_learner() {
     assert_eq!(
         oversize.unwrap_err().code(),
         tonic::Code::InvalidArgument,
-        "a 1 MiB name"
+        "a 64 KiB name"
     );
 
     let version = value(&before, "fuzzynav_policy_version");

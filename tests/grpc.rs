@@ -463,3 +463,38 @@ async fn silent_and_surplus_connections_are_closed_and_a_speaking_client_keeps_i
         .await
         .unwrap();
 }
+
+/// A synchronous run's server decodes no message larger than its chunks need (1 MiB for the
+/// default 16 × 64): a 2 MiB upload fails with `OUT_OF_RANGE` before the hub sees it, while a
+/// chunk of the run's size is decoded (and refused here only because nobody registered).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_synchronous_run_decodes_no_message_larger_than_its_chunks() {
+    let (hub, _chunks) =
+        Hub::with_queue(HubConfig::for_run(&TrainConfig::default(), 4).unwrap(), 4);
+    assert_eq!(hub.config().max_message_bytes(), 1 << 20);
+    let mut client = LearnerClient::connect(serve(hub.clone()).await)
+        .await
+        .unwrap();
+    let mut fits = learner::bench_transport::synthetic_chunk(16, 64);
+    (fits.actor_id, fits.learner_session) = (4, hub.session());
+    let mut acks = client
+        .upload_rollouts(authed(tokio_stream::iter([pb::RolloutChunk::from(fits)])))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        acks.next().await.unwrap().unwrap().reject_reason,
+        "unknown_actor"
+    );
+    let mut huge = learner::bench_transport::synthetic_chunk(16, 64);
+    huge.observations = vec![0.0; (2 << 20) / 4];
+    let answer = client
+        .upload_rollouts(authed(tokio_stream::iter([pb::RolloutChunk::from(huge)])))
+        .await;
+    let err = match answer {
+        Err(e) => e,
+        Ok(resp) => resp.into_inner().next().await.unwrap().unwrap_err(),
+    };
+    assert_eq!(err.code(), tonic::Code::OutOfRange, "{err}");
+    assert_eq!(hub.rejected().values().sum::<u64>(), 1);
+}

@@ -38,7 +38,9 @@ use crate::hub::{HeartbeatError, Hub, RegisterError, RejectReason, Via};
 /// Size of one `PolicyChunk` piece (bytes): well under gRPC's 4 MiB default message limit.
 pub const POLICY_PIECE_BYTES: usize = 1 << 20;
 
-/// Largest message the server decodes (bytes); bigger ones fail with `OUT_OF_RANGE`.
+/// Largest message the server decodes (bytes), in runs whose chunks may have any size;
+/// bigger ones fail with `OUT_OF_RANGE`. A synchronous run decodes less
+/// ([`crate::hub::HubConfig::max_message_bytes`]).
 pub const MAX_MESSAGE_BYTES: usize = 16 << 20;
 
 /// Upload streams served at once; more are refused with `RESOURCE_EXHAUSTED`. Each holds at
@@ -144,10 +146,14 @@ impl LearnerService {
         }
     }
 
-    /// The tonic server of this service with fuzzynav's message limits.
+    /// The tonic server of this service with fuzzynav's message limits: a message the
+    /// server decodes is at most what the run's chunks need
+    /// ([`crate::hub::HubConfig::max_message_bytes`]), so an upload stream stalled half-way
+    /// through one holds no more.
     pub fn into_server(self) -> pb::learner_server::LearnerServer<Self> {
+        let decode = self.hub.config().max_message_bytes();
         pb::learner_server::LearnerServer::new(self)
-            .max_decoding_message_size(MAX_MESSAGE_BYTES)
+            .max_decoding_message_size(decode)
             .max_encoding_message_size(MAX_MESSAGE_BYTES)
     }
 }

@@ -233,7 +233,26 @@ pub struct HubConfig {
     pub synchronous_chunk: Option<u64>,
 }
 
+/// An upper bound on one transition's share of an encoded chunk (bytes): its observation,
+/// action, log-probability, reward and flags (62), a truncation's index and final
+/// observation (48), the last observation of its environment (44) and an episode report
+/// (≤ 80), with protobuf's tags — about 260, doubled.
+pub const BYTES_PER_TRANSITION: usize = 512;
+
 impl HubConfig {
+    /// The largest rollout message this run needs (bytes), which is what an upload stream
+    /// stalled half-way through a message can hold: in a synchronous run, whose chunks all
+    /// hold `synchronous_chunk` transitions, [`BYTES_PER_TRANSITION`] each (at least 1 MiB);
+    /// otherwise, where actors may send chunks of any size, [`crate::grpc::MAX_MESSAGE_BYTES`].
+    pub fn max_message_bytes(&self) -> usize {
+        let max = crate::grpc::MAX_MESSAGE_BYTES;
+        self.synchronous_chunk.map_or(max, |t| {
+            (t as usize)
+                .saturating_mul(BYTES_PER_TRANSITION)
+                .clamp(1 << 20, max)
+        })
+    }
+
     /// The hub of a training run of `cfg`.
     pub fn for_run(cfg: &crate::TrainConfig, first_remote_id: u32) -> anyhow::Result<Self> {
         Ok(Self {
@@ -376,6 +395,11 @@ impl Hub {
             shm_namespace: Mutex::default(),
             session: random_session(),
         }
+    }
+
+    /// The run's limits and settings.
+    pub fn config(&self) -> &HubConfig {
+        &self.cfg
     }
 
     /// This learner's session (`RegisterResponse.learner_session`): random per hub, so a
@@ -960,5 +984,50 @@ mod tests {
         let req = register_request("last");
         assert_eq!(hub.register(req.clone()).unwrap().actor_id, u32::MAX);
         assert!(matches!(hub.register(req), Err(RegisterError::Busy(_))));
+    }
+
+    #[test]
+    fn a_synchronous_run_decodes_what_its_largest_chunk_needs_and_no_more() {
+        use prost::Message;
+        let sync = |envs: usize, horizon: usize| {
+            let cfg = crate::TrainConfig {
+                envs_per_actor: envs,
+                horizon,
+                ..crate::TrainConfig::default()
+            };
+            HubConfig::for_run(&cfg, 1).unwrap().max_message_bytes()
+        };
+        assert_eq!(sync(16, 64), 1 << 20);
+        assert_eq!(sync(64, 512), crate::grpc::MAX_MESSAGE_BYTES);
+        let lagging = crate::TrainConfig {
+            max_policy_lag: 2,
+            ..crate::TrainConfig::default()
+        };
+        let cfg = HubConfig::for_run(&lagging, 1).unwrap();
+        assert_eq!(cfg.max_message_bytes(), crate::grpc::MAX_MESSAGE_BYTES);
+        // The bound holds for the worst chunk: every step a timeout with its report and a
+        // crash cause of the longest kind, all values at full width.
+        let (n, h) = (16, 64);
+        let mut c = crate::bench_transport::synthetic_chunk(n, h);
+        c.truncated = vec![1; n * h];
+        c.truncation_index = (0..(n * h) as u32).collect();
+        c.truncation_observations = c.observations.clone();
+        c.episodes = (0..n * h)
+            .map(|_| EpisodeReport {
+                env: 4,
+                outcome: EpisodeOutcome::Crashed,
+                crash_cause: Some("x".repeat(proto::MAX_CRASH_CAUSE)),
+                episode_return: -1234.567,
+                length: 512,
+                arrival_time: Some(65.536),
+                distance_travelled: 12.345,
+            })
+            .collect();
+        c.sequence = u64::MAX;
+        c.policy_version = u64::MAX;
+        c.learner_session = u64::MAX;
+        c.actor_id = u32::MAX;
+        let bytes = pb::RolloutChunk::from(c).encoded_len();
+        assert!(bytes <= n * h * BYTES_PER_TRANSITION, "{bytes} bytes");
     }
 }
