@@ -74,13 +74,15 @@ fn env4_hub() -> (Arc<Hub>, tokio::sync::mpsc::Receiver<RolloutChunk>) {
 const STATE: [f32; 11] = [1.0, -0.5, 1.118, -0.46, 0.3, 0.1, 0.05, 0.5, 0.5, 0.4, 0.5];
 
 /// A valid chunk of `actor_id`, collected with policy `policy_version` of the learner
-/// process whose `RegisterResponse.learner_session` is `session`.
+/// process whose `RegisterResponse.learner_session` is `session`; each one the next of the
+/// test's sequence, as an actor numbers its chunks.
 fn chunk(actor_id: u32, policy_version: u64, session: u64) -> pb::RolloutChunk {
+    static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
     let (n, h, d) = (2usize, 2usize, 11usize);
     pb::RolloutChunk::from(RolloutChunk {
         format_version: FORMAT_VERSION,
         actor_id,
-        sequence: 0,
+        sequence: NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed),
         policy_version,
         learner_session: session,
         num_envs: n as u32,
@@ -497,4 +499,160 @@ async fn a_synchronous_run_decodes_no_message_larger_than_its_chunks() {
     };
     assert_eq!(err.code(), tonic::Code::OutOfRange, "{err}");
     assert_eq!(hub.rejected().values().sum::<u64>(), 1);
+}
+
+/// A TCP proxy between an actor and a learner that can drop what the actor sends (`hold`)
+/// and break every connection it carries (`cut`): a partition, made on one host.
+struct Proxy {
+    addr: std::net::SocketAddr,
+    hold: Arc<std::sync::atomic::AtomicBool>,
+    /// Bytes dropped while holding.
+    dropped: Arc<std::sync::atomic::AtomicUsize>,
+    cuts: tokio::sync::watch::Sender<u64>,
+}
+
+impl Proxy {
+    fn start(rt: &tokio::runtime::Runtime, to: std::net::SocketAddr) -> Self {
+        use tokio::io::{AsyncReadExt, AsyncWriteExt};
+        let listener = rt
+            .block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))
+            .unwrap();
+        let addr = listener.local_addr().unwrap();
+        let hold = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let dropped = Arc::new(std::sync::atomic::AtomicUsize::new(0));
+        let (cuts, _) = tokio::sync::watch::channel(0u64);
+        let (held, lost, cut) = (hold.clone(), dropped.clone(), cuts.clone());
+        rt.spawn(async move {
+            while let Ok((actor, _)) = listener.accept().await {
+                let Ok(learner) = tokio::net::TcpStream::connect(to).await else {
+                    continue;
+                };
+                let mut cut = cut.subscribe();
+                let (held, lost) = (held.clone(), lost.clone());
+                tokio::spawn(async move {
+                    let (mut ar, mut aw) = actor.into_split();
+                    let (mut lr, mut lw) = learner.into_split();
+                    let up = async {
+                        let mut buf = vec![0; 64 << 10];
+                        while let Ok(n @ 1..) = ar.read(&mut buf).await {
+                            if held.load(std::sync::atomic::Ordering::Relaxed) {
+                                lost.fetch_add(n, std::sync::atomic::Ordering::Relaxed);
+                            } else if lw.write_all(&buf[..n]).await.is_err() {
+                                break;
+                            }
+                        }
+                    };
+                    let down = async {
+                        let mut buf = vec![0; 64 << 10];
+                        while let Ok(n @ 1..) = lr.read(&mut buf).await {
+                            if aw.write_all(&buf[..n]).await.is_err() {
+                                break;
+                            }
+                        }
+                    };
+                    // Both directions end, and both sockets close, at the first cut.
+                    tokio::select! {
+                        _ = up => {}
+                        _ = down => {}
+                        _ = cut.changed() => {}
+                    }
+                });
+            }
+        });
+        Self {
+            addr,
+            hold,
+            dropped,
+            cuts,
+        }
+    }
+
+    /// Breaks every connection open now; new ones are carried again.
+    fn cut(&self) {
+        self.cuts.send_modify(|n| *n += 1);
+    }
+}
+
+/// A broken connection loses neither a chunk nor its count: a chunk whose ack was lost is
+/// sent again and refused as `duplicate` (it had arrived), and a chunk lost on the way is
+/// sent again and arrives. The real actor transport and learner service, a proxy between
+/// them cutting the connection.
+#[test]
+fn chunks_a_broken_connection_lost_are_sent_again_and_taken_once() {
+    use actor::{GrpcTransport, RemoteConfig, Transport};
+    use std::time::Duration;
+    let cfg = TrainConfig {
+        env: 4,
+        max_policy_lag: 1,
+        ..TrainConfig::default()
+    };
+    // A trainer queue of one: the learner holds the second chunk, unacknowledged, until the
+    // first is taken.
+    let (hub, mut trainer_end) = Hub::with_queue(HubConfig::for_run(&cfg, 4).unwrap(), 1);
+    hub.publish(PolicyUpdate {
+        version: 3,
+        blob: Arc::new(vec![7; 64]),
+    });
+    let (_learner, addr) = learner_process(hub.clone(), "127.0.0.1:0".parse().unwrap());
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let proxy = Proxy::start(&rt, addr);
+    let mut remote =
+        RemoteConfig::new(format!("http://{}", proxy.addr), register("a").env.unwrap());
+    remote.token = Some(TOKEN.into());
+    remote.initial_backoff = Duration::from_millis(50);
+    let stopped = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let mut transport = GrpcTransport::connect(remote, stopped.clone()).unwrap();
+    transport.wait_policy(None).unwrap();
+    let chunk = || RolloutChunk::try_from(chunk(0, 3, 0)).unwrap();
+    let sequence_of = |c: RolloutChunk| c.sequence;
+
+    // The ack lost: the second chunk waits in the learner for the queue when the link breaks.
+    let (first, second) = (chunk(), chunk());
+    let (first_seq, second_seq) = (first.sequence, second.sequence);
+    transport.send(first).unwrap();
+    transport.send(second).unwrap();
+    wait_until("the first chunk queued", || hub.accepted() == 1);
+    wait_until("the second chunk in the learner's hands", || {
+        hub.actors()
+            .values()
+            .any(|a| a.last_sequence == Some(second_seq))
+    });
+    proxy.cut();
+    assert_eq!(sequence_of(trainer_end.blocking_recv().unwrap()), first_seq);
+    assert_eq!(
+        sequence_of(trainer_end.blocking_recv().unwrap()),
+        second_seq
+    );
+    // Refused each time it comes again (a reconnect can race another and send it twice).
+    wait_until("the resent second chunk refused", || {
+        hub.rejected().contains_key(&RejectReason::Duplicate)
+    });
+    assert_eq!(hub.accepted(), 2);
+
+    // The chunk lost: what the actor sends never reaches the learner until the link breaks.
+    proxy.hold.store(true, std::sync::atomic::Ordering::Relaxed);
+    // Large enough (≈ 20 kB) to tell from heartbeats among the dropped bytes.
+    let mut third = learner::bench_transport::synthetic_chunk(4, 64);
+    (third.sequence, third.policy_version) = (second_seq + 1, 3);
+    let third_seq = third.sequence;
+    transport.send(third).unwrap();
+    wait_until("the third chunk dropped on the way", || {
+        proxy.dropped.load(std::sync::atomic::Ordering::Relaxed) > 16 << 10
+    });
+    assert!(trainer_end.try_recv().is_err());
+    proxy
+        .hold
+        .store(false, std::sync::atomic::Ordering::Relaxed);
+    proxy.cut();
+    let resent = rt.block_on(async {
+        tokio::time::timeout(Duration::from_secs(20), trainer_end.recv()).await
+    });
+    assert_eq!(resent.unwrap().map(sequence_of), Some(third_seq));
+    // Counted once it is queued: just after the trainer's end could take it.
+    wait_until("the resent third chunk counted", || hub.accepted() == 3);
+    assert_eq!(
+        hub.rejected().keys().collect::<Vec<_>>(),
+        [&RejectReason::Duplicate]
+    );
+    stopped.store(true, std::sync::atomic::Ordering::Relaxed);
 }

@@ -10,6 +10,7 @@
 //! While it is down, sends wait: the actor stops stepping instead of simulating with a
 //! policy nobody will train on.
 
+use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::Duration;
@@ -125,6 +126,11 @@ pub struct PolicySource {
 /// A chunk on its way to the rollout stream, with the learner process whose policy
 /// collected it (none: not known).
 type Queued = (Option<u64>, pb::RolloutChunk);
+
+/// Chunks on the rollout stream whose acks have not come back, at most: each is kept until
+/// its ack arrives and sent again over the next connection when this one breaks first (the
+/// learner refuses, as `duplicate`, one that had arrived).
+const MAX_UNACKED: usize = 8;
 
 /// What the actor loop hands a session for its heartbeats.
 #[derive(Debug, Default)]
@@ -328,6 +334,7 @@ async fn session_loop(
     counters: Arc<RemoteCounters>,
 ) {
     let mut previous_id = None;
+    let mut unacked = VecDeque::new();
     let mut backoff = cfg.initial_backoff;
     // Jitter exists to spread actors apart, so its seed differs per process and start.
     let nanos = std::time::SystemTime::now()
@@ -336,7 +343,7 @@ async fn session_loop(
     let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(nanos ^ u64::from(std::process::id()) << 32);
     loop {
         let result = tokio::select! {
-            r = session(&cfg, &shared, &mut chunks, &mut previous_id, &counters) => r,
+            r = session(&cfg, &shared, &mut chunks, &mut unacked, &mut previous_id, &counters) => r,
             _ = stop.wait_for(|s| *s) => Err(SessionError::Stopped),
         };
         let registered = shared.0.lock().expect("remote").registration.is_some();
@@ -383,6 +390,7 @@ async fn session(
     cfg: &RemoteConfig,
     shared: &Shared,
     chunks: &mut mpsc::Receiver<Queued>,
+    unacked: &mut VecDeque<Queued>,
     previous_id: &mut Option<u32>,
     counters: &RemoteCounters,
 ) -> Result<(), SessionError> {
@@ -461,7 +469,7 @@ async fn session(
         if !cfg.upload {
             return std::future::pending().await;
         }
-        upload(client.clone(), chunks, actor_id, learner_session).await
+        upload(client.clone(), chunks, unacked, actor_id, learner_session).await
     };
     let heartbeats = async {
         let mut tick = tokio::time::interval(HEARTBEAT_EVERY);
@@ -584,6 +592,7 @@ async fn subscribe(
 async fn upload(
     mut client: Client,
     chunks: &mut mpsc::Receiver<Queued>,
+    unacked: &mut VecDeque<Queued>,
     actor_id: u32,
     learner_session: u64,
 ) -> Result<(), SessionError> {
@@ -592,19 +601,23 @@ async fn upload(
         .upload_rollouts(ReceiverStream::new(rx))
         .await?
         .into_inner();
+    // What the last connection sent without hearing back goes first, in order.
+    let resend: Vec<Queued> = unacked.drain(..).collect();
+    for queued in resend {
+        if let Some(chunk) = stamp(queued, unacked, actor_id, learner_session) {
+            metrics::counter!(proto::metrics::ACTOR_CHUNKS_RESENT).increment(1);
+            if tx.send(chunk).await.is_err() {
+                return Err(SessionError::Protocol("the rollout stream closed".into()));
+            }
+        }
+    }
     loop {
         tokio::select! {
-            chunk = chunks.recv() => {
-                let Some((collected_for, mut chunk)) = chunk else { return Ok(()) };
-                if collected_for.is_some_and(|l| l != learner_session) {
-                    // Queued for a learner process that is gone: here its version would
-                    // alias one of this learner's own policies.
-                    metrics::counter!(proto::metrics::ACTOR_CHUNKS_REJECTED, "reason" => "another_learner").increment(1);
-                    debug!(version = chunk.policy_version, "chunk of another learner's policy dropped");
-                    continue;
-                }
-                chunk.actor_id = actor_id;
-                if tx.send(chunk).await.is_err() {
+            queued = chunks.recv(), if unacked.len() < MAX_UNACKED => {
+                let Some(queued) = queued else { return Ok(()) };
+                if let Some(chunk) = stamp(queued, unacked, actor_id, learner_session)
+                    && tx.send(chunk).await.is_err()
+                {
                     return Err(SessionError::Protocol("the rollout stream closed".into()));
                 }
             }
@@ -612,6 +625,8 @@ async fn upload(
                 let Some(ack) = ack? else {
                     return Err(SessionError::Protocol("the learner ended the rollout stream".into()));
                 };
+                // Acks come in the order the chunks went out.
+                unacked.pop_front();
                 if !ack.accepted {
                     metrics::counter!(proto::metrics::ACTOR_CHUNKS_REJECTED, "reason" => ack.reject_reason.clone()).increment(1);
                     debug!(sequence = ack.sequence, reason = %ack.reject_reason, "chunk refused");
@@ -619,4 +634,27 @@ async fn upload(
             }
         }
     }
+}
+
+/// The chunk to send for `queued` under this session — its actor id written in, a copy kept
+/// in `unacked` until its ack — or none when it was collected with the policy of a learner
+/// process that is gone: there its version would alias one of this learner's own policies.
+fn stamp(
+    (collected_for, mut chunk): Queued,
+    unacked: &mut VecDeque<Queued>,
+    actor_id: u32,
+    learner_session: u64,
+) -> Option<pb::RolloutChunk> {
+    if collected_for.is_some_and(|l| l != learner_session) {
+        metrics::counter!(proto::metrics::ACTOR_CHUNKS_REJECTED, "reason" => "another_learner")
+            .increment(1);
+        debug!(
+            version = chunk.policy_version,
+            "chunk of another learner's policy dropped"
+        );
+        return None;
+    }
+    chunk.actor_id = actor_id;
+    unacked.push_back((collected_for, chunk.clone()));
+    Some(chunk)
 }

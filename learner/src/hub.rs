@@ -95,6 +95,9 @@ pub enum RejectReason {
     /// From an actor that is not registered (or was forgotten).
     #[error("from an unregistered actor")]
     UnknownActor,
+    /// A chunk this actor already sent (resent after a broken connection lost its ack).
+    #[error("a chunk already taken")]
+    Duplicate,
     /// Collected with a policy of another learner process (its `learner_session`): after a
     /// restart the same version names another policy.
     #[error("collected with another learner process's policy")]
@@ -112,7 +115,7 @@ pub enum RejectReason {
 
 impl RejectReason {
     /// Every reason, in label order of the rejects counter.
-    pub const ALL: [RejectReason; 12] = [
+    pub const ALL: [RejectReason; 13] = [
         RejectReason::Version,
         RejectReason::Malformed,
         RejectReason::Shape,
@@ -121,6 +124,7 @@ impl RejectReason {
         RejectReason::Episodes,
         RejectReason::Implausible,
         RejectReason::UnknownActor,
+        RejectReason::Duplicate,
         RejectReason::AnotherLearner,
         RejectReason::FutureVersion,
         RejectReason::Stale,
@@ -138,6 +142,7 @@ impl RejectReason {
             RejectReason::Episodes => "episodes",
             RejectReason::Implausible => "implausible",
             RejectReason::UnknownActor => "unknown_actor",
+            RejectReason::Duplicate => "duplicate",
             RejectReason::AnotherLearner => "another_learner",
             RejectReason::FutureVersion => "future_version",
             RejectReason::Stale => "stale",
@@ -279,6 +284,9 @@ pub struct ActorEntry {
     pub last_seen: Instant,
     /// Policy version it last reported.
     pub policy_version: u64,
+    /// Sequence number of the last chunk taken from it: an actor resends the chunks whose
+    /// acks a broken connection lost, and one that did arrive must not be trained on twice.
+    pub last_sequence: Option<u64>,
 }
 
 /// Why an actor could not register.
@@ -481,6 +489,7 @@ impl Hub {
                 via: Via::InProcess,
                 last_seen: Instant::now(),
                 policy_version: 0,
+                last_sequence: None,
             },
         );
     }
@@ -558,6 +567,8 @@ impl Hub {
                 id
             }
         };
+        // The same actor again (a reconnect): the chunks it resends are known by sequence.
+        let last_sequence = s.actors.get(&id).and_then(|a| a.last_sequence);
         s.actors.insert(
             id,
             ActorEntry {
@@ -566,6 +577,7 @@ impl Hub {
                 via,
                 last_seen: Instant::now(),
                 policy_version: 0,
+                last_sequence,
             },
         );
         drop(s);
@@ -683,6 +695,13 @@ impl Hub {
                 .ok_or(RejectReason::UnknownActor)?;
             actor.last_seen = Instant::now();
             actor.policy_version = chunk.policy_version;
+            if actor
+                .last_sequence
+                .is_some_and(|last| chunk.sequence <= last)
+            {
+                return Err(RejectReason::Duplicate);
+            }
+            actor.last_sequence = Some(chunk.sequence);
         }
         let version = self.policy_version();
         if chunk.policy_version > version {
@@ -739,8 +758,9 @@ mod tests {
     }
 
     /// Two environments, two steps, a timeout in the second step of env 0, collected with
-    /// `hub`'s policy `policy_version`.
+    /// `hub`'s policy `policy_version`; each one the next of its actor's sequence.
     fn chunk(hub: &Hub, policy_version: u64) -> RolloutChunk {
+        static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
         let state = [1.0, -0.5, 1.118, -0.46, 0.3, 0.1, 0.05, 0.5, 0.5, 0.4, 0.5];
         let (n, h) = (2usize, 2usize);
         let mut truncated = vec![0; n * h];
@@ -748,7 +768,7 @@ mod tests {
         RolloutChunk {
             format_version: FORMAT_VERSION,
             actor_id: 1,
-            sequence: 0,
+            sequence: NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed),
             policy_version,
             learner_session: hub.session(),
             num_envs: n as u32,
@@ -779,8 +799,15 @@ mod tests {
     #[test]
     fn a_good_chunk_is_admitted_and_counted_once() {
         let hub = hub(0);
-        hub.admit(chunk(&hub, 5), Via::InProcess).unwrap();
+        let c = chunk(&hub, 5);
+        hub.admit(c.clone(), Via::InProcess).unwrap();
         assert_eq!((hub.accepted(), hub.rejected().len()), (1, 0));
+        // Sent again (its ack lost to a broken connection): not taken twice.
+        assert_eq!(
+            hub.admit(c, Via::Grpc).unwrap_err(),
+            RejectReason::Duplicate
+        );
+        assert_eq!(hub.accepted(), 1);
     }
 
     #[test]

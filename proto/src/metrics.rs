@@ -64,7 +64,7 @@ metrics! {
         "Rollout chunks accepted, by transport (grpc, shm, inproc).";
     /// Label: reason.
     ROLLOUTS_REJECTED = "fuzzynav_rollouts_rejected_total", Counter,
-        "Rollout chunks refused or dropped, by reason (version, malformed, shape, non_finite, flag, episodes, implausible, unknown_actor, another_learner, future_version, stale, learner_stopped).";
+        "Rollout chunks refused or dropped, by reason (version, malformed, shape, non_finite, flag, episodes, implausible, unknown_actor, duplicate, another_learner, future_version, stale, learner_stopped).";
     /// Label: transport.
     ACTORS_CONNECTED = "fuzzynav_actors_connected", Gauge,
         "Actors heard from in the last 10 s, by transport.";
@@ -126,6 +126,8 @@ metrics! {
     /// Label: reason.
     ACTOR_CHUNKS_REJECTED = "fuzzynav_actor_chunks_rejected_total", Counter,
         "Chunks the learner refused, by reason (another_learner: dropped by the actor, queued for a learner process that is gone).";
+    ACTOR_CHUNKS_RESENT = "fuzzynav_actor_chunks_resent_total", Counter,
+        "Chunks sent again after a broken connection lost them or their acks.";
 }
 
 /// Registers the HELP text of every metric with the installed recorder.
