@@ -163,9 +163,11 @@ impl AsyncRead for Guarded {
         let before = buf.filled().len();
         match Pin::new(&mut self.tcp).poll_read(cx, buf) {
             Poll::Ready(Ok(())) => {
-                self.heard += buf.filled().len() - before;
-                if self.heard >= GREETING_BYTES {
-                    self.greeting = None;
+                if self.greeting.is_some() {
+                    self.heard += buf.filled().len() - before;
+                    if self.heard >= GREETING_BYTES {
+                        self.greeting = None;
+                    }
                 }
                 Poll::Ready(Ok(()))
             }
