@@ -350,18 +350,21 @@ fn bad_flags_and_configs_are_refused() {
         String::from_utf8_lossy(&o.stderr)
     );
     assert!(!run.exists(), "a refused run leaves nothing behind");
-    // A GPU this build cannot drive is refused before anything starts.
-    let o = learner(&[
-        "--device",
-        "cuda",
-        "train",
-        "--run-dir",
-        run.to_str().unwrap(),
-    ]);
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success());
-    assert!(err.contains("--features cuda"), "{err}");
-    assert!(!run.exists(), "a refused run leaves nothing behind");
+    // A backend this build does not have is refused before anything starts, naming the
+    // feature that builds it.
+    for device in ["cuda", "blas"] {
+        let o = learner(&[
+            "--device",
+            device,
+            "train",
+            "--run-dir",
+            run.to_str().unwrap(),
+        ]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success());
+        assert!(err.contains(&format!("--features {device}")), "{err}");
+        assert!(!run.exists(), "a refused run leaves nothing behind");
+    }
 }
 
 #[test]

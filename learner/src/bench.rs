@@ -15,6 +15,12 @@
 //! cannot avoid with none of its per-minibatch costs. Each epoch passes every env step
 //! through both networks once, so the bound on env-steps/s is that rate over the epochs, and
 //! the loop's share of it judges a change on one machine without trusting absolute figures.
+//!
+//! And the update's arithmetic rate: its FLOPs (≈ 6 per parameter per row per epoch: 2 in
+//! the forward pass, 4 in the backward) over its seconds, beside a plain matrix product of
+//! the widest layer's shape at the minibatch's rows on the same backend — how far the update
+//! is from what the backend's matrix product can do (the wide `paper` preset is all matrix
+//! products).
 
 use serde::Serialize;
 use std::sync::Arc;
@@ -104,6 +110,18 @@ pub struct ThroughputReport {
     pub bound_env_steps_per_second: f64,
     /// The loop's (else the breakdown run's) env-steps/s over the bound.
     pub share_of_bound: f64,
+    /// Rows per minibatch.
+    pub minibatch_rows: usize,
+    /// The update's arithmetic per env step: 6 FLOPs per parameter per row per epoch.
+    pub update_flops_per_env_step: f64,
+    /// The update's FLOPs over its seconds in the breakdown run, in GFLOP/s.
+    pub update_gflops: f64,
+    /// The widest hidden layer, w.
+    pub matmul_width: usize,
+    /// A plain matrix product `[minibatch_rows, w] × [w, w]` on the same backend, in GFLOP/s.
+    pub matmul_gflops: f64,
+    /// `update_gflops / matmul_gflops`.
+    pub update_share_of_matmul: f64,
 }
 
 /// Rows per pass of the bound: large enough that per-operation overhead is small.
@@ -135,6 +153,40 @@ pub fn network_throughput(cfg: &TrainConfig, batch: usize, seconds: f64) -> anyh
         passes += 1;
     }
     Ok((batch * passes) as f64 / start.elapsed().as_secs_f64())
+}
+
+/// GFLOP/s of a plain `[rows, width] × [width, width]` matrix product on the training
+/// backend (no autodiff), for at least `seconds`.
+pub fn matmul_gflops(rows: usize, width: usize, seconds: f64) -> f64 {
+    let device = Device::default();
+    let mut rng = Pcg64Mcg::seed_from_u64(rows as u64 ^ width as u64);
+    let mut random =
+        |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-1.0..1.0)).collect() };
+    let a = Tensor::<2>::from_data(
+        TensorData::new(random(rows * width), [rows, width]),
+        &device,
+    );
+    let b = Tensor::<2>::from_data(
+        TensorData::new(random(width * width), [width, width]),
+        &device,
+    );
+    // Reading one element waits for the product on a backend that queues work.
+    let product = || {
+        std::hint::black_box(
+            a.clone()
+                .matmul(b.clone())
+                .slice([0..1, 0..1])
+                .into_scalar::<f32>(),
+        )
+    };
+    product();
+    let start = Instant::now();
+    let mut products = 0usize;
+    while products < 3 || start.elapsed().as_secs_f64() < seconds {
+        product();
+        products += 1;
+    }
+    2.0 * (rows * width * width * products) as f64 / start.elapsed().as_secs_f64() / 1e9
 }
 
 /// Measures `updates` updates of `cfg` (one actor), then, when `whole_loop`, the same number
@@ -202,17 +254,24 @@ pub fn throughput(
     let network_rows_per_second = network_throughput(&cfg, BOUND_BATCH, 2.0)?;
     let bound = network_rows_per_second / cfg.ppo.epochs.max(1) as f64;
     let achieved = loop_rate.unwrap_or(steps / wall);
+    let parameters = flat_parameters(&trainer.model()).len();
+    let batch = cfg.envs_per_actor * cfg.horizon;
+    let minibatch_rows = batch / cfg.ppo.minibatches.max(1);
+    let update_flops_per_env_step = 6.0 * parameters as f64 * cfg.ppo.epochs as f64;
+    let update_gflops = update_flops_per_env_step * steps / seconds.update / 1e9;
+    let width = cfg.validate()?.hidden.into_iter().max().unwrap_or(1);
+    let matmul_gflops = matmul_gflops(minibatch_rows, width, 2.0);
     Ok(ThroughputReport {
         device: format!("{:?}", Device::default()),
         preset: cfg.preset.clone(),
-        parameters: flat_parameters(&trainer.model()).len(),
+        parameters,
         env: cfg.env,
         envs: cfg.envs_per_actor,
         horizon: cfg.horizon,
         epochs: cfg.ppo.epochs,
         minibatches: cfg.ppo.minibatches,
         updates,
-        batch: cfg.envs_per_actor * cfg.horizon,
+        batch,
         breakdown_env_steps_per_second: steps / wall,
         share: seconds.scaled(1.0 / total),
         micros_per_env_step: seconds.scaled(1e6 / steps),
@@ -221,6 +280,12 @@ pub fn throughput(
         network_rows_per_second,
         bound_env_steps_per_second: bound,
         share_of_bound: achieved / bound,
+        minibatch_rows,
+        update_flops_per_env_step,
+        update_gflops,
+        matmul_width: width,
+        matmul_gflops,
+        update_share_of_matmul: update_gflops / matmul_gflops,
     })
 }
 
@@ -267,5 +332,10 @@ mod tests {
         assert_eq!(r.bound_env_steps_per_second, r.network_rows_per_second);
         let share = r.loop_env_steps_per_second.unwrap() / r.bound_env_steps_per_second;
         assert!((r.share_of_bound - share).abs() < 1e-12);
+        assert_eq!((r.minibatch_rows, r.matmul_width), (8, 8));
+        // One epoch: 6 FLOPs per parameter per row.
+        assert_eq!(r.update_flops_per_env_step, 6.0 * r.parameters as f64);
+        assert!(r.update_gflops > 0.0 && r.matmul_gflops > 0.0);
+        assert!((r.update_share_of_matmul - r.update_gflops / r.matmul_gflops).abs() < 1e-12);
     }
 }

@@ -23,8 +23,10 @@ use sim_core::{
 #[derive(Parser)]
 #[command(name = "learner", version, about)]
 struct Cli {
-    /// Where the networks run: `cpu` (burn's flex backend), `cuda` (an NVIDIA GPU; a build
-    /// with `--features cuda`) or `wgpu` (a GPU through Vulkan/Metal; `--features wgpu`).
+    /// Where the networks run: `cpu` (burn's flex backend), `blas` (burn's ndarray backend
+    /// with OpenBLAS's matrix products, for wide networks on a CPU; `--features blas`),
+    /// `cuda` (an NVIDIA GPU; `--features cuda`) or `wgpu` (a GPU through Vulkan/Metal;
+    /// `--features wgpu`).
     /// Actor processes the learner starts infer on the CPU.
     #[arg(long, global = true, value_enum, default_value_t = Backend::Cpu)]
     device: Backend,
@@ -36,6 +38,7 @@ struct Cli {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 enum Backend {
     Cpu,
+    Blas,
     Cuda,
     Wgpu,
 }
@@ -43,15 +46,17 @@ enum Backend {
 impl Backend {
     /// The `BURN_DEVICE` value that makes burn's `Device::default()` this backend.
     fn burn_device(self) -> Result<&'static str> {
-        let (name, built) = match self {
+        // (burn's name, this crate's feature, whether it is built)
+        let (name, feature, built) = match self {
             Backend::Cpu => return Ok("flex"),
-            Backend::Cuda => ("cuda", cfg!(feature = "cuda")),
-            Backend::Wgpu => ("wgpu", cfg!(feature = "wgpu")),
+            Backend::Blas => ("ndarray", "blas", cfg!(feature = "blas")),
+            Backend::Cuda => ("cuda", "cuda", cfg!(feature = "cuda")),
+            Backend::Wgpu => ("wgpu", "wgpu", cfg!(feature = "wgpu")),
         };
         anyhow::ensure!(
             built,
-            "--device {name}: this learner was built without it; build it with \
-             `cargo build --release -p learner --features {name}`"
+            "--device {feature}: this learner was built without it; build it with \
+             `cargo build --release -p learner --features {feature}`"
         );
         Ok(name)
     }
@@ -135,6 +140,9 @@ struct BenchArgs {
     /// Steps per environment per update.
     #[arg(long, default_value_t = 128)]
     horizon: usize,
+    /// Minibatches per epoch (default: the training default).
+    #[arg(long)]
+    minibatches: Option<usize>,
     /// Updates to time.
     #[arg(long, default_value_t = 10)]
     updates: usize,
@@ -698,13 +706,16 @@ fn eval(args: EvalArgs) -> Result<()> {
 }
 
 fn bench(args: BenchArgs) -> Result<()> {
-    let cfg = TrainConfig {
+    let mut cfg = TrainConfig {
         env: args.env,
         preset: args.preset,
         envs_per_actor: args.envs_per_actor,
         horizon: args.horizon,
         ..TrainConfig::default()
     };
+    if let Some(m) = args.minibatches {
+        cfg.ppo.minibatches = m;
+    }
     let r = crate::bench::throughput(&cfg, args.updates, !args.no_loop)?;
     if args.json {
         println!("{}", serde_json::to_string(&r)?);
@@ -747,6 +758,15 @@ fn bench(args: BenchArgs) -> Result<()> {
             "the breakdown run"
         },
         100.0 * r.share_of_bound
+    );
+    println!(
+        "  update: {:.1} GFLOP/s (6 FLOPs per parameter per row per epoch); a plain \
+         [{} × {w}] × [{w} × {w}] matrix product on the same backend: {:.1} GFLOP/s ({:.0} %)",
+        r.update_gflops,
+        r.minibatch_rows,
+        r.matmul_gflops,
+        100.0 * r.update_share_of_matmul,
+        w = r.matmul_width
     );
     Ok(())
 }
