@@ -145,14 +145,20 @@ pub fn network_throughput(cfg: &TrainConfig, batch: usize, seconds: f64) -> anyh
         // Reading the loss waits for the pass on a backend that queues work.
         std::hint::black_box((loss.into_scalar::<f32>(), grads.len()));
     };
-    pass();
+    Ok(batch as f64 * per_second(seconds, pass))
+}
+
+/// Runs `once` a first time unmeasured (warm-up), then at least three times and for at
+/// least `seconds`; returns the runs per second.
+fn per_second(seconds: f64, mut once: impl FnMut()) -> f64 {
+    once();
     let start = Instant::now();
-    let mut passes = 0usize;
-    while passes < 3 || start.elapsed().as_secs_f64() < seconds {
-        pass();
-        passes += 1;
+    let mut runs = 0usize;
+    while runs < 3 || start.elapsed().as_secs_f64() < seconds {
+        once();
+        runs += 1;
     }
-    Ok((batch * passes) as f64 / start.elapsed().as_secs_f64())
+    runs as f64 / start.elapsed().as_secs_f64()
 }
 
 /// GFLOP/s of a plain `[rows, width] × [width, width]` matrix product on the training
@@ -160,33 +166,21 @@ pub fn network_throughput(cfg: &TrainConfig, batch: usize, seconds: f64) -> anyh
 pub fn matmul_gflops(rows: usize, width: usize, seconds: f64) -> f64 {
     let device = Device::default();
     let mut rng = Pcg64Mcg::seed_from_u64(rows as u64 ^ width as u64);
-    let mut random =
-        |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-1.0..1.0)).collect() };
-    let a = Tensor::<2>::from_data(
-        TensorData::new(random(rows * width), [rows, width]),
-        &device,
-    );
-    let b = Tensor::<2>::from_data(
-        TensorData::new(random(width * width), [width, width]),
-        &device,
-    );
+    let mut random = |r: usize, c: usize| {
+        let values: Vec<f32> = (0..r * c).map(|_| rng.random_range(-1.0..1.0)).collect();
+        Tensor::<2>::from_data(TensorData::new(values, [r, c]), &device)
+    };
+    let (a, b) = (random(rows, width), random(width, width));
     // Reading one element waits for the product on a backend that queues work.
     let product = || {
-        std::hint::black_box(
+        std::hint::black_box::<f32>(
             a.clone()
                 .matmul(b.clone())
                 .slice([0..1, 0..1])
                 .into_scalar::<f32>(),
-        )
+        );
     };
-    product();
-    let start = Instant::now();
-    let mut products = 0usize;
-    while products < 3 || start.elapsed().as_secs_f64() < seconds {
-        product();
-        products += 1;
-    }
-    2.0 * (rows * width * width * products) as f64 / start.elapsed().as_secs_f64() / 1e9
+    2.0 * (rows * width * width) as f64 * per_second(seconds, product) / 1e9
 }
 
 /// Measures `updates` updates of `cfg` (one actor), then, when `whole_loop`, the same number
