@@ -303,6 +303,15 @@ fn bench_reports_the_breakdown_as_json() {
         assert!(v["share"][phase].as_f64().is_some(), "{phase}");
     }
     assert!(v["loop_env_steps_per_second"].is_null());
+
+    // Without shape flags the bench times the update a training run performs.
+    let o = learner(&["bench", "--updates", "1", "--no-loop", "--json"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let train = learner::config::TrainConfig::default();
+    assert_eq!(v["envs"], train.envs_per_actor);
+    assert_eq!(v["horizon"], train.horizon);
+    assert_eq!(v["batch"], train.envs_per_actor * train.horizon);
 }
 
 #[test]

@@ -134,12 +134,12 @@ struct BenchArgs {
     /// Environment 1–4.
     #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u8).range(1..=4))]
     env: u8,
-    /// Environments per actor.
-    #[arg(long, default_value_t = 16)]
-    envs_per_actor: usize,
-    /// Steps per environment per update.
-    #[arg(long, default_value_t = 128)]
-    horizon: usize,
+    /// Environments per actor (default: the training default).
+    #[arg(long)]
+    envs_per_actor: Option<usize>,
+    /// Steps per environment per update (default: the training default).
+    #[arg(long)]
+    horizon: Option<usize>,
     /// Minibatches per epoch (default: the training default).
     #[arg(long)]
     minibatches: Option<usize>,
@@ -706,12 +706,14 @@ fn eval(args: EvalArgs) -> Result<()> {
 }
 
 fn bench(args: BenchArgs) -> Result<()> {
+    // The shapes default to training's, so the bench measures the update a run performs.
+    let defaults = TrainConfig::default();
     let mut cfg = TrainConfig {
         env: args.env,
         preset: args.preset,
-        envs_per_actor: args.envs_per_actor,
-        horizon: args.horizon,
-        ..TrainConfig::default()
+        envs_per_actor: args.envs_per_actor.unwrap_or(defaults.envs_per_actor),
+        horizon: args.horizon.unwrap_or(defaults.horizon),
+        ..defaults
     };
     if let Some(m) = args.minibatches {
         cfg.ppo.minibatches = m;
