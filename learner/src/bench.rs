@@ -11,7 +11,7 @@
 //! overlap and the breakdown adds up to the loop's time.
 //!
 //! Beside them, a **bound**: forward and backward passes of the same two networks over one
-//! large batch ([`BOUND_BATCH`] rows) on the same backend, the arithmetic a PPO update
+//! large batch ([`BOUND_BATCH`] rows) on the same engine and backend, the arithmetic a PPO update
 //! cannot avoid with none of its per-minibatch costs. Each epoch passes every env step
 //! through both networks once, so the bound on env-steps/s is that rate over the epochs, and
 //! the loop's share of it judges a change on one machine without trusting absolute figures.
@@ -37,6 +37,8 @@ use policy::{ActorCritic, Device, flat_parameters};
 use sim_core::{ACTION_DIM, EnvKind, RewardModel, STATE_DIM};
 
 use crate::config::TrainConfig;
+use crate::fused::FusedPpo;
+use crate::ppo::Engine;
 use crate::train::Trainer;
 
 /// Seconds per phase, and each phase's share of their sum.
@@ -75,6 +77,8 @@ impl Breakdown {
 pub struct ThroughputReport {
     /// The device the learner's networks ran on (burn's name for it).
     pub device: String,
+    /// The update's engine (`ppo.engine` resolved): `fused` or `burn`.
+    pub engine: String,
     /// Network preset.
     pub preset: String,
     /// Parameters of actor and critic together.
@@ -128,7 +132,8 @@ pub struct ThroughputReport {
 pub const BOUND_BATCH: usize = 2048;
 
 /// Rows per second through a forward and a backward pass of `cfg`'s actor and critic
-/// together, `batch` rows at a time, on the training backend, for at least `seconds`.
+/// together, `batch` rows at a time, on the engine and backend that train, for at least
+/// `seconds`.
 pub fn network_throughput(cfg: &TrainConfig, batch: usize, seconds: f64) -> anyhow::Result<f64> {
     let preset = cfg.validate()?;
     let device = Device::default().autodiff();
@@ -138,6 +143,14 @@ pub fn network_throughput(cfg: &TrainConfig, batch: usize, seconds: f64) -> anyh
     let rows: Vec<f32> = (0..batch * width)
         .map(|_| rng.random_range(-1.0..1.0))
         .collect();
+    if cfg.ppo.engine.resolve() == Engine::Fused {
+        let mut fused = FusedPpo::from_model(&model, &preset, width, ACTION_DIM, None)?;
+        let pass = || {
+            fused.forward_backward(&rows, batch);
+            std::hint::black_box(&fused);
+        };
+        return Ok(batch as f64 * per_second(seconds, pass));
+    }
     let obs = Tensor::<2>::from_data(TensorData::new(rows, [batch, width]), &device);
     let pass = || {
         let loss = model.actor.forward(obs.clone()).sum() + model.value(obs.clone()).sum();
@@ -257,6 +270,7 @@ pub fn throughput(
     let matmul_gflops = matmul_gflops(minibatch_rows, width, 2.0);
     Ok(ThroughputReport {
         device: format!("{:?}", Device::default()),
+        engine: format!("{:?}", cfg.ppo.engine.resolve()).to_lowercase(),
         preset: cfg.preset.clone(),
         parameters,
         env: cfg.env,

@@ -143,6 +143,9 @@ struct BenchArgs {
     /// Minibatches per epoch (default: the training default).
     #[arg(long)]
     minibatches: Option<usize>,
+    /// What runs the PPO update (default: the training default, `auto`).
+    #[arg(long, value_enum)]
+    engine: Option<crate::ppo::Engine>,
     /// Updates to time.
     #[arg(long, default_value_t = 10)]
     updates: usize,
@@ -350,6 +353,10 @@ struct RunSettings {
     /// The hidden layers' nonlinearity: `relu` (the paper's) or `tanh`.
     #[arg(long, conflicts_with = "resume")]
     activation: Option<policy::Activation>,
+    /// What runs the PPO update: `auto` (`fused` on the CPU backend, `burn` on the others),
+    /// `fused` (forward, backward and Adam without a graph) or `burn` (its autodiff graph).
+    #[arg(long, conflicts_with = "resume", value_enum)]
+    engine: Option<crate::ppo::Engine>,
     /// Local actors (processes, or threads with --transport inproc).
     #[arg(long, conflicts_with = "resume")]
     actors: Option<usize>,
@@ -459,6 +466,9 @@ fn resolve(args: &RunSettings, episodes: Option<u64>, steps: Option<u64>) -> Res
     }
     if let Some(f) = &args.fuzzy {
         cfg.sim.reward.fuzzy = f.clone();
+    }
+    if let Some(e) = args.engine {
+        cfg.ppo.engine = e;
     }
     if episodes.is_some() || steps.is_some() {
         cfg.episodes = episodes;
@@ -718,14 +728,17 @@ fn bench(args: BenchArgs) -> Result<()> {
     if let Some(m) = args.minibatches {
         cfg.ppo.minibatches = m;
     }
+    if let Some(e) = args.engine {
+        cfg.ppo.engine = e;
+    }
     let r = crate::bench::throughput(&cfg, args.updates, !args.no_loop)?;
     if args.json {
         println!("{}", serde_json::to_string(&r)?);
         return Ok(());
     }
     println!(
-        "preset {} ({} parameters) on {}, Env {}, {} envs × {} steps, {} updates",
-        r.preset, r.parameters, r.device, r.env, r.envs, r.horizon, r.updates
+        "preset {} ({} parameters) on {}, {} engine, Env {}, {} envs × {} steps, {} updates",
+        r.preset, r.parameters, r.device, r.engine, r.env, r.envs, r.horizon, r.updates
     );
     println!(
         "  breakdown run: {:.0} env-steps/s",

@@ -30,6 +30,7 @@ pub mod cli;
 pub mod cluster;
 pub mod config;
 pub mod connections;
+pub mod fused;
 pub mod gae;
 pub mod grpc;
 pub mod health;

@@ -13,6 +13,8 @@ use serde::{Deserialize, Serialize};
 
 use policy::{ActorCritic, Device, gaussian};
 
+use crate::fused::FusedPpo;
+
 /// PPO hyperparameters (SPEC §10). Paper: ε, γ, learning rate; the rest started from
 /// CleanRL, and the CPU preset's minibatches, value clip and learning-rate anneal were
 /// chosen by the search in docs/learner.md.
@@ -51,6 +53,37 @@ pub struct PpoConfig {
     pub target_kl: Option<f64>,
     /// Clip of the scaled rewards: 10.
     pub reward_clip: f32,
+    /// Which code runs the update: `auto` (the fused path on the CPU backend, burn's graph
+    /// on the others).
+    pub engine: Engine,
+}
+
+/// The code that runs a PPO update. Both compute the same losses, gradients and Adam steps
+/// (the fused path's tests check it against burn's); they differ in float rounding only,
+/// so a seed's run is reproducible on one engine, not across them.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Engine {
+    /// [`Engine::Fused`] when burn's device is the CPU backend (`--device cpu`), else
+    /// [`Engine::Burn`].
+    #[default]
+    Auto,
+    /// burn's autodiff graph and optimiser, on whichever backend `--device` chose.
+    Burn,
+    /// [`crate::fused`]: forward, backward and Adam on the host, for the MLPs of every
+    /// preset; several times faster than burn at the CPU preset's shapes.
+    Fused,
+}
+
+impl Engine {
+    /// `Auto` resolved for burn's default device.
+    pub fn resolve(self) -> Engine {
+        match self {
+            Engine::Auto if policy::host::on_cpu_backend(&Device::default()) => Engine::Fused,
+            Engine::Auto => Engine::Burn,
+            e => e,
+        }
+    }
 }
 
 impl PpoConfig {
@@ -113,6 +146,7 @@ impl Default for PpoConfig {
             norm_adv: true,
             target_kl: None,
             reward_clip: 10.0,
+            engine: Engine::Auto,
         }
     }
 }
@@ -272,105 +306,117 @@ fn gather(src: &[f32], width: usize, idx: &[usize]) -> Vec<f32> {
     out
 }
 
-/// Runs the epochs × shuffled minibatches of one PPO update on `model` (on an autodiff
-/// device); returns the updated model and the diagnostics. `on_step` is called before every
-/// minibatch step, taken or skipped (the trainer's heartbeat).
-pub fn update(
-    mut model: ActorCritic,
-    optim: &mut ModuleOptimizer,
+/// One minibatch: the batch's rows `idx`, gathered, advantages normalised when configured.
+#[derive(Clone, Debug)]
+pub struct Minibatch {
+    /// Rows.
+    pub rows: usize,
+    /// Observation length.
+    pub obs_dim: usize,
+    /// Action length.
+    pub action_dim: usize,
+    /// Normalised observations, [rows, obs_dim].
+    pub observations: Vec<f32>,
+    /// Raw sampled actions, [rows, action_dim].
+    pub actions: Vec<f32>,
+    /// Behaviour log-probabilities, [rows].
+    pub old_log_probs: Vec<f32>,
+    /// Advantages Â, [rows] (standardised over the minibatch when `norm_adv`).
+    pub advantages: Vec<f32>,
+    /// Returns, [rows].
+    pub returns: Vec<f32>,
+    /// Values at collection, [rows].
+    pub old_values: Vec<f32>,
+}
+
+impl Minibatch {
+    /// Rows `idx` of `batch`.
+    pub fn gather(batch: &Batch, idx: &[usize], norm_adv: bool) -> Self {
+        let n = idx.len();
+        let mut advantages = gather(&batch.advantages, 1, idx);
+        if norm_adv && n > 1 {
+            let mean = advantages.iter().sum::<f32>() / n as f32;
+            let sd = (advantages.iter().map(|a| (a - mean).powi(2)).sum::<f32>() / (n - 1) as f32)
+                .sqrt();
+            advantages
+                .iter_mut()
+                .for_each(|a| *a = (*a - mean) / (sd + 1e-8));
+        }
+        Self {
+            rows: n,
+            obs_dim: batch.obs_dim,
+            action_dim: batch.action_dim,
+            observations: gather(&batch.observations, batch.obs_dim, idx),
+            actions: gather(&batch.actions, batch.action_dim, idx),
+            old_log_probs: gather(&batch.log_probs, 1, idx),
+            advantages,
+            returns: gather(&batch.returns, 1, idx),
+            old_values: gather(&batch.values, 1, idx),
+        }
+    }
+}
+
+/// What one minibatch step measured.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StepStats {
+    /// Clipped-surrogate loss.
+    pub policy_loss: f64,
+    /// Value loss.
+    pub value_loss: f64,
+    /// Policy entropy.
+    pub entropy: f64,
+    /// Approximate KL.
+    pub approx_kl: f64,
+    /// Fraction of rows with |ρ − 1| > ε.
+    pub clip_fraction: f64,
+    /// Gradient norm before clipping.
+    pub grad_norm: f64,
+}
+
+impl StepStats {
+    /// Whether the step may change the weights: one NaN step would poison them, every policy
+    /// published after it and every chunk collected with them.
+    pub fn finite(&self) -> bool {
+        self.grad_norm.is_finite()
+            && self.policy_loss.is_finite()
+            && self.value_loss.is_finite()
+            && self.approx_kl.is_finite()
+    }
+}
+
+/// The epochs × shuffled minibatches of one PPO update (Algorithm 1's inner loop), with
+/// `step` taking one minibatch step — `None` when it skipped it for a non-finite loss or
+/// gradient. `on_step` is called before every step, taken or skipped (the trainer's
+/// heartbeat). Returns the means over the steps taken.
+pub fn run_epochs(
     batch: &Batch,
     cfg: &PpoConfig,
     rng: &mut Pcg64Mcg,
-    device: &Device,
     on_step: &mut dyn FnMut(),
-) -> (ActorCritic, UpdateStats) {
-    let (b, obs_dim, action_dim) = (batch.len(), batch.obs_dim, batch.action_dim);
+    step: &mut dyn FnMut(&Minibatch) -> Option<StepStats>,
+) -> UpdateStats {
+    let b = batch.len();
     let mb = (b / cfg.minibatches.max(1)).max(1);
     let mut order: Vec<usize> = (0..b).collect();
     let mut stats = UpdateStats::default();
-    let mut count = 0usize;
-    let t1 = |v: Vec<f32>| {
-        let n = v.len();
-        Tensor::<1>::from_data(TensorData::new(v, [n]), device)
-    };
     'epochs: for _ in 0..cfg.epochs {
         order.shuffle(rng);
         let mut epoch_kl = 0.0;
         let mut epoch_n = 0;
         for idx in order.chunks(mb) {
             on_step();
-            let n = idx.len();
-            let obs = Tensor::<2>::from_data(
-                TensorData::new(gather(&batch.observations, obs_dim, idx), [n, obs_dim]),
-                device,
-            );
-            let act = Tensor::<2>::from_data(
-                TensorData::new(gather(&batch.actions, action_dim, idx), [n, action_dim]),
-                device,
-            );
-            let old_logp = t1(gather(&batch.log_probs, 1, idx));
-            let mut adv_v = gather(&batch.advantages, 1, idx);
-            if cfg.norm_adv && n > 1 {
-                let mean = adv_v.iter().sum::<f32>() / n as f32;
-                let sd =
-                    (adv_v.iter().map(|a| (a - mean).powi(2)).sum::<f32>() / (n - 1) as f32).sqrt();
-                adv_v
-                    .iter_mut()
-                    .for_each(|a| *a = (*a - mean) / (sd + 1e-8));
-            }
-            let adv = t1(adv_v);
-            let ret = t1(gather(&batch.returns, 1, idx));
-            let old_v = t1(gather(&batch.values, 1, idx));
-
-            let mean = model.actor.forward(obs.clone());
-            let log_std = model.actor.log_std();
-            let logp = gaussian::log_prob(mean, log_std.clone(), act);
-            let log_ratio = logp - old_logp;
-            let ratio = log_ratio.clone().exp();
-            let pg = clipped_surrogate(ratio.clone(), adv, cfg.clip_eps);
-            let v = value_loss(
-                model.value(obs),
-                old_v,
-                ret,
-                cfg.clip_eps,
-                cfg.clip_value_loss,
-            );
-            let ent = gaussian::entropy(log_std);
-            let loss = pg.clone() + v.clone().mul_scalar(cfg.vf_coef)
-                - ent.clone().mul_scalar(cfg.ent_coef);
-
-            let kl = ((ratio.clone() - 1.0) - log_ratio).mean();
-            let clipped = (ratio - 1.0)
-                .abs()
-                .greater_elem(cfg.clip_eps)
-                .float()
-                .mean();
-            let mut grads = GradientsParams::from_grads(loss.backward(), &model);
-            let norm = clip_global_grad_norm(&model, &mut grads, cfg.max_grad_norm);
-            // The diagnostics in one read rather than one per value.
-            let read = Tensor::cat(vec![pg, v, kl, clipped, ent], 0).into_data();
-            let [pg, v, kl, clipped, ent] = read
-                .as_slice::<f32>()
-                .expect("f32 diagnostics")
-                .try_into()
-                .map(|d: [f32; 5]| d.map(f64::from))
-                .expect("five diagnostics");
-            if !(norm.is_finite() && pg.is_finite() && v.is_finite() && kl.is_finite()) {
-                // One NaN step would poison the weights, every policy published after it and
-                // every chunk collected with them: leave the weights, count the step.
+            let Some(s) = step(&Minibatch::gather(batch, idx, cfg.norm_adv)) else {
                 stats.skipped_steps += 1;
                 continue;
-            }
-            model = optim.step(cfg.learning_rate, model, grads);
-
-            stats.policy_loss += pg;
-            stats.value_loss += v;
-            stats.entropy += ent;
-            stats.approx_kl += kl;
-            stats.clip_fraction += clipped;
-            stats.grad_norm += norm;
-            count += 1;
-            epoch_kl += kl;
+            };
+            stats.policy_loss += s.policy_loss;
+            stats.value_loss += s.value_loss;
+            stats.entropy += s.entropy;
+            stats.approx_kl += s.approx_kl;
+            stats.clip_fraction += s.clip_fraction;
+            stats.grad_norm += s.grad_norm;
+            stats.steps += 1;
+            epoch_kl += s.approx_kl;
             epoch_n += 1;
         }
         stats.epochs += 1;
@@ -380,8 +426,7 @@ pub fn update(
             break 'epochs;
         }
     }
-    stats.steps = count;
-    let c = count.max(1) as f64;
+    let c = stats.steps.max(1) as f64;
     for x in [
         &mut stats.policy_loss,
         &mut stats.value_loss,
@@ -392,7 +437,118 @@ pub fn update(
     ] {
         *x /= c;
     }
-    (model, stats)
+    stats
+}
+
+/// The minibatch's loss on burn's autodiff graph — PPO Eq. 9 as a loss to minimise,
+/// L^CLIP + c_v·L^V − c_e·H — and its diagnostics (the gradient norm left 0).
+pub fn burn_loss(
+    model: &ActorCritic,
+    mb: &Minibatch,
+    cfg: &PpoConfig,
+    device: &Device,
+) -> (Tensor<1>, StepStats) {
+    let (n, obs_dim, action_dim) = (mb.rows, mb.obs_dim, mb.action_dim);
+    let t1 = |v: &[f32]| Tensor::<1>::from_data(TensorData::new(v.to_vec(), [v.len()]), device);
+    let obs = Tensor::<2>::from_data(
+        TensorData::new(mb.observations.clone(), [n, obs_dim]),
+        device,
+    );
+    let act = Tensor::<2>::from_data(TensorData::new(mb.actions.clone(), [n, action_dim]), device);
+
+    let mean = model.actor.forward(obs.clone());
+    let log_std = model.actor.log_std();
+    let logp = gaussian::log_prob(mean, log_std.clone(), act);
+    let log_ratio = logp - t1(&mb.old_log_probs);
+    let ratio = log_ratio.clone().exp();
+    let pg = clipped_surrogate(ratio.clone(), t1(&mb.advantages), cfg.clip_eps);
+    let v = value_loss(
+        model.value(obs),
+        t1(&mb.old_values),
+        t1(&mb.returns),
+        cfg.clip_eps,
+        cfg.clip_value_loss,
+    );
+    let ent = gaussian::entropy(log_std);
+    let loss =
+        pg.clone() + v.clone().mul_scalar(cfg.vf_coef) - ent.clone().mul_scalar(cfg.ent_coef);
+
+    let kl = ((ratio.clone() - 1.0) - log_ratio).mean();
+    let clipped = (ratio - 1.0)
+        .abs()
+        .greater_elem(cfg.clip_eps)
+        .float()
+        .mean();
+    // The diagnostics in one read rather than one per value.
+    let read = Tensor::cat(vec![pg, v, kl, clipped, ent], 0).into_data();
+    let [policy_loss, value_loss, approx_kl, clip_fraction, entropy] = read
+        .as_slice::<f32>()
+        .expect("f32 diagnostics")
+        .try_into()
+        .map(|d: [f32; 5]| d.map(f64::from))
+        .expect("five diagnostics");
+    let stats = StepStats {
+        policy_loss,
+        value_loss,
+        entropy,
+        approx_kl,
+        clip_fraction,
+        grad_norm: 0.0,
+    };
+    (loss, stats)
+}
+
+/// One minibatch step on burn: [`burn_loss`], backward, the global gradient-norm clip and
+/// Adam — or, when a value is not finite, the model as it was and `None`.
+pub fn burn_step(
+    model: ActorCritic,
+    optim: &mut ModuleOptimizer,
+    mb: &Minibatch,
+    cfg: &PpoConfig,
+    device: &Device,
+) -> (ActorCritic, Option<StepStats>) {
+    let (loss, mut stats) = burn_loss(&model, mb, cfg, device);
+    let mut grads = GradientsParams::from_grads(loss.backward(), &model);
+    stats.grad_norm = clip_global_grad_norm(&model, &mut grads, cfg.max_grad_norm);
+    if !stats.finite() {
+        return (model, None);
+    }
+    (optim.step(cfg.learning_rate, model, grads), Some(stats))
+}
+
+/// Runs one PPO update on `model` (on an autodiff device) with burn's graph and optimiser;
+/// returns the updated model and the diagnostics. `on_step` is called before every
+/// minibatch step, taken or skipped (the trainer's heartbeat).
+pub fn update(
+    model: ActorCritic,
+    optim: &mut ModuleOptimizer,
+    batch: &Batch,
+    cfg: &PpoConfig,
+    rng: &mut Pcg64Mcg,
+    device: &Device,
+    on_step: &mut dyn FnMut(),
+) -> (ActorCritic, UpdateStats) {
+    let mut model = Some(model);
+    let stats = run_epochs(batch, cfg, rng, on_step, &mut |mb| {
+        let (m, stats) = burn_step(model.take().expect("model"), optim, mb, cfg, device);
+        model = Some(m);
+        stats
+    });
+    (model.expect("model"), stats)
+}
+
+/// Runs one PPO update on the fused path (the same minibatches as [`update`] for the same
+/// RNG state); the weights stay in `fused`.
+pub fn update_fused(
+    fused: &mut FusedPpo,
+    batch: &Batch,
+    cfg: &PpoConfig,
+    rng: &mut Pcg64Mcg,
+    on_step: &mut dyn FnMut(),
+) -> UpdateStats {
+    run_epochs(batch, cfg, rng, on_step, &mut |mb| {
+        fused.step(mb, cfg, cfg.learning_rate)
+    })
 }
 
 /// The Adam optimiser of SPEC §10 (ε = 1e-5).

@@ -30,10 +30,11 @@ use sim_core::{ACTION_DIM, EnvKind, Outcome, RewardModel, RunningTable3, STATE_D
 
 use crate::checkpoint::{CHECKPOINT_VERSION, Checkpoint, LearnerState};
 use crate::config::{LocalTransport, TrainConfig};
+use crate::fused::FusedPpo;
 use crate::gae::{boundaries, explained_variance, gae, next_values};
 use crate::health::{Component, Heartbeat, TRAINER_STALL};
 use crate::hub::{Hub, RejectReason};
-use crate::ppo::{self, Batch, PpoConfig, UpdateStats};
+use crate::ppo::{self, Batch, Engine, PpoConfig, UpdateStats};
 use crate::progress::{Iteration, Progress, RunSummary, Validation, WINDOW, last_window};
 use crate::reward_scale::RewardScaler;
 use crate::run_dir::{EpisodeLog, RunDirError};
@@ -70,6 +71,8 @@ pub struct Trainer {
     device: Device,
     model: Option<ActorCritic>,
     optim: burn::optim::ModuleOptimizer,
+    /// The weights' working copy and Adam state when the update runs on the fused path.
+    fused: Option<FusedPpo>,
     normalizer: ObsNormalizer,
     snapshots: BTreeMap<u64, ObsNormalizer>,
     scaler: RewardScaler,
@@ -92,6 +95,23 @@ pub struct Trainer {
     heartbeat: Arc<Heartbeat>,
     /// The best validated policy so far and its validation (runs that validate).
     selected: Option<(Validation, Vec<u8>)>,
+}
+
+/// The fused path's copy of `model` and of the Adam state in `adam` (a checkpoint's
+/// `optimizer.bpk`), when `cfg` runs the update there.
+fn fused_path(
+    cfg: &TrainConfig,
+    model: &ActorCritic,
+    preset: &Preset,
+    adam: Option<&[u8]>,
+) -> anyhow::Result<Option<FusedPpo>> {
+    if cfg.ppo.engine.resolve() != Engine::Fused {
+        return Ok(None);
+    }
+    let width = cfg.encoding.width(STATE_DIM);
+    Ok(Some(FusedPpo::from_model(
+        model, preset, width, ACTION_DIM, adam,
+    )?))
 }
 
 /// The outcomes of a format-1 checkpoint's `outcomes` letters.
@@ -164,8 +184,10 @@ impl Trainer {
         let normalizer = ObsNormalizer::new(width);
         let mut snapshots = BTreeMap::new();
         snapshots.insert(0, normalizer.clone());
+        let fused = fused_path(&cfg, &model, &preset, None)?;
         Ok(Self {
             optim: ppo::adam(&cfg.ppo),
+            fused,
             scaler: RewardScaler::new(cfg.ppo.gamma as f64, cfg.ppo.reward_clip),
             rng: ppo::shuffle_rng(sim_core::derive_seed(cfg.seed, 0x5EED)),
             preset,
@@ -253,6 +275,8 @@ impl Trainer {
         let model = fresh
             .try_load_record(record)
             .map_err(|e| anyhow::anyhow!("checkpoint model.bpk does not fit the preset: {e}"))?;
+        let fused = fused_path(&s.config, &model, &preset, Some(&ckpt.optimizer))
+            .map_err(|e| anyhow::anyhow!("checkpoint optimizer.bpk: {e}"))?;
         let optim = ppo::adam(&s.config.ppo)
             .from_bytes(Bytes::from_bytes_vec(ckpt.optimizer))
             .map_err(|e| anyhow::anyhow!("checkpoint optimizer.bpk: {e}"))?;
@@ -267,6 +291,7 @@ impl Trainer {
         }
         Ok(Self {
             optim,
+            fused,
             scaler: s.scaler,
             rng: s.rng,
             preset,
@@ -323,10 +348,16 @@ impl Trainer {
             .into_record()
             .into_bytes()
             .map_err(|e| anyhow::anyhow!("serialising the model: {e}"))?;
-        let optimizer = self
-            .optim
-            .into_bytes()
-            .map_err(|e| anyhow::anyhow!("serialising the optimiser: {e}"))?;
+        let optimizer = match &self.fused {
+            Some(f) => f
+                .adam_record()
+                .map_err(|e| anyhow::anyhow!("serialising the optimiser: {e}"))?,
+            None => self
+                .optim
+                .into_bytes()
+                .map_err(|e| anyhow::anyhow!("serialising the optimiser: {e}"))?
+                .to_vec(),
+        };
         Ok(Checkpoint {
             state: LearnerState {
                 format_version: CHECKPOINT_VERSION,
@@ -348,7 +379,7 @@ impl Trainer {
                 selected: self.selected.as_ref().map(|(v, _)| v.clone()),
             },
             model: model.to_vec(),
-            optimizer: optimizer.to_vec(),
+            optimizer,
             policy: self.policy_blob(),
             selected: self.selected.as_ref().map(|(_, b)| b.clone()),
         })
@@ -572,15 +603,20 @@ impl Trainer {
             let mut normalized = vec![0.0; features.len()];
             norm.normalize(&features, &mut normalized);
             let rows = normalized.len() / width;
-            let x = Tensor::<2>::from_data(
-                TensorData::new(normalized.clone(), [rows, width]),
-                &inference,
-            );
-            let v: Vec<f32> = critic
-                .forward(x)
-                .into_data()
-                .try_to_vec()
-                .expect("f32 values");
+            let v: Vec<f32> = match &mut self.fused {
+                Some(fused) => fused.values(&normalized, rows),
+                None => {
+                    let x = Tensor::<2>::from_data(
+                        TensorData::new(normalized.clone(), [rows, width]),
+                        &inference,
+                    );
+                    critic
+                        .forward(x)
+                        .into_data()
+                        .try_to_vec()
+                        .expect("f32 values")
+                }
+            };
             let (values, rest) = v.split_at(len);
             let (last, trunc) = rest.split_at(n);
             let next = next_values(
@@ -660,15 +696,22 @@ impl Trainer {
         let model = self.model.take().expect("model");
         let ppo = self.ppo_now();
         let heartbeat = self.heartbeat.clone();
-        let (model, stats) = ppo::update(
-            model,
-            &mut self.optim,
-            &batch,
-            &ppo,
-            &mut self.rng,
-            &self.device,
-            &mut || heartbeat.beat(),
-        );
+        let (model, stats) = match &mut self.fused {
+            Some(fused) => {
+                let stats =
+                    ppo::update_fused(fused, &batch, &ppo, &mut self.rng, &mut || heartbeat.beat());
+                (fused.write_into(model), stats)
+            }
+            None => ppo::update(
+                model,
+                &mut self.optim,
+                &batch,
+                &ppo,
+                &mut self.rng,
+                &self.device,
+                &mut || heartbeat.beat(),
+            ),
+        };
         if !flat_parameters(&model).iter().all(|w| w.is_finite()) {
             let why = format!(
                 "update {} left non-finite weights; nothing was published, and the last good \

@@ -9,12 +9,13 @@ use burn::tensor::{Tensor, TensorData};
 use rand::Rng;
 use rand_distr::{Distribution, StandardNormal};
 
+use crate::host::{HostActor, on_cpu_backend};
 use crate::{Actor, Device, Encoding, ObsNormalizer, PolicyBlob, PolicyError, gaussian};
 
 /// A policy ready for inference: the actor network, its input encoding and its normaliser.
 pub struct LoadedPolicy {
     /// The network.
-    pub actor: Actor,
+    actor: Actor,
     /// The features it reads, computed from the state.
     pub encoding: Encoding,
     /// The normaliser of those features.
@@ -24,6 +25,8 @@ pub struct LoadedPolicy {
     state_dim: usize,
     action_dim: usize,
     log_std: Vec<f32>,
+    /// The mean network on the host, when the device is the CPU backend.
+    host: Option<HostActor>,
 }
 
 impl LoadedPolicy {
@@ -70,7 +73,10 @@ impl LoadedPolicy {
             .into_data()
             .try_to_vec::<f32>()
             .map_err(|e| PolicyError::Record(format!("{e:?}")))?;
+        let device = actor.log_std().device();
+        let host = on_cpu_backend(&device).then(|| HostActor::new(&actor));
         Ok(Self {
+            host,
             actor,
             encoding,
             normalizer,
@@ -98,6 +104,9 @@ impl LoadedPolicy {
         let features = self.encoding.encode(raw, self.state_dim);
         let mut norm = vec![0.0; features.len()];
         self.normalizer.normalize(&features, &mut norm);
+        if let Some(host) = &self.host {
+            return host.means(&norm, n);
+        }
         let width = self.encoding.width(self.state_dim);
         let obs = Tensor::<2>::from_data(TensorData::new(norm, [n, width]), device);
         self.actor

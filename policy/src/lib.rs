@@ -22,6 +22,7 @@ pub mod blob;
 pub mod encoding;
 pub mod error;
 pub mod gaussian;
+pub mod host;
 pub mod inference;
 pub mod init;
 pub mod net;

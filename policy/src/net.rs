@@ -158,6 +158,11 @@ impl Actor {
         self.mean.forward(self.body.forward(obs))
     }
 
+    /// The hidden layers, the mean head and the nonlinearity (for [`crate::host::HostActor`]).
+    pub(crate) fn layers(&self) -> (&[Linear], &Linear, Activation) {
+        (&self.body.layers, &self.mean, self.body.activation)
+    }
+
     /// The state-independent log standard deviation [action_dim].
     pub fn log_std(&self) -> Tensor<1> {
         self.log_std.val()

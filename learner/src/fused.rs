@@ -1,0 +1,819 @@
+//! The PPO update of the actor and critic MLPs without a graph: forward, backward and Adam
+//! written out over one contiguous parameter buffer.
+//!
+//! At the CPU preset's shapes (two 64-wide layers, minibatches of 128 rows) a burn update is
+//! dominated by per-operation overhead, not arithmetic: every minibatch step records and
+//! replays a graph of a few hundred small operations, walks the optimiser over each
+//! parameter tensor and reads the diagnostics back. Here one minibatch step is a forward
+//! and a backward pass of each network on the host ([`policy::host`]: eight matrix products
+//! for two hidden layers), a few loops over the rows and one pass of Adam over every
+//! parameter at once. The mathematics is the same as
+//! [`crate::ppo`]'s burn path — the same losses, gradient-norm clip and Adam (burn's: the
+//! bias-corrected ε) — and the tests below check its gradients and its Adam steps against
+//! burn's on random networks.
+//!
+//! Adam's moments are kept in burn's own optimiser-record layout ([`FusedPpo::adam_record`],
+//! [`FusedPpo::from_model`]), so a checkpoint's `optimizer.bpk` is the same file whichever
+//! path wrote it, and a run resumes on either.
+//!
+//! It covers what [`policy::ActorCritic`] is: MLPs of [`Activation::Relu`] or
+//! [`Activation::Tanh`] layers, a linear head, a state-independent log-std. With
+//! `ppo.engine = "auto"` burn stays the path on every other backend (`--device blas`,
+//! `cuda`, `wgpu`).
+
+use std::collections::BTreeMap;
+
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamId};
+use burn::tensor::{Bytes, Tensor, TensorData};
+use policy::host::{Dense, HostNet, Trace};
+use policy::{Activation, ActorCritic, Preset, gaussian::HALF_LN_2PI};
+
+use crate::ppo::{Minibatch, PpoConfig, StepStats};
+
+/// Adam's β₁ and β₂: burn's defaults, which [`crate::ppo::adam`] keeps.
+const BETA_1: f32 = 0.9;
+const BETA_2: f32 = 0.999;
+
+/// One parameter tensor's place in the flat buffer.
+#[derive(Clone, Debug)]
+struct Slot {
+    id: ParamId,
+    shape: Vec<usize>,
+    offset: usize,
+    len: usize,
+}
+
+/// Why a model or an optimiser record does not fit the fused path.
+#[derive(Debug, thiserror::Error)]
+pub enum FusedError {
+    /// The model's parameters are not the MLP shapes its preset describes.
+    #[error("the model's parameters do not match its preset: {0}")]
+    Shape(String),
+    /// `optimizer.bpk` is not a readable Adam record for this model.
+    #[error("optimizer record: {0}")]
+    Record(String),
+}
+
+/// The actor and critic's parameters and Adam state in flat buffers, and the minibatch step.
+pub struct FusedPpo {
+    slots: Vec<Slot>,
+    actor: HostNet,
+    log_std: usize,
+    action_dim: usize,
+    critic: HostNet,
+    params: Vec<f32>,
+    grads: Vec<f32>,
+    moment_1: Vec<f32>,
+    moment_2: Vec<f32>,
+    /// Adam steps taken per slot (burn counts per parameter; 0: no state yet).
+    time: Vec<usize>,
+    scratch: Scratch,
+}
+
+struct Collect(Vec<(ParamId, Vec<usize>, Vec<f32>)>);
+
+impl ModuleVisitor for Collect {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let t = param.val();
+        let shape = t.dims().to_vec();
+        let values = t.into_data().try_to_vec::<f32>().expect("f32 parameters");
+        self.0.push((param.id, shape, values));
+    }
+}
+
+struct WriteBack<'a> {
+    params: &'a [f32],
+    slots: std::slice::Iter<'a, Slot>,
+}
+
+impl ModuleMapper for WriteBack<'_> {
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let slot = self.slots.next().expect("one slot per parameter");
+        let values = self.params[slot.offset..slot.offset + slot.len].to_vec();
+        param.map(|t| {
+            let grad = t.is_require_grad();
+            let fresh = Tensor::from_data(TensorData::new(values, t.shape()), &t.device());
+            if grad { fresh.require_grad() } else { fresh }
+        })
+    }
+}
+
+/// Walks the visited parameters in order, checking each against the shape the preset says
+/// comes next.
+struct Layout<'a> {
+    params: &'a [(ParamId, Vec<usize>, Vec<f32>)],
+    next: usize,
+    offsets: Vec<usize>,
+}
+
+impl Layout<'_> {
+    fn take(&mut self, shape: &[usize], what: &str) -> Result<usize, FusedError> {
+        let (_, got, _) = self.params.get(self.next).ok_or_else(|| {
+            FusedError::Shape(format!("{what}: missing (only {} tensors)", self.next))
+        })?;
+        if got != shape {
+            return Err(FusedError::Shape(format!(
+                "{what}: expected {shape:?}, found {got:?}"
+            )));
+        }
+        let offset = self.offsets[self.next];
+        self.next += 1;
+        Ok(offset)
+    }
+
+    fn net(
+        &mut self,
+        inputs: usize,
+        widths: &[usize],
+        outputs: usize,
+        activation: Activation,
+        name: &str,
+    ) -> Result<HostNet, FusedError> {
+        let mut hidden = Vec::with_capacity(widths.len());
+        let mut width = inputs;
+        for (i, &h) in widths.iter().enumerate() {
+            hidden.push(self.dense(width, h, &format!("{name} layer {i}"))?);
+            width = h;
+        }
+        let head = self.dense(width, outputs, &format!("{name} head"))?;
+        Ok(HostNet {
+            hidden,
+            head,
+            activation,
+        })
+    }
+
+    fn dense(&mut self, inputs: usize, outputs: usize, what: &str) -> Result<Dense, FusedError> {
+        Ok(Dense {
+            inputs,
+            outputs,
+            weight: self.take(&[inputs, outputs], &format!("{what} weight"))?,
+            bias: self.take(&[outputs], &format!("{what} bias"))?,
+        })
+    }
+}
+
+/// The scratch buffers of a minibatch step, kept between steps.
+#[derive(Default)]
+struct Scratch {
+    actor: Trace,
+    critic: Trace,
+}
+
+impl FusedPpo {
+    /// The parameters of `model` (a `preset` network over `obs_dim` inputs) and, when given,
+    /// the Adam state of a burn optimiser record (`ModuleOptimizer::into_bytes`) keyed by the
+    /// model's parameter ids.
+    pub fn from_model(
+        model: &ActorCritic,
+        preset: &Preset,
+        obs_dim: usize,
+        action_dim: usize,
+        adam: Option<&[u8]>,
+    ) -> Result<Self, FusedError> {
+        let mut collect = Collect(Vec::new());
+        model.visit(&mut collect);
+        let tensors = collect.0;
+        let mut offsets = Vec::with_capacity(tensors.len());
+        let mut total = 0;
+        for (_, _, values) in &tensors {
+            offsets.push(total);
+            total += values.len();
+        }
+        let mut layout = Layout {
+            params: &tensors,
+            next: 0,
+            offsets,
+        };
+        let actor = layout.net(
+            obs_dim,
+            &preset.hidden,
+            action_dim,
+            preset.activation,
+            "actor",
+        )?;
+        let log_std = layout.take(&[action_dim], "actor log-std")?;
+        let critic = layout.net(obs_dim, &preset.hidden, 1, preset.activation, "critic")?;
+        if layout.next != tensors.len() {
+            return Err(FusedError::Shape(format!(
+                "{} tensors where the preset has {}",
+                tensors.len(),
+                layout.next
+            )));
+        }
+        let offsets = layout.offsets;
+        let mut params = Vec::with_capacity(total);
+        let mut slots = Vec::with_capacity(tensors.len());
+        for ((id, shape, values), offset) in tensors.into_iter().zip(offsets) {
+            slots.push(Slot {
+                id,
+                shape,
+                offset,
+                len: values.len(),
+            });
+            params.extend(values);
+        }
+        let mut fused = Self {
+            time: vec![0; slots.len()],
+            slots,
+            actor,
+            log_std,
+            action_dim,
+            critic,
+            grads: vec![0.0; total],
+            moment_1: vec![0.0; total],
+            moment_2: vec![0.0; total],
+            params,
+            scratch: Scratch::default(),
+        };
+        if let Some(bytes) = adam {
+            fused.load_adam(bytes)?;
+        }
+        Ok(fused)
+    }
+
+    /// Number of scalar parameters.
+    pub fn len(&self) -> usize {
+        self.params.len()
+    }
+
+    /// True for a model without parameters.
+    pub fn is_empty(&self) -> bool {
+        self.params.is_empty()
+    }
+
+    /// V(s) `[rows]` for normalised observations `obs` (`[rows, obs_dim]`).
+    pub fn values(&mut self, obs: &[f32], rows: usize) -> Vec<f32> {
+        let mut s = std::mem::take(&mut self.scratch);
+        self.critic.forward(&self.params, obs, rows, &mut s.critic);
+        let values = s.critic.out.clone();
+        self.scratch = s;
+        values
+    }
+
+    /// A forward and a backward pass of both networks over `rows` rows of `obs` from the
+    /// gradient of Σ outputs: the arithmetic of an update with none of its per-step work
+    /// (the benchmark's bound).
+    pub fn forward_backward(&mut self, obs: &[f32], rows: usize) {
+        let mut s = std::mem::take(&mut self.scratch);
+        self.grads.iter_mut().for_each(|g| *g = 0.0);
+        for net in [&self.actor, &self.critic] {
+            let trace = &mut s.actor;
+            net.forward(&self.params, obs, rows, trace);
+            trace.grad.clear();
+            trace.grad.resize(trace.out.len(), 1.0);
+            net.backward(&self.params, obs, rows, trace, &mut self.grads);
+        }
+        self.scratch = s;
+    }
+
+    /// `model` with this path's current weights (ids, shapes and devices kept).
+    pub fn write_into(&self, model: ActorCritic) -> ActorCritic {
+        model.map(&mut WriteBack {
+            params: &self.params,
+            slots: self.slots.iter(),
+        })
+    }
+
+    /// Adam's state as a burn optimiser record, the bytes `ModuleOptimizer::from_bytes` reads.
+    pub fn adam_record(&self) -> Result<Vec<u8>, FusedError> {
+        let mut tensors = Vec::new();
+        let mut writer_scalars = Vec::new();
+        for (slot, &time) in self.slots.iter().zip(&self.time) {
+            if time == 0 {
+                continue;
+            }
+            let id = slot.id.val();
+            for (field, buf) in [("moment_1", &self.moment_1), ("moment_2", &self.moment_2)] {
+                let data = TensorData::new(
+                    buf[slot.offset..slot.offset + slot.len].to_vec(),
+                    slot.shape.clone(),
+                );
+                let (bytes, shape, dtype) = data.into_parts();
+                tensors.push(burn_pack::Tensor::new(
+                    format!("{id}.momentum.{field}"),
+                    dtype,
+                    shape,
+                    Some(id),
+                    bytes,
+                ));
+            }
+            writer_scalars.push((format!("{id}.momentum.time"), burn_pack::Scalar::from(time)));
+            writer_scalars.push((
+                format!("{id}.__rank"),
+                burn_pack::Scalar::from(slot.shape.len()),
+            ));
+        }
+        let mut writer = burn_pack::Writer::new(tensors);
+        for (key, value) in &writer_scalars {
+            writer = writer.with_scalar(key, *value);
+        }
+        writer
+            .into_bytes()
+            .map(|b| b.to_vec())
+            .map_err(|e| FusedError::Record(e.to_string()))
+    }
+
+    fn load_adam(&mut self, bytes: &[u8]) -> Result<(), FusedError> {
+        let reader = burn_pack::Reader::from_bytes(Bytes::from_bytes_vec(bytes.to_vec()))
+            .map_err(|e| FusedError::Record(e.to_string()))?;
+        let scalars: BTreeMap<String, burn_pack::Scalar> = reader.scalars().clone();
+        let mut tensors = BTreeMap::new();
+        for t in reader
+            .into_tensors()
+            .map_err(|e| FusedError::Record(e.to_string()))?
+        {
+            let (name, dtype, shape, _, bytes) = t
+                .into_parts()
+                .map_err(|e| FusedError::Record(e.to_string()))?;
+            let values = TensorData::from_bytes(bytes, shape, dtype)
+                .try_into_vec::<f32>()
+                .map_err(|e| FusedError::Record(format!("{name}: {e:?}")))?;
+            tensors.insert(name, values);
+        }
+        for (i, slot) in self.slots.iter().enumerate() {
+            let id = slot.id.val();
+            let Some(time) = scalars.get(&format!("{id}.momentum.time")) else {
+                // No state yet for this parameter: burn starts it at the next step, as here.
+                continue;
+            };
+            let time = usize::try_from(*time)
+                .map_err(|_| FusedError::Record(format!("{id}.momentum.time is not a count")))?;
+            for (field, buf) in [
+                ("moment_1", &mut self.moment_1),
+                ("moment_2", &mut self.moment_2),
+            ] {
+                let name = format!("{id}.momentum.{field}");
+                let values = tensors
+                    .get(&name)
+                    .ok_or_else(|| FusedError::Record(format!("{name} is missing")))?;
+                if values.len() != slot.len {
+                    return Err(FusedError::Record(format!(
+                        "{name} holds {} values for a parameter of {}",
+                        values.len(),
+                        slot.len
+                    )));
+                }
+                buf[slot.offset..slot.offset + slot.len].copy_from_slice(values);
+            }
+            self.time[i] = time;
+        }
+        Ok(())
+    }
+
+    /// One PPO minibatch step: losses, gradients, the global norm clip and, when every value
+    /// is finite, Adam at `learning_rate`; `None`, and the weights left as they were, when
+    /// one is not.
+    pub fn step(
+        &mut self,
+        mb: &Minibatch,
+        cfg: &PpoConfig,
+        learning_rate: f64,
+    ) -> Option<StepStats> {
+        let mut scratch = std::mem::take(&mut self.scratch);
+        let stats = self.gradients(mb, cfg, &mut scratch);
+        self.scratch = scratch;
+        if !stats.finite() {
+            return None;
+        }
+        self.clip_and_adam(stats.grad_norm, cfg, learning_rate);
+        Some(stats)
+    }
+
+    /// The minibatch's losses and diagnostics, with the gradient of
+    /// L = L^CLIP + c_v·L^V − c_e·H in `self.grads` (PPO Eq. 9, as a loss to minimise).
+    fn gradients(&mut self, mb: &Minibatch, cfg: &PpoConfig, s: &mut Scratch) -> StepStats {
+        let n = mb.rows;
+        let a_dim = self.action_dim;
+        self.grads.iter_mut().for_each(|g| *g = 0.0);
+        let inv_n = 1.0 / n as f32;
+
+        // Actor: log π(a|s) of a diagonal Gaussian, ρ = π/π_old, the clipped surrogate (Eq. 7).
+        self.actor
+            .forward(&self.params, &mb.observations, n, &mut s.actor);
+        let log_std = &self.params[self.log_std..self.log_std + a_dim];
+        let inv_sigma: Vec<f32> = log_std.iter().map(|l| (-l).exp()).collect();
+        let ls_sum: f32 = log_std.iter().sum();
+        let (lo, hi) = (1.0 - cfg.clip_eps, 1.0 + cfg.clip_eps);
+        let (mut pg, mut kl, mut clipped) = (0.0f64, 0.0f64, 0usize);
+        let mut d_log_std = vec![0.0f32; a_dim];
+        s.actor.grad.clear();
+        s.actor.grad.resize(n * a_dim, 0.0);
+        for i in 0..n {
+            let mean = &s.actor.out[i * a_dim..(i + 1) * a_dim];
+            let act = &mb.actions[i * a_dim..(i + 1) * a_dim];
+            let mut sq = 0.0f32;
+            for j in 0..a_dim {
+                let z = (act[j] - mean[j]) * inv_sigma[j];
+                sq += z * z;
+            }
+            let logp = -0.5 * sq - ls_sum - a_dim as f32 * HALF_LN_2PI;
+            let log_ratio = logp - mb.old_log_probs[i];
+            let ratio = log_ratio.exp();
+            let adv = mb.advantages[i];
+            let unclipped = -adv * ratio;
+            let clip = -adv * ratio.clamp(lo, hi);
+            pg += f64::from(unclipped.max(clip));
+            kl += f64::from((ratio - 1.0) - log_ratio);
+            clipped += usize::from((ratio - 1.0).abs() > cfg.clip_eps);
+            // ∂/∂ρ of max(−Âρ, −Â·clip(ρ)): −Â where the unclipped term is the one taken
+            // or the clip is inactive, else 0; then ∂ρ/∂log π = ρ.
+            let d_ratio = if (lo..=hi).contains(&ratio) || unclipped > clip {
+                -adv * inv_n
+            } else {
+                0.0
+            };
+            let d_logp = d_ratio * ratio;
+            for j in 0..a_dim {
+                let z = (act[j] - mean[j]) * inv_sigma[j];
+                s.actor.grad[i * a_dim + j] = d_logp * z * inv_sigma[j];
+                d_log_std[j] += d_logp * (z * z - 1.0);
+            }
+        }
+        let entropy = ls_sum + a_dim as f32 * (0.5 + HALF_LN_2PI);
+        for (j, d) in d_log_std.iter().enumerate() {
+            self.grads[self.log_std + j] = d - cfg.ent_coef;
+        }
+        self.actor.backward(
+            &self.params,
+            &mb.observations,
+            n,
+            &mut s.actor,
+            &mut self.grads,
+        );
+
+        // Critic: ½·mean((V − R)²), or CleanRL's clipped form.
+        self.critic
+            .forward(&self.params, &mb.observations, n, &mut s.critic);
+        let mut value_loss = 0.0f64;
+        s.critic.grad.clear();
+        s.critic.grad.resize(n, 0.0);
+        for i in 0..n {
+            let (v, ret) = (s.critic.out[i], mb.returns[i]);
+            let err = v - ret;
+            let (loss, d) = if cfg.clip_value_loss {
+                let old = mb.old_values[i];
+                let inside = (v - old).abs() <= cfg.clip_eps;
+                let v_clipped = old + (v - old).clamp(-cfg.clip_eps, cfg.clip_eps);
+                let err_clipped = v_clipped - ret;
+                if err * err >= err_clipped * err_clipped {
+                    (err * err, err)
+                } else {
+                    (
+                        err_clipped * err_clipped,
+                        if inside { err_clipped } else { 0.0 },
+                    )
+                }
+            } else {
+                (err * err, err)
+            };
+            value_loss += f64::from(loss);
+            s.critic.grad[i] = cfg.vf_coef * d * inv_n;
+        }
+        self.critic.backward(
+            &self.params,
+            &mb.observations,
+            n,
+            &mut s.critic,
+            &mut self.grads,
+        );
+
+        let grad_norm = self
+            .grads
+            .iter()
+            .map(|g| f64::from(*g) * f64::from(*g))
+            .sum::<f64>()
+            .sqrt();
+        let n64 = n as f64;
+        StepStats {
+            policy_loss: pg / n64,
+            value_loss: 0.5 * value_loss / n64,
+            entropy: f64::from(entropy),
+            approx_kl: kl / n64,
+            clip_fraction: clipped as f64 / n64,
+            grad_norm,
+        }
+    }
+
+    /// Scales the gradient to `max_grad_norm` when its norm is above (torch's
+    /// `clip_grad_norm_`), then one Adam step over every parameter (burn's Adam: moments,
+    /// bias correction, ε scaled by √(1 − β₂ᵗ)).
+    fn clip_and_adam(&mut self, norm: f64, cfg: &PpoConfig, learning_rate: f64) {
+        if norm > cfg.max_grad_norm {
+            let factor = (cfg.max_grad_norm / (norm + 1e-6)) as f32;
+            self.grads.iter_mut().for_each(|g| *g *= factor);
+        }
+        let lr = learning_rate as f32;
+        for (slot, time) in self.slots.iter().zip(self.time.iter_mut()) {
+            *time += 1;
+            let t = *time as i32;
+            let bc2_sqrt = (1.0 - BETA_2.powi(t)).sqrt();
+            let combined = bc2_sqrt / (1.0 - BETA_1.powi(t));
+            let eps = cfg.adam_eps * bc2_sqrt;
+            let range = slot.offset..slot.offset + slot.len;
+            let it = self.params[range.clone()]
+                .iter_mut()
+                .zip(&self.grads[range.clone()])
+                .zip(&mut self.moment_1[range.clone()])
+                .zip(&mut self.moment_2[range]);
+            for (((p, g), m), v) in it {
+                *m = *m * BETA_1 + g * (1.0 - BETA_1);
+                *v = *v * BETA_2 + g * g * (1.0 - BETA_2);
+                *p -= (*m * combined / (v.sqrt() + eps)) * lr;
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ppo::{self, Batch, adam, burn_loss, burn_step, shuffle_rng};
+    use burn::optim::GradientsParams;
+    use policy::{Device, flat_parameters};
+
+    const OBS: usize = 5;
+    const ACT: usize = 2;
+
+    fn preset(activation: Activation) -> Preset {
+        Preset {
+            name: "t".into(),
+            hidden: vec![8, 6],
+            activation,
+        }
+    }
+
+    fn model(activation: Activation, seed: u64) -> ActorCritic {
+        let mut m = ActorCritic::new(
+            &preset(activation),
+            OBS,
+            ACT,
+            seed,
+            &Device::default().autodiff(),
+        );
+        m.actor = m.actor.with_log_std(-0.3);
+        m
+    }
+
+    /// A pseudo-random value in [−1, 1) for index `i` of stream `k`.
+    fn noise(k: usize, i: usize) -> f32 {
+        let x = ((i * 7919 + k * 104_729) as f32 * 0.618_034).fract();
+        2.0 * x - 1.0
+    }
+
+    /// A batch whose ratios, once the policy has moved a little, fall on both sides of the
+    /// clip and whose value errors fall on both sides of the value clip.
+    fn batch(rows: usize) -> Batch {
+        Batch {
+            obs_dim: OBS,
+            action_dim: ACT,
+            observations: (0..rows * OBS).map(|i| 1.5 * noise(1, i)).collect(),
+            actions: (0..rows * ACT).map(|i| noise(2, i)).collect(),
+            log_probs: (0..rows).map(|i| -1.4 + 0.5 * noise(3, i)).collect(),
+            advantages: (0..rows).map(|i| 2.0 * noise(4, i)).collect(),
+            returns: (0..rows).map(|i| noise(5, i)).collect(),
+            values: (0..rows).map(|i| 0.3 * noise(6, i)).collect(),
+        }
+    }
+
+    fn configs() -> Vec<PpoConfig> {
+        let base = PpoConfig {
+            ent_coef: 0.01,
+            max_grad_norm: 0.05,
+            learning_rate: 3e-3,
+            ..PpoConfig::default()
+        };
+        vec![
+            base.clone(),
+            PpoConfig {
+                clip_value_loss: true,
+                ..base.clone()
+            },
+            PpoConfig {
+                max_grad_norm: 100.0,
+                norm_adv: false,
+                ..base
+            },
+        ]
+    }
+
+    struct Grads<'a>(&'a GradientsParams, Vec<f32>);
+
+    impl ModuleVisitor for Grads<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            let g = self
+                .0
+                .get::<D>(param.id)
+                .expect("a gradient for every parameter");
+            self.1.extend(g.into_data().try_to_vec::<f32>().unwrap());
+        }
+    }
+
+    fn assert_close(got: &[f32], want: &[f32], tol: f32, what: &str) {
+        assert_eq!(got.len(), want.len(), "{what}: lengths");
+        for (i, (g, w)) in got.iter().zip(want).enumerate() {
+            assert!(
+                (g - w).abs() <= tol * w.abs().max(1.0),
+                "{what}[{i}]: fused {g} vs burn {w}"
+            );
+        }
+    }
+
+    #[test]
+    fn gradients_and_losses_match_burns() {
+        let device = Device::default().autodiff();
+        for activation in [Activation::Relu, Activation::Tanh] {
+            for (k, cfg) in configs().iter().enumerate() {
+                let m = model(activation, 11 + k as u64);
+                let mb =
+                    ppo::Minibatch::gather(&batch(24), &(0..24).collect::<Vec<_>>(), cfg.norm_adv);
+                let (loss, want) = burn_loss(&m, &mb, cfg, &device);
+                let grads = GradientsParams::from_grads(loss.backward(), &m);
+                let mut burn_grads = Grads(&grads, Vec::new());
+                m.visit(&mut burn_grads);
+                let want_norm = ppo::global_grad_norm(&m, &grads);
+
+                let mut fused =
+                    FusedPpo::from_model(&m, &preset(activation), OBS, ACT, None).unwrap();
+                let mut scratch = Scratch::default();
+                let got = fused.gradients(&mb, cfg, &mut scratch);
+                let what = format!("{activation:?}, config {k}");
+                assert_close(
+                    &fused.grads,
+                    &burn_grads.1,
+                    1e-5,
+                    &format!("gradient ({what})"),
+                );
+                for (g, w, name) in [
+                    (got.policy_loss, want.policy_loss, "policy loss"),
+                    (got.value_loss, want.value_loss, "value loss"),
+                    (got.entropy, want.entropy, "entropy"),
+                    (got.approx_kl, want.approx_kl, "approx-KL"),
+                    (got.clip_fraction, want.clip_fraction, "clip fraction"),
+                    (got.grad_norm, want_norm, "gradient norm"),
+                ] {
+                    assert!(
+                        (g - w).abs() <= 1e-5 * w.abs().max(1.0),
+                        "{name} ({what}): {g} vs {w}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn clipped_adam_steps_match_burns() {
+        // Five steps with the norm clip binding (max 0.05): moments, bias correction and
+        // the clip all enter the weights.
+        let device = Device::default().autodiff();
+        let cfg = &configs()[1];
+        let mut m = model(Activation::Relu, 5);
+        let mut fused =
+            FusedPpo::from_model(&m, &preset(Activation::Relu), OBS, ACT, None).unwrap();
+        let mut optim = adam(cfg);
+        let b = batch(32);
+        for step in 0..5 {
+            let idx: Vec<usize> = (0..16).map(|i| (i * 3 + step * 5) % 32).collect();
+            let mb = ppo::Minibatch::gather(&b, &idx, cfg.norm_adv);
+            let (next, want) = burn_step(m, &mut optim, &mb, cfg, &device);
+            m = next;
+            let got = fused.step(&mb, cfg, cfg.learning_rate).unwrap();
+            let want = want.unwrap();
+            assert!(want.grad_norm > cfg.max_grad_norm, "the clip binds");
+            assert!((got.grad_norm - want.grad_norm).abs() <= 1e-5 * want.grad_norm.max(1.0));
+            assert_close(
+                &fused.params,
+                &flat_parameters(&m),
+                1e-5,
+                &format!("weights after step {step}"),
+            );
+        }
+        // The weights written back are the fused path's own.
+        let written = fused.write_into(m.clone());
+        assert_eq!(flat_parameters(&written), fused.params);
+    }
+
+    #[test]
+    fn adam_state_moves_between_burns_record_and_the_fused_path() {
+        let device = Device::default().autodiff();
+        let cfg = &configs()[0];
+        let p = preset(Activation::Tanh);
+        let b = batch(32);
+        let mb = |s: usize| {
+            let idx: Vec<usize> = (0..16).map(|i| (i * 5 + s) % 32).collect();
+            ppo::Minibatch::gather(&b, &idx, cfg.norm_adv)
+        };
+
+        // burn → fused: two burn steps, its record loaded, the third step on both.
+        let mut m = model(Activation::Tanh, 9);
+        let mut optim = adam(cfg);
+        for s in 0..2 {
+            m = burn_step(m, &mut optim, &mb(s), cfg, &device).0;
+        }
+        let record = optim.into_bytes().unwrap().to_vec();
+        let mut fused = FusedPpo::from_model(&m, &p, OBS, ACT, Some(&record)).unwrap();
+        assert!(fused.time.iter().all(|&t| t == 2));
+        let m = burn_step(m, &mut optim, &mb(2), cfg, &device).0;
+        fused.step(&mb(2), cfg, cfg.learning_rate).unwrap();
+        assert_close(&fused.params, &flat_parameters(&m), 1e-5, "burn → fused");
+
+        // fused → burn: the fused record loaded into a fresh burn optimiser.
+        fused.step(&mb(3), cfg, cfg.learning_rate).unwrap();
+        let m = fused.write_into(m);
+        let mut optim = adam(cfg)
+            .from_bytes(Bytes::from_bytes_vec(fused.adam_record().unwrap()))
+            .unwrap();
+        let m = burn_step(m, &mut optim, &mb(4), cfg, &device).0;
+        fused.step(&mb(4), cfg, cfg.learning_rate).unwrap();
+        assert_close(&fused.params, &flat_parameters(&m), 1e-5, "fused → burn");
+    }
+
+    #[test]
+    fn a_whole_update_matches_burns() {
+        // 10 epochs × 4 minibatches, the same shuffles: the two paths agree to rounding.
+        let device = Device::default().autodiff();
+        let cfg = PpoConfig {
+            minibatches: 4,
+            ..PpoConfig::default()
+        };
+        let b = batch(64);
+        let m = model(Activation::Relu, 3);
+        let mut fused =
+            FusedPpo::from_model(&m, &preset(Activation::Relu), OBS, ACT, None).unwrap();
+        let mut optim = adam(&cfg);
+        let (m, want) = ppo::update(
+            m,
+            &mut optim,
+            &b,
+            &cfg,
+            &mut shuffle_rng(1),
+            &device,
+            &mut || {},
+        );
+        let mut beats = 0;
+        let got = ppo::update_fused(&mut fused, &b, &cfg, &mut shuffle_rng(1), &mut || {
+            beats += 1
+        });
+        assert_eq!(
+            (got.steps, got.epochs, beats),
+            (want.steps, want.epochs, 40)
+        );
+        assert_close(
+            &fused.params,
+            &flat_parameters(&m),
+            1e-4,
+            "weights after the update",
+        );
+        assert!((got.approx_kl - want.approx_kl).abs() < 1e-5);
+        assert!((got.value_loss - want.value_loss).abs() < 1e-4 * want.value_loss.max(1.0));
+    }
+
+    #[test]
+    fn a_non_finite_step_leaves_the_weights() {
+        let cfg = PpoConfig::default();
+        let m = model(Activation::Relu, 4);
+        let mut fused =
+            FusedPpo::from_model(&m, &preset(Activation::Relu), OBS, ACT, None).unwrap();
+        let before = fused.params.clone();
+        let mut b = batch(8);
+        b.log_probs = vec![-1e30; 8];
+        let mb = ppo::Minibatch::gather(&b, &(0..8).collect::<Vec<_>>(), true);
+        assert!(fused.step(&mb, &cfg, 1e-3).is_none());
+        assert_eq!(fused.params, before);
+        assert!(fused.time.iter().all(|&t| t == 0), "no Adam step counted");
+    }
+
+    #[test]
+    fn a_model_or_record_that_does_not_fit_is_refused_by_name() {
+        let m = model(Activation::Relu, 2);
+        let wider = Preset {
+            hidden: vec![8, 7],
+            ..preset(Activation::Relu)
+        };
+        let err = FusedPpo::from_model(&m, &wider, OBS, ACT, None)
+            .err()
+            .unwrap();
+        assert!(err.to_string().contains("actor layer 1 weight"), "{err}");
+        let err = FusedPpo::from_model(
+            &m,
+            &preset(Activation::Relu),
+            OBS,
+            ACT,
+            Some(b"not a record"),
+        )
+        .err()
+        .unwrap();
+        assert!(matches!(err, FusedError::Record(_)), "{err}");
+        // A record for another model's parameter ids is no state for this one: Adam starts
+        // afresh for it, as burn's `load_record` does.
+        let other = model(Activation::Relu, 2);
+        let mut f =
+            FusedPpo::from_model(&other, &preset(Activation::Relu), OBS, ACT, None).unwrap();
+        let mb = ppo::Minibatch::gather(&batch(8), &(0..8).collect::<Vec<_>>(), true);
+        f.step(&mb, &PpoConfig::default(), 1e-3).unwrap();
+        let record = f.adam_record().unwrap();
+        let g =
+            FusedPpo::from_model(&m, &preset(Activation::Relu), OBS, ACT, Some(&record)).unwrap();
+        assert!(g.time.iter().all(|&t| t == 0));
+    }
+}
