@@ -106,7 +106,8 @@ fn ppo_beats_random_on_a_short_task() {
         "arrivals out of 100: trained {trained}, random {random}; {:?}",
         summary.last
     );
-    // Measured: trained 35, random 0 (seeds 4 and 5 give 17); a flipped surrogate sign: 2.
+    // Measured with the fused update (the CPU default): trained 38, random 0; with the
+    // surrogate's sign flipped, 0. Before it, on burn's update: 35 (seeds 4 and 5 gave 17).
     assert!(
         trained >= random + 15,
         "trained {trained} vs random {random}"
@@ -115,7 +116,7 @@ fn ppo_beats_random_on_a_short_task() {
 
 /// The real task: Env 1 of the paper's world with its fuzzy reward and every default
 /// setting, the paper's 1 000 training episodes, then the deterministic policy on 50 test
-/// episodes. About 30 s on one core.
+/// episodes. About 15 s on one core.
 #[test]
 fn the_defaults_learn_to_navigate_env1() {
     let cfg = TrainConfig {
@@ -143,9 +144,9 @@ fn the_defaults_learn_to_navigate_env1() {
         "Env 1, 1 000 episodes: {arrived} of 50 test episodes arrived; training {:?}",
         summary.table3.all
     );
-    // Measured: 45 of 50 (training: 628 arrivals, 162 crashes); with the surrogate's sign
-    // flipped, 0 (989 crashes in training). The study's five seeds arrive in 49–86 % of 100
-    // test episodes.
+    // Measured with the fused update (the CPU default): 47 of 50 (training: 753 arrivals, 83
+    // crashes); with the surrogate's sign flipped, 0 (845 crashes in training). On burn's
+    // update the same seed gave 45 (628 / 162).
     assert!(arrived >= 35, "{arrived} of 50 arrived");
 }
 
