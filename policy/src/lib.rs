@@ -5,7 +5,8 @@
 //! features the network computes from the state), the running observation normaliser, and
 //! the **policy blob**: actor weights + encoding + normaliser + version + preset in one
 //! versioned, checksummed byte string that an actor, a server or a checkpoint can load —
-//! and [`LoadedPolicy`], the one way to act with a loaded blob.
+//! and [`LoadedPolicy`], the one way to act with a loaded blob; [`host`] runs the same MLPs'
+//! forward and backward passes on the host, without burn's per-operation overhead.
 //!
 //! Following CleanRL's agent, the networks answer two questions: the value of states
 //! ([`ActorCritic::value`]) and the action distribution of states
