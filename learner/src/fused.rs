@@ -28,7 +28,7 @@ use burn::tensor::{Bytes, Tensor, TensorData};
 use policy::host::{Dense, HostNet, Trace};
 use policy::{Activation, ActorCritic, Preset, gaussian::HALF_LN_2PI};
 
-use crate::ppo::{Minibatch, PpoConfig, StepStats};
+use crate::ppo::{Batch, PpoConfig, StepStats};
 
 /// Adam's β₁ and β₂: burn's defaults, which [`crate::ppo::adam`] keeps.
 const BETA_1: f32 = 0.9;
@@ -364,12 +364,7 @@ impl FusedPpo {
     /// One PPO minibatch step: losses, gradients, the global norm clip and, when every value
     /// is finite, Adam at `learning_rate`; `None`, and the weights left as they were, when
     /// one is not.
-    pub fn step(
-        &mut self,
-        mb: &Minibatch,
-        cfg: &PpoConfig,
-        learning_rate: f64,
-    ) -> Option<StepStats> {
+    pub fn step(&mut self, mb: &Batch, cfg: &PpoConfig, learning_rate: f64) -> Option<StepStats> {
         let mut scratch = std::mem::take(&mut self.scratch);
         let stats = self.gradients(mb, cfg, &mut scratch);
         self.scratch = scratch;
@@ -382,8 +377,8 @@ impl FusedPpo {
 
     /// The minibatch's losses and diagnostics, with the gradient of
     /// L = L^CLIP + c_v·L^V − c_e·H in `self.grads` (PPO Eq. 9, as a loss to minimise).
-    fn gradients(&mut self, mb: &Minibatch, cfg: &PpoConfig, s: &mut Scratch) -> StepStats {
-        let n = mb.rows;
+    fn gradients(&mut self, mb: &Batch, cfg: &PpoConfig, s: &mut Scratch) -> StepStats {
+        let n = mb.len();
         let a_dim = self.action_dim;
         self.grads.iter_mut().for_each(|g| *g = 0.0);
         let inv_n = 1.0 / n as f32;
@@ -408,7 +403,7 @@ impl FusedPpo {
                 sq += z * z;
             }
             let logp = -0.5 * sq - ls_sum - a_dim as f32 * HALF_LN_2PI;
-            let log_ratio = logp - mb.old_log_probs[i];
+            let log_ratio = logp - mb.log_probs[i];
             let ratio = log_ratio.exp();
             let adv = mb.advantages[i];
             let unclipped = -adv * ratio;
@@ -452,7 +447,7 @@ impl FusedPpo {
             let (v, ret) = (s.critic.out[i], mb.returns[i]);
             let err = v - ret;
             let (loss, d) = if cfg.clip_value_loss {
-                let old = mb.old_values[i];
+                let old = mb.values[i];
                 let inside = (v - old).abs() <= cfg.clip_eps;
                 let v_clipped = old + (v - old).clamp(-cfg.clip_eps, cfg.clip_eps);
                 let err_clipped = v_clipped - ret;
@@ -625,8 +620,7 @@ mod tests {
         for activation in [Activation::Relu, Activation::Tanh] {
             for (k, cfg) in configs().iter().enumerate() {
                 let m = model(activation, 11 + k as u64);
-                let mb =
-                    ppo::Minibatch::gather(&batch(24), &(0..24).collect::<Vec<_>>(), cfg.norm_adv);
+                let mb = batch(24).rows(&(0..24).collect::<Vec<_>>(), cfg.norm_adv);
                 let (loss, want) = burn_loss(&m, &mb, cfg, &device);
                 let grads = GradientsParams::from_grads(loss.backward(), &m);
                 let mut burn_grads = Grads(&grads, Vec::new());
@@ -674,7 +668,7 @@ mod tests {
         let b = batch(32);
         for step in 0..5 {
             let idx: Vec<usize> = (0..16).map(|i| (i * 3 + step * 5) % 32).collect();
-            let mb = ppo::Minibatch::gather(&b, &idx, cfg.norm_adv);
+            let mb = b.rows(&idx, cfg.norm_adv);
             let (next, want) = burn_step(m, &mut optim, &mb, cfg, &device);
             m = next;
             let got = fused.step(&mb, cfg, cfg.learning_rate).unwrap();
@@ -701,7 +695,7 @@ mod tests {
         let b = batch(32);
         let mb = |s: usize| {
             let idx: Vec<usize> = (0..16).map(|i| (i * 5 + s) % 32).collect();
-            ppo::Minibatch::gather(&b, &idx, cfg.norm_adv)
+            b.rows(&idx, cfg.norm_adv)
         };
 
         // burn → fused: two burn steps, its record loaded, the third step on both.
@@ -777,7 +771,7 @@ mod tests {
         let before = fused.params.clone();
         let mut b = batch(8);
         b.log_probs = vec![-1e30; 8];
-        let mb = ppo::Minibatch::gather(&b, &(0..8).collect::<Vec<_>>(), true);
+        let mb = b.rows(&(0..8).collect::<Vec<_>>(), true);
         assert!(fused.step(&mb, &cfg, 1e-3).is_none());
         assert_eq!(fused.params, before);
         assert!(fused.time.iter().all(|&t| t == 0), "no Adam step counted");
@@ -809,7 +803,7 @@ mod tests {
         let other = model(Activation::Relu, 2);
         let mut f =
             FusedPpo::from_model(&other, &preset(Activation::Relu), OBS, ACT, None).unwrap();
-        let mb = ppo::Minibatch::gather(&batch(8), &(0..8).collect::<Vec<_>>(), true);
+        let mb = batch(8).rows(&(0..8).collect::<Vec<_>>(), true);
         f.step(&mb, &PpoConfig::default(), 1e-3).unwrap();
         let record = f.adam_record().unwrap();
         let g =

@@ -270,6 +270,31 @@ impl Batch {
     pub fn is_empty(&self) -> bool {
         self.log_probs.is_empty()
     }
+
+    /// Rows `idx`, gathered into a minibatch, advantages standardised over it when
+    /// `norm_adv`.
+    pub fn rows(&self, idx: &[usize], norm_adv: bool) -> Batch {
+        let n = idx.len();
+        let mut advantages = gather(&self.advantages, 1, idx);
+        if norm_adv && n > 1 {
+            let mean = advantages.iter().sum::<f32>() / n as f32;
+            let sd = (advantages.iter().map(|a| (a - mean).powi(2)).sum::<f32>() / (n - 1) as f32)
+                .sqrt();
+            advantages
+                .iter_mut()
+                .for_each(|a| *a = (*a - mean) / (sd + 1e-8));
+        }
+        Batch {
+            obs_dim: self.obs_dim,
+            action_dim: self.action_dim,
+            observations: gather(&self.observations, self.obs_dim, idx),
+            actions: gather(&self.actions, self.action_dim, idx),
+            log_probs: gather(&self.log_probs, 1, idx),
+            advantages,
+            returns: gather(&self.returns, 1, idx),
+            values: gather(&self.values, 1, idx),
+        }
+    }
 }
 
 /// What one update measured (means over the minibatches it ran).
@@ -304,56 +329,6 @@ fn gather(src: &[f32], width: usize, idx: &[usize]) -> Vec<f32> {
         out.extend_from_slice(&src[i * width..(i + 1) * width]);
     }
     out
-}
-
-/// One minibatch: the batch's rows `idx`, gathered, advantages normalised when configured.
-#[derive(Clone, Debug)]
-pub struct Minibatch {
-    /// Rows.
-    pub rows: usize,
-    /// Observation length.
-    pub obs_dim: usize,
-    /// Action length.
-    pub action_dim: usize,
-    /// Normalised observations, [rows, obs_dim].
-    pub observations: Vec<f32>,
-    /// Raw sampled actions, [rows, action_dim].
-    pub actions: Vec<f32>,
-    /// Behaviour log-probabilities, [rows].
-    pub old_log_probs: Vec<f32>,
-    /// Advantages Â, [rows] (standardised over the minibatch when `norm_adv`).
-    pub advantages: Vec<f32>,
-    /// Returns, [rows].
-    pub returns: Vec<f32>,
-    /// Values at collection, [rows].
-    pub old_values: Vec<f32>,
-}
-
-impl Minibatch {
-    /// Rows `idx` of `batch`.
-    pub fn gather(batch: &Batch, idx: &[usize], norm_adv: bool) -> Self {
-        let n = idx.len();
-        let mut advantages = gather(&batch.advantages, 1, idx);
-        if norm_adv && n > 1 {
-            let mean = advantages.iter().sum::<f32>() / n as f32;
-            let sd = (advantages.iter().map(|a| (a - mean).powi(2)).sum::<f32>() / (n - 1) as f32)
-                .sqrt();
-            advantages
-                .iter_mut()
-                .for_each(|a| *a = (*a - mean) / (sd + 1e-8));
-        }
-        Self {
-            rows: n,
-            obs_dim: batch.obs_dim,
-            action_dim: batch.action_dim,
-            observations: gather(&batch.observations, batch.obs_dim, idx),
-            actions: gather(&batch.actions, batch.action_dim, idx),
-            old_log_probs: gather(&batch.log_probs, 1, idx),
-            advantages,
-            returns: gather(&batch.returns, 1, idx),
-            old_values: gather(&batch.values, 1, idx),
-        }
-    }
 }
 
 /// What one minibatch step measured.
@@ -393,7 +368,7 @@ pub fn run_epochs(
     cfg: &PpoConfig,
     rng: &mut Pcg64Mcg,
     on_step: &mut dyn FnMut(),
-    step: &mut dyn FnMut(&Minibatch) -> Option<StepStats>,
+    step: &mut dyn FnMut(&Batch) -> Option<StepStats>,
 ) -> UpdateStats {
     let b = batch.len();
     let mb = (b / cfg.minibatches.max(1)).max(1);
@@ -405,7 +380,7 @@ pub fn run_epochs(
         let mut epoch_n = 0;
         for idx in order.chunks(mb) {
             on_step();
-            let Some(s) = step(&Minibatch::gather(batch, idx, cfg.norm_adv)) else {
+            let Some(s) = step(&batch.rows(idx, cfg.norm_adv)) else {
                 stats.skipped_steps += 1;
                 continue;
             };
@@ -444,11 +419,11 @@ pub fn run_epochs(
 /// L^CLIP + c_v·L^V − c_e·H — and its diagnostics (the gradient norm left 0).
 pub fn burn_loss(
     model: &ActorCritic,
-    mb: &Minibatch,
+    mb: &Batch,
     cfg: &PpoConfig,
     device: &Device,
 ) -> (Tensor<1>, StepStats) {
-    let (n, obs_dim, action_dim) = (mb.rows, mb.obs_dim, mb.action_dim);
+    let (n, obs_dim, action_dim) = (mb.len(), mb.obs_dim, mb.action_dim);
     let t1 = |v: &[f32]| Tensor::<1>::from_data(TensorData::new(v.to_vec(), [v.len()]), device);
     let obs = Tensor::<2>::from_data(
         TensorData::new(mb.observations.clone(), [n, obs_dim]),
@@ -459,12 +434,12 @@ pub fn burn_loss(
     let mean = model.actor.forward(obs.clone());
     let log_std = model.actor.log_std();
     let logp = gaussian::log_prob(mean, log_std.clone(), act);
-    let log_ratio = logp - t1(&mb.old_log_probs);
+    let log_ratio = logp - t1(&mb.log_probs);
     let ratio = log_ratio.clone().exp();
     let pg = clipped_surrogate(ratio.clone(), t1(&mb.advantages), cfg.clip_eps);
     let v = value_loss(
         model.value(obs),
-        t1(&mb.old_values),
+        t1(&mb.values),
         t1(&mb.returns),
         cfg.clip_eps,
         cfg.clip_value_loss,
@@ -503,7 +478,7 @@ pub fn burn_loss(
 pub fn burn_step(
     model: ActorCritic,
     optim: &mut ModuleOptimizer,
-    mb: &Minibatch,
+    mb: &Batch,
     cfg: &PpoConfig,
     device: &Device,
 ) -> (ActorCritic, Option<StepStats>) {

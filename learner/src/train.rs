@@ -12,6 +12,7 @@
 //! next policy blob (weights + normaliser).
 
 use burn::module::Module;
+use burn::optim::ModuleOptimizer;
 use burn::store::ModuleRecord;
 use burn::tensor::{Bytes, Tensor, TensorData};
 use std::collections::BTreeMap;
@@ -70,9 +71,7 @@ pub struct Trainer {
     preset: Preset,
     device: Device,
     model: Option<ActorCritic>,
-    optim: burn::optim::ModuleOptimizer,
-    /// The weights' working copy and Adam state when the update runs on the fused path.
-    fused: Option<FusedPpo>,
+    optim: Optimiser,
     normalizer: ObsNormalizer,
     snapshots: BTreeMap<u64, ObsNormalizer>,
     scaler: RewardScaler,
@@ -97,21 +96,43 @@ pub struct Trainer {
     selected: Option<(Validation, Vec<u8>)>,
 }
 
-/// The fused path's copy of `model` and of the Adam state in `adam` (a checkpoint's
-/// `optimizer.bpk`), when `cfg` runs the update there.
-fn fused_path(
-    cfg: &TrainConfig,
-    model: &ActorCritic,
-    preset: &Preset,
-    adam: Option<&[u8]>,
-) -> anyhow::Result<Option<FusedPpo>> {
-    if cfg.ppo.engine.resolve() != Engine::Fused {
-        return Ok(None);
+/// What runs the update and holds Adam's state (`ppo.engine` resolved).
+enum Optimiser {
+    /// burn's optimiser over the model's own parameters.
+    Burn(ModuleOptimizer),
+    /// The fused path: its working copy of the weights and its Adam state; the model gets
+    /// the weights after every update.
+    Fused(Box<FusedPpo>),
+}
+
+impl Optimiser {
+    /// The optimiser for `cfg` over `model`, with the Adam state of `adam` (a checkpoint's
+    /// `optimizer.bpk`) when given.
+    fn new(
+        cfg: &TrainConfig,
+        model: &ActorCritic,
+        preset: &Preset,
+        adam: Option<Vec<u8>>,
+    ) -> anyhow::Result<Self> {
+        if cfg.ppo.engine.resolve() == Engine::Fused {
+            let width = cfg.encoding.width(STATE_DIM);
+            let fused = FusedPpo::from_model(model, preset, width, ACTION_DIM, adam.as_deref())?;
+            return Ok(Self::Fused(Box::new(fused)));
+        }
+        let optim = ppo::adam(&cfg.ppo);
+        Ok(Self::Burn(match adam {
+            Some(bytes) => optim.from_bytes(Bytes::from_bytes_vec(bytes))?,
+            None => optim,
+        }))
     }
-    let width = cfg.encoding.width(STATE_DIM);
-    Ok(Some(FusedPpo::from_model(
-        model, preset, width, ACTION_DIM, adam,
-    )?))
+
+    /// Adam's state in burn's optimiser-record layout (`optimizer.bpk`).
+    fn record(&self) -> anyhow::Result<Vec<u8>> {
+        Ok(match self {
+            Self::Burn(optim) => optim.into_bytes()?.to_vec(),
+            Self::Fused(fused) => fused.adam_record()?,
+        })
+    }
 }
 
 /// The outcomes of a format-1 checkpoint's `outcomes` letters.
@@ -184,10 +205,8 @@ impl Trainer {
         let normalizer = ObsNormalizer::new(width);
         let mut snapshots = BTreeMap::new();
         snapshots.insert(0, normalizer.clone());
-        let fused = fused_path(&cfg, &model, &preset, None)?;
         Ok(Self {
-            optim: ppo::adam(&cfg.ppo),
-            fused,
+            optim: Optimiser::new(&cfg, &model, &preset, None)?,
             scaler: RewardScaler::new(cfg.ppo.gamma as f64, cfg.ppo.reward_clip),
             rng: ppo::shuffle_rng(sim_core::derive_seed(cfg.seed, 0x5EED)),
             preset,
@@ -275,10 +294,7 @@ impl Trainer {
         let model = fresh
             .try_load_record(record)
             .map_err(|e| anyhow::anyhow!("checkpoint model.bpk does not fit the preset: {e}"))?;
-        let fused = fused_path(&s.config, &model, &preset, Some(&ckpt.optimizer))
-            .map_err(|e| anyhow::anyhow!("checkpoint optimizer.bpk: {e}"))?;
-        let optim = ppo::adam(&s.config.ppo)
-            .from_bytes(Bytes::from_bytes_vec(ckpt.optimizer))
+        let optim = Optimiser::new(&s.config, &model, &preset, Some(ckpt.optimizer))
             .map_err(|e| anyhow::anyhow!("checkpoint optimizer.bpk: {e}"))?;
         if let Some(a) = s.actors.iter().find(|a| {
             s.config.transport == LocalTransport::Inproc && a.actor_id as usize >= s.config.actors
@@ -291,7 +307,6 @@ impl Trainer {
         }
         Ok(Self {
             optim,
-            fused,
             scaler: s.scaler,
             rng: s.rng,
             preset,
@@ -348,16 +363,10 @@ impl Trainer {
             .into_record()
             .into_bytes()
             .map_err(|e| anyhow::anyhow!("serialising the model: {e}"))?;
-        let optimizer = match &self.fused {
-            Some(f) => f
-                .adam_record()
-                .map_err(|e| anyhow::anyhow!("serialising the optimiser: {e}"))?,
-            None => self
-                .optim
-                .into_bytes()
-                .map_err(|e| anyhow::anyhow!("serialising the optimiser: {e}"))?
-                .to_vec(),
-        };
+        let optimizer = self
+            .optim
+            .record()
+            .map_err(|e| anyhow::anyhow!("serialising the optimiser: {e}"))?;
         Ok(Checkpoint {
             state: LearnerState {
                 format_version: CHECKPOINT_VERSION,
@@ -575,7 +584,9 @@ impl Trainer {
 
     /// Turns accepted chunks into one PPO batch (see the module doc).
     fn assemble(&mut self, chunks: &mut [RolloutChunk]) -> (Batch, f64) {
-        let critic = self.model.as_ref().expect("model").critic.valid();
+        // burn's critic, off the autodiff graph, only where it computes the values.
+        let critic = matches!(self.optim, Optimiser::Burn(_))
+            .then(|| self.model.as_ref().expect("model").critic.valid());
         let inference = self.device.clone().inner();
         let encoding = self.cfg.encoding;
         let width = encoding.width(STATE_DIM);
@@ -603,14 +614,16 @@ impl Trainer {
             let mut normalized = vec![0.0; features.len()];
             norm.normalize(&features, &mut normalized);
             let rows = normalized.len() / width;
-            let v: Vec<f32> = match &mut self.fused {
-                Some(fused) => fused.values(&normalized, rows),
-                None => {
+            let v: Vec<f32> = match &mut self.optim {
+                Optimiser::Fused(fused) => fused.values(&normalized, rows),
+                Optimiser::Burn(_) => {
                     let x = Tensor::<2>::from_data(
                         TensorData::new(normalized.clone(), [rows, width]),
                         &inference,
                     );
                     critic
+                        .as_ref()
+                        .expect("burn's critic")
                         .forward(x)
                         .into_data()
                         .try_to_vec()
@@ -696,15 +709,15 @@ impl Trainer {
         let model = self.model.take().expect("model");
         let ppo = self.ppo_now();
         let heartbeat = self.heartbeat.clone();
-        let (model, stats) = match &mut self.fused {
-            Some(fused) => {
+        let (model, stats) = match &mut self.optim {
+            Optimiser::Fused(fused) => {
                 let stats =
                     ppo::update_fused(fused, &batch, &ppo, &mut self.rng, &mut || heartbeat.beat());
                 (fused.write_into(model), stats)
             }
-            None => ppo::update(
+            Optimiser::Burn(optim) => ppo::update(
                 model,
-                &mut self.optim,
+                optim,
                 &batch,
                 &ppo,
                 &mut self.rng,
