@@ -328,6 +328,7 @@ mod tests {
         let header = PolicyHeader {
             preset: Preset::cpu(),
             encoding: Encoding::Egocentric,
+            prior: policy::Prior::None,
             obs_dim: STATE_DIM,
             action_dim: ACTION_DIM,
             version,

@@ -353,6 +353,10 @@ struct RunSettings {
     /// The hidden layers' nonlinearity: `relu` (the paper's) or `tanh`.
     #[arg(long, conflicts_with = "resume")]
     activation: Option<policy::Activation>,
+    /// A controller the network's output is added to: `none`, or `baseline` (the network
+    /// learns a correction of the baseline controller's action).
+    #[arg(long, conflicts_with = "resume")]
+    prior: Option<policy::Prior>,
     /// What runs the PPO update: `auto` (`fused` on the CPU backend, `burn` on the others),
     /// `fused` (forward, backward and Adam without a graph) or `burn` (its autodiff graph).
     #[arg(long, conflicts_with = "resume", value_enum)]
@@ -481,6 +485,7 @@ fn resolve(args: &RunSettings, episodes: Option<u64>, steps: Option<u64>) -> Res
         preset,
         encoding,
         activation,
+        prior,
         actors,
         envs_per_actor,
         horizon,

@@ -3,7 +3,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use policy::{Activation, Encoding, Preset};
+use policy::{Activation, Encoding, Preset, Prior};
 use sim_core::{EnvKind, STATE_DIM, SimConfig};
 
 use crate::ppo::PpoConfig;
@@ -28,6 +28,10 @@ pub struct TrainConfig {
     /// The hidden layers' nonlinearity, `relu` (the paper's) or `tanh`. Part of the policy:
     /// its blob names it. See docs/learner.md.
     pub activation: Activation,
+    /// A controller whose action the network's output is added to (residual policy
+    /// learning): `none` or `baseline` (docs/baseline.md). Part of the policy: its blob
+    /// names it. See docs/learner.md.
+    pub prior: Prior,
     /// The actor's log-std at the start: −0.5 (σ ≈ 0.61 in action units; CleanRL starts at
     /// 0, σ = 1, which sends a third of the samples past the ±1 action clip).
     pub init_log_std: f32,
@@ -82,6 +86,7 @@ impl Default for TrainConfig {
             preset: "cpu".into(),
             encoding: Encoding::Egocentric,
             activation: Activation::Relu,
+            prior: Prior::None,
             init_log_std: -0.5,
             actors: 1,
             transport: LocalTransport::Shm,
@@ -138,6 +143,21 @@ impl TrainConfig {
         }
         self.encoding.check(STATE_DIM)?;
         self.sim.world.validate()?;
+        if self.prior == Prior::Baseline {
+            let w = &self.sim.world;
+            let c = sim_core::BaselineConfig::default();
+            anyhow::ensure!(
+                w.action_scale == c.action_scale
+                    && [w.robot.max_linear_speed, w.robot.max_angular_speed] == c.max_speed,
+                "the `baseline` prior plans with an action scale of {} and speed limits of {:?}; \
+                 this world has {} and [{}, {}]",
+                c.action_scale,
+                c.max_speed,
+                w.action_scale,
+                w.robot.max_linear_speed,
+                w.robot.max_angular_speed
+            );
+        }
         Ok(preset)
     }
 

@@ -332,6 +332,7 @@ mod tests {
         let header = policy::PolicyHeader {
             preset: policy::Preset::cpu(),
             encoding: policy::Encoding::Raw,
+            prior: policy::Prior::None,
             obs_dim: STATE_DIM,
             action_dim: ACTION_DIM,
             version,

@@ -416,7 +416,8 @@ impl Trainer {
             self.version,
             STATE_DIM,
             ACTION_DIM,
-        )?)
+        )?
+        .with_prior(self.cfg.prior))
     }
 
     /// The current policy as an encoded blob.
@@ -425,6 +426,7 @@ impl Trainer {
         let header = PolicyHeader {
             preset: self.preset.clone(),
             encoding: self.cfg.encoding,
+            prior: self.cfg.prior,
             obs_dim: STATE_DIM,
             action_dim: ACTION_DIM,
             version: self.version,
@@ -657,7 +659,12 @@ impl Trainer {
             batch
                 .observations
                 .extend_from_slice(&normalized[..len * width]);
-            batch.actions.extend_from_slice(&chunk.actions);
+            // The network is trained on what it adds to the prior's action (policy::prior).
+            let mut actions = chunk.actions.clone();
+            self.cfg
+                .prior
+                .add(&chunk.observations, STATE_DIM, &mut actions, -1.0);
+            batch.actions.extend_from_slice(&actions);
             batch.log_probs.extend_from_slice(&chunk.log_probs);
             batch.advantages.extend_from_slice(&adv);
             batch.returns.extend_from_slice(&returns);
@@ -929,6 +936,7 @@ impl Trainer {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use policy::Prior;
     use proto::FORMAT_VERSION;
 
     fn trainer(episodes: u64) -> Trainer {
@@ -1031,6 +1039,37 @@ mod tests {
         let mut t = t;
         t.version = 6;
         assert!(t.produced_by(&current, &forged));
+    }
+
+    #[test]
+    fn a_run_with_a_prior_publishes_it_and_trains_the_network_on_what_it_adds() {
+        let with_prior = |prior| {
+            let mut t = trainer(10);
+            t.cfg.prior = prior;
+            t
+        };
+        let device = Device::default();
+        let (mut plain, mut residual) = (with_prior(Prior::None), with_prior(Prior::Baseline));
+        let blob = PolicyBlob::decode(&residual.policy_blob()).unwrap();
+        assert_eq!(blob.header.prior, Prior::Baseline);
+        // A fresh network adds almost nothing: the policy acts as the controller does.
+        let loaded =
+            LoadedPolicy::from_blob(&residual.policy_blob(), STATE_DIM, ACTION_DIM, &device)
+                .unwrap();
+        let s = chunk().observations;
+        let want = sim_core::Baseline::default().act(s[..STATE_DIM].try_into().unwrap());
+        let got = loaded.means(&s[..STATE_DIM], &device);
+        assert!((got[0] - want[0]).abs() < 0.05 && (got[1] - want[1]).abs() < 0.05);
+        // The same chunk with the controller's action added to every action trains the
+        // residual run's network as the plain run's (to the rounding of a + b − b).
+        let mut shifted = chunk();
+        Prior::Baseline.add(&shifted.observations, STATE_DIM, &mut shifted.actions, 1.0);
+        plain.iterate(&mut [chunk()]).unwrap();
+        residual.iterate(&mut [shifted]).unwrap();
+        let (a, b) = (flat_parameters(&plain.model()), flat_parameters(&residual.model()));
+        let worst = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max);
+        assert!(worst < 1e-5, "the weights differ by {worst}");
+        assert_ne!(a, flat_parameters(&with_prior(Prior::None).model()));
     }
 
     #[test]

@@ -23,6 +23,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::Device;
 use crate::encoding::Encoding;
+use crate::prior::Prior;
 use crate::error::PolicyError;
 use crate::net::{Actor, flat_parameters};
 use crate::normalizer::ObsNormalizer;
@@ -43,6 +44,10 @@ pub struct PolicyHeader {
     /// written before encodings existed, which are `raw`.
     #[serde(default)]
     pub encoding: Encoding,
+    /// The controller whose action the network's output is added to ([`Prior`]); absent
+    /// in blobs without one, and in every blob written before priors existed.
+    #[serde(default, skip_serializing_if = "Prior::is_none")]
+    pub prior: Prior,
     /// State length (11 for fuzzynav's state S(k)); the network reads
     /// [`PolicyHeader::input_dim`] features computed from it.
     pub obs_dim: usize,
@@ -182,6 +187,7 @@ impl PolicyBlob {
             return Err(PolicyError::Shape("empty dimensions in the header".into()));
         }
         h.encoding.check(h.obs_dim)?;
+        h.prior.check(h.obs_dim, h.action_dim)?;
         // Before anything is allocated for it: the network the header describes must fit
         // in the weights that came with it (4 bytes a parameter, and burnpack's framing),
         // so a hostile header cannot make a loader build a network of any size.
@@ -249,6 +255,7 @@ mod tests {
         PolicyHeader {
             preset,
             encoding: Encoding::Raw,
+            prior: Prior::None,
             obs_dim: 11,
             action_dim: 2,
             version,
@@ -384,6 +391,28 @@ mod tests {
         let old = PolicyBlob::decode(&frame(&json, &blob.weights)).unwrap();
         assert_eq!(old.header.encoding, Encoding::Raw);
         assert_eq!(means(&old.actor(&dev).unwrap(), &dev), means(&actor, &dev));
+    }
+
+    #[test]
+    fn the_prior_travels_in_the_header_and_a_blob_without_one_does_not_name_it() {
+        let dev = Device::default();
+        let actor = Actor::new(&Preset::cpu(), 11, 2, 3, &dev);
+        let plain = PolicyBlob::new(&actor, header(Preset::cpu(), 4)).unwrap();
+        let json = serde_json::to_value(&plain.header).unwrap();
+        assert!(json.get("prior").is_none(), "{json}");
+        assert_eq!(
+            PolicyBlob::decode(&plain.encode()).unwrap().header.prior,
+            Prior::None
+        );
+        let mut h = header(Preset::cpu(), 4);
+        h.prior = Prior::Baseline;
+        let with = PolicyBlob::new(&actor, h).unwrap();
+        let back = PolicyBlob::decode(&with.encode()).unwrap();
+        assert_eq!(back.header.prior, Prior::Baseline);
+        let mut json = serde_json::to_value(&with.header).unwrap();
+        json["prior"] = "oracle".into();
+        let e = PolicyBlob::decode(&frame(&json, &with.weights)).unwrap_err();
+        assert!(e.to_string().contains("oracle"), "{e}");
     }
 
     #[test]

@@ -10,7 +10,9 @@ use rand::Rng;
 use rand_distr::{Distribution, StandardNormal};
 
 use crate::host::{HostActor, on_cpu_backend};
-use crate::{Actor, Device, Encoding, ObsNormalizer, PolicyBlob, PolicyError, gaussian};
+use crate::{
+    Actor, Device, Encoding, ObsNormalizer, PolicyBlob, PolicyError, Prior, gaussian,
+};
 
 /// A policy ready for inference: the actor network, its input encoding and its normaliser.
 pub struct LoadedPolicy {
@@ -18,6 +20,8 @@ pub struct LoadedPolicy {
     actor: Actor,
     /// The features it reads, computed from the state.
     pub encoding: Encoding,
+    /// The controller whose action its means include.
+    pub prior: Prior,
     /// The normaliser of those features.
     pub normalizer: ObsNormalizer,
     /// Its version.
@@ -48,14 +52,15 @@ impl LoadedPolicy {
         }
         let actor = blob.actor(device)?;
         let h = blob.header;
-        Self::from_parts(
+        Ok(Self::from_parts(
             actor,
             h.encoding,
             h.normalizer,
             h.version,
             state_dim,
             action_dim,
-        )
+        )?
+        .with_prior(h.prior))
     }
 
     /// A policy of an actor in memory (a trainer's own), without encoding it into a blob:
@@ -79,12 +84,19 @@ impl LoadedPolicy {
             host,
             actor,
             encoding,
+            prior: Prior::None,
             normalizer,
             version,
             state_dim,
             action_dim,
             log_std,
         })
+    }
+
+    /// The same policy with `prior`'s action added to its means.
+    pub fn with_prior(mut self, prior: Prior) -> Self {
+        self.prior = prior;
+        self
     }
 
     /// Values per state.
@@ -98,8 +110,15 @@ impl LoadedPolicy {
     }
 
     /// Action means for raw states (rows of [`LoadedPolicy::state_dim`] values, encoded and
-    /// normalised here), one row of [`LoadedPolicy::action_dim`] values per state.
+    /// normalised here), one row of [`LoadedPolicy::action_dim`] values per state: the
+    /// network's output plus the prior's action.
     pub fn means(&self, raw: &[f32], device: &Device) -> Vec<f32> {
+        let mut means = self.network_means(raw, device);
+        self.prior.add(raw, self.state_dim, &mut means, 1.0);
+        means
+    }
+
+    fn network_means(&self, raw: &[f32], device: &Device) -> Vec<f32> {
         let n = raw.len() / self.state_dim;
         let features = self.encoding.encode(raw, self.state_dim);
         let mut norm = vec![0.0; features.len()];
@@ -139,6 +158,10 @@ mod tests {
     use rand::SeedableRng;
 
     fn blob(encoding: Encoding) -> Vec<u8> {
+        blob_with(encoding, Prior::None)
+    }
+
+    fn blob_with(encoding: Encoding, prior: Prior) -> Vec<u8> {
         let device = Device::default();
         let width = encoding.width(11);
         let model = ActorCritic::new(&Preset::cpu(), width, 2, 3, &device);
@@ -147,6 +170,7 @@ mod tests {
         let header = PolicyHeader {
             preset: Preset::cpu(),
             encoding,
+            prior,
             obs_dim: 11,
             action_dim: 2,
             version: 7,
@@ -163,6 +187,27 @@ mod tests {
         let means = p.means(&[0.1; 3 * 11], &Device::default());
         assert_eq!(means.len(), 6);
         assert!(means.iter().all(|m| m.is_finite()));
+    }
+
+    #[test]
+    fn a_blob_with_the_baseline_prior_adds_the_controllers_action_to_the_networks() {
+        let device = Device::default();
+        let mut states = vec![0.5f32; 2 * 11];
+        states[3] = 1.0; // the first state's goal 1 rad to the left
+        states[11 + 5] = 0.2; // the second already at full speed
+        let plain = LoadedPolicy::from_blob(&blob(Encoding::Egocentric), 11, 2, &device).unwrap();
+        let with = blob_with(Encoding::Egocentric, Prior::Baseline);
+        let p = LoadedPolicy::from_blob(&with, 11, 2, &device).unwrap();
+        assert_eq!(p.prior, Prior::Baseline);
+        let (a, b) = (plain.means(&states, &device), p.means(&states, &device));
+        let controller = sim_core::Baseline::default();
+        for (i, s) in states.chunks_exact(11).enumerate() {
+            let want = controller.act(s.try_into().unwrap());
+            for d in 0..2 {
+                assert!((b[2 * i + d] - a[2 * i + d] - want[d]).abs() < 1e-6);
+            }
+        }
+        assert_ne!(a, b);
     }
 
     #[test]

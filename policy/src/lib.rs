@@ -29,6 +29,7 @@ pub mod init;
 pub mod net;
 pub mod normalizer;
 pub mod preset;
+pub mod prior;
 
 pub use blob::{BLOB_FORMAT_VERSION, PolicyBlob, PolicyHeader};
 pub use encoding::Encoding;
@@ -37,6 +38,7 @@ pub use inference::LoadedPolicy;
 pub use net::{Actor, ActorCritic, Critic, Mlp, flat_parameters};
 pub use normalizer::{ObsNormalizer, RunningMeanStd};
 pub use preset::{Activation, Preset};
+pub use prior::Prior;
 
 /// The burn device type used throughout (burn 0.22 dispatches backends at run time).
 pub type Device = burn::tensor::Device;

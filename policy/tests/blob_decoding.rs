@@ -18,6 +18,7 @@ fn blob() -> Vec<u8> {
     let header = PolicyHeader {
         preset,
         encoding: Encoding::Raw,
+        prior: policy::Prior::None,
         obs_dim: 11,
         action_dim: 2,
         version: 3,

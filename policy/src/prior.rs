@@ -1,0 +1,129 @@
+//! A controller under the network: residual policy learning (Silver et al. 2018,
+//! Johannink et al. 2019). With a prior the policy's action mean is the controller's action
+//! plus the network's output, so a fresh network (its head initialised near zero) acts as
+//! the controller does and PPO learns the correction. The prior reads the same 11-value
+//! state (SPEC §5) and is part of the policy: the blob's header names it, so actors,
+//! `learner eval`, `learner serve` and its clients add the same controller's action.
+//!
+//! PPO needs nothing else: N(a; b(s) + μθ(s), σ) = N(a − b(s); μθ(s), σ), so the learner
+//! trains the network on a − b(s) and every log-probability, ratio and entropy is unchanged.
+
+use serde::{Deserialize, Serialize};
+use std::fmt;
+use std::str::FromStr;
+
+use sim_core::{Baseline, STATE_DIM};
+
+use crate::error::PolicyError;
+
+/// The controller whose action the network's output is added to.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Prior {
+    /// None: the network's output is the action mean. Blobs written before priors existed
+    /// have none.
+    #[default]
+    None,
+    /// `sim_core::Baseline` with its default tuning (the reactive go-to-goal controller of
+    /// docs/baseline.md), for the SPEC's action scale (0.05) and speed limits (0.2 m/s,
+    /// 0.2 rad/s).
+    Baseline,
+}
+
+impl Prior {
+    /// Every prior, in the order the CLI lists them.
+    pub const ALL: [Prior; 2] = [Prior::None, Prior::Baseline];
+
+    /// The prior's name in configs and blob headers.
+    pub fn name(self) -> &'static str {
+        match self {
+            Prior::None => "none",
+            Prior::Baseline => "baseline",
+        }
+    }
+
+    /// Whether there is no prior (the header leaves the field out then).
+    pub fn is_none(&self) -> bool {
+        *self == Prior::None
+    }
+
+    /// Whether the prior can read states of `state_dim` values and act in `action_dim`.
+    pub fn check(self, state_dim: usize, action_dim: usize) -> Result<(), PolicyError> {
+        match self {
+            Prior::None => Ok(()),
+            Prior::Baseline if state_dim == STATE_DIM && action_dim == 2 => Ok(()),
+            Prior::Baseline => Err(PolicyError::Shape(format!(
+                "the `baseline` prior reads states of {STATE_DIM} values and acts in 2, not \
+                 {state_dim} and {action_dim}"
+            ))),
+        }
+    }
+
+    /// Adds the prior's action for each row of `states` (rows of `state_dim` values) to the
+    /// matching row of `actions` (rows of `action_dim` values); `sign` −1 takes it away.
+    pub fn add(self, states: &[f32], state_dim: usize, actions: &mut [f32], sign: f32) {
+        let Prior::Baseline = self else {
+            return;
+        };
+        let controller = Baseline::default();
+        for (s, a) in states
+            .chunks_exact(state_dim)
+            .zip(actions.chunks_exact_mut(2))
+        {
+            let s: &[f32; STATE_DIM] = s.try_into().expect("checked state width");
+            let b = controller.act(s);
+            a[0] += sign * b[0];
+            a[1] += sign * b[1];
+        }
+    }
+}
+
+impl fmt::Display for Prior {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Prior {
+    type Err = PolicyError;
+
+    fn from_str(s: &str) -> Result<Self, PolicyError> {
+        Self::ALL
+            .into_iter()
+            .find(|p| p.name() == s)
+            .ok_or_else(|| {
+                PolicyError::Shape(format!("unknown prior `{s}` (known: `none`, `baseline`)"))
+            })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_baseline_prior_adds_and_takes_away_the_controllers_action() {
+        let mut s = [0.5f32; STATE_DIM];
+        s[3] = 0.4; // the goal 0.4 rad to the left, nothing near
+        s[5] = 0.0;
+        let want = Baseline::default().act(&s);
+        let mut a = [0.25f32, -0.5];
+        Prior::Baseline.add(&s, STATE_DIM, &mut a, 1.0);
+        assert_eq!(a, [0.25 + want[0], -0.5 + want[1]]);
+        Prior::Baseline.add(&s, STATE_DIM, &mut a, -1.0);
+        assert_eq!(a, [0.25, -0.5]);
+        Prior::None.add(&s, STATE_DIM, &mut a, 1.0);
+        assert_eq!(a, [0.25, -0.5]);
+    }
+
+    #[test]
+    fn names_round_trip_and_bad_ones_are_refused() {
+        for p in Prior::ALL {
+            assert_eq!(p.name().parse::<Prior>().unwrap(), p);
+        }
+        let e = "bug".parse::<Prior>().unwrap_err().to_string();
+        assert!(e.contains("unknown prior `bug`"), "{e}");
+        assert!(Prior::Baseline.check(11, 2).is_ok());
+        assert!(Prior::Baseline.check(12, 2).is_err());
+    }
+}
