@@ -278,8 +278,9 @@ fn infer(
                 // A robot must never be sent NaN or an infinite velocity.
                 let why = format!("policy v{} produced a non-finite action", policy.version);
                 warn!(version = policy.version, "{why}; not served");
-                let _ = job.reply.send(Err(Status::internal(why.clone())));
-                heartbeat.fail(why);
+                // Health first: a client that got the error must find the service unhealthy.
+                heartbeat.fail(why.clone());
+                let _ = job.reply.send(Err(Status::internal(why)));
             }
         }
     }
