@@ -29,8 +29,9 @@ pub struct TrainConfig {
     /// its blob names it. See docs/learner.md.
     pub activation: Activation,
     /// A controller whose action the network's output is added to (residual policy
-    /// learning): `none` or `baseline` (docs/baseline.md). Part of the policy: its blob
-    /// names it. See docs/learner.md.
+    /// learning): `baseline` (the reactive controller of docs/baseline.md; the network
+    /// learns its correction) or `none` (the network's output is the action mean). Part of
+    /// the policy: its blob names it. See docs/learner.md.
     pub prior: Prior,
     /// The actor's log-std at the start: −0.5 (σ ≈ 0.61 in action units; CleanRL starts at
     /// 0, σ = 1, which sends a third of the samples past the ±1 action clip).
@@ -86,7 +87,7 @@ impl Default for TrainConfig {
             preset: "cpu".into(),
             encoding: Encoding::Egocentric,
             activation: Activation::Relu,
-            prior: Prior::None,
+            prior: Prior::Baseline,
             init_log_std: -0.5,
             actors: 1,
             transport: LocalTransport::Shm,

@@ -73,6 +73,7 @@ fn ppo_beats_random_on_a_short_task() {
         // Its own settings, not the defaults: the bound below was measured with them (the
         // raw 11-value input; the defaults are checked on the real task below).
         encoding: policy::Encoding::Raw,
+        prior: policy::Prior::None,
         init_log_std: 0.0,
         ppo: PpoConfig {
             learning_rate: 3e-4,
@@ -114,18 +115,10 @@ fn ppo_beats_random_on_a_short_task() {
     );
 }
 
-/// The real task: Env 1 of the paper's world with its fuzzy reward and every default
-/// setting, the paper's 1 000 training episodes, then the deterministic policy on 50 test
-/// episodes. About 15 s on one core.
-#[test]
-fn the_defaults_learn_to_navigate_env1() {
-    let cfg = TrainConfig {
-        env: 1,
-        episodes: Some(1000),
-        seed: 7,
-        transport: learner::LocalTransport::Inproc,
-        ..TrainConfig::default()
-    };
+/// Trains Env 1 of the paper's world with its fuzzy reward, `cfg`'s settings and the
+/// paper's 1 000 training episodes, then returns how many of 50 test episodes the
+/// deterministic policy arrives in.
+fn env1_test_arrivals(cfg: TrainConfig) -> usize {
     let sim = cfg.sim.clone();
     let mut trainer = Trainer::new(cfg).unwrap();
     let summary = trainer.run(&AtomicBool::new(false), |_| {}).unwrap();
@@ -144,6 +137,35 @@ fn the_defaults_learn_to_navigate_env1() {
         "Env 1, 1 000 episodes: {arrived} of 50 test episodes arrived; training {:?}",
         summary.table3.all
     );
+    arrived
+}
+
+fn real_task(prior: policy::Prior) -> TrainConfig {
+    TrainConfig {
+        env: 1,
+        episodes: Some(1000),
+        seed: 7,
+        transport: learner::LocalTransport::Inproc,
+        prior,
+        ..TrainConfig::default()
+    }
+}
+
+/// The real task with every default, the baseline prior included. About 15 s on one core.
+#[test]
+fn the_defaults_learn_to_navigate_env1() {
+    let arrived = env1_test_arrivals(real_task(policy::Prior::Baseline));
+    // Measured: 46 of 50 (training: 908 arrivals, 92 crashes); with the surrogate's sign
+    // flipped, 7 (894 crashes in training). The prior alone, untrained, would pass: the
+    // network's own learning is checked by the next test.
+    assert!(arrived >= 40, "{arrived} of 50 arrived");
+}
+
+/// The real task with every default but no controller under the network: what PPO learns
+/// by itself. About 15 s on one core.
+#[test]
+fn the_network_alone_learns_to_navigate_env1() {
+    let arrived = env1_test_arrivals(real_task(policy::Prior::None));
     // Measured with the fused update (the CPU default): 47 of 50 (training: 753 arrivals, 83
     // crashes); with the surrogate's sign flipped, 0 (845 crashes in training). On burn's
     // update the same seed gave 45 (628 / 162).
@@ -160,6 +182,7 @@ fn the_first_updates_stay_close_to_the_behaviour_policy() {
         episodes: None,
         steps: Some(3 * 2048),
         encoding: policy::Encoding::Raw,
+        prior: policy::Prior::None,
         init_log_std: 0.0,
         horizon: 128,
         seed: 1,
