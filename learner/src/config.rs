@@ -29,9 +29,10 @@ pub struct TrainConfig {
     /// its blob names it. See docs/learner.md.
     pub activation: Activation,
     /// A controller whose action the network's output is added to (residual policy
-    /// learning): `baseline` (the reactive controller of docs/baseline.md; the network
-    /// learns its correction) or `none` (the network's output is the action mean). Part of
-    /// the policy: its blob names it. See docs/learner.md.
+    /// learning): `none` (the network's output is the action mean) or `baseline` (the
+    /// reactive controller of docs/baseline.md; the network learns its correction). Part of
+    /// the policy: its blob names it. Not the default: it arrives more often in Env 1 and 3
+    /// but crashes three times as often in Env 2 and 4 (docs/learner.md).
     pub prior: Prior,
     /// The actor's log-std at the start: −0.5 (σ ≈ 0.61 in action units; CleanRL starts at
     /// 0, σ = 1, which sends a third of the samples past the ±1 action clip).
@@ -87,7 +88,7 @@ impl Default for TrainConfig {
             preset: "cpu".into(),
             encoding: Encoding::Egocentric,
             activation: Activation::Relu,
-            prior: Prior::Baseline,
+            prior: Prior::None,
             init_log_std: -0.5,
             actors: 1,
             transport: LocalTransport::Shm,

@@ -1066,8 +1066,15 @@ mod tests {
         Prior::Baseline.add(&shifted.observations, STATE_DIM, &mut shifted.actions, 1.0);
         plain.iterate(&mut [chunk()]).unwrap();
         residual.iterate(&mut [shifted]).unwrap();
-        let (a, b) = (flat_parameters(&plain.model()), flat_parameters(&residual.model()));
-        let worst = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max);
+        let (a, b) = (
+            flat_parameters(&plain.model()),
+            flat_parameters(&residual.model()),
+        );
+        let worst = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f32::max);
         assert!(worst < 1e-5, "the weights differ by {worst}");
         assert_ne!(a, flat_parameters(&with_prior(Prior::None).model()));
     }

@@ -23,11 +23,11 @@ use serde::{Deserialize, Serialize};
 
 use crate::Device;
 use crate::encoding::Encoding;
-use crate::prior::Prior;
 use crate::error::PolicyError;
 use crate::net::{Actor, flat_parameters};
 use crate::normalizer::ObsNormalizer;
 use crate::preset::Preset;
+use crate::prior::Prior;
 
 /// The magic that starts every blob.
 pub const MAGIC: &[u8; 8] = b"FZNPOLCY";

@@ -10,9 +10,7 @@ use rand::Rng;
 use rand_distr::{Distribution, StandardNormal};
 
 use crate::host::{HostActor, on_cpu_backend};
-use crate::{
-    Actor, Device, Encoding, ObsNormalizer, PolicyBlob, PolicyError, Prior, gaussian,
-};
+use crate::{Actor, Device, Encoding, ObsNormalizer, PolicyBlob, PolicyError, Prior, gaussian};
 
 /// A policy ready for inference: the actor network, its input encoding and its normaliser.
 pub struct LoadedPolicy {
