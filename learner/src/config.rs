@@ -210,6 +210,21 @@ mod tests {
     }
 
     #[test]
+    fn the_baseline_prior_is_refused_in_a_world_it_does_not_plan_for() {
+        let mut cfg = TrainConfig {
+            prior: Prior::Baseline,
+            ..TrainConfig::default()
+        };
+        assert!(cfg.validate().is_ok());
+        cfg.sim.world.action_scale = 0.1;
+        let e = cfg.validate().unwrap_err().to_string();
+        assert!(e.contains("`baseline` prior") && e.contains("0.1"), "{e}");
+        cfg.sim.world.action_scale = 0.05;
+        cfg.sim.world.robot.max_angular_speed = 0.5;
+        assert!(cfg.validate().is_err());
+    }
+
+    #[test]
     fn each_bad_setting_is_refused_with_its_name() {
         type Spoil = fn(&mut TrainConfig);
         let bad: [(&str, Spoil); 15] = [
