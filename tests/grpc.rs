@@ -509,6 +509,8 @@ struct Proxy {
     /// Bytes dropped while holding.
     dropped: Arc<std::sync::atomic::AtomicUsize>,
     cuts: tokio::sync::watch::Sender<u64>,
+    /// The cut generation each open connection started in, one entry per connection.
+    open: Arc<std::sync::Mutex<Vec<u64>>>,
 }
 
 impl Proxy {
@@ -521,14 +523,17 @@ impl Proxy {
         let hold = Arc::new(std::sync::atomic::AtomicBool::new(false));
         let dropped = Arc::new(std::sync::atomic::AtomicUsize::new(0));
         let (cuts, _) = tokio::sync::watch::channel(0u64);
-        let (held, lost, cut) = (hold.clone(), dropped.clone(), cuts.clone());
+        let open = Arc::new(std::sync::Mutex::new(Vec::new()));
+        let (held, lost, cut, live) = (hold.clone(), dropped.clone(), cuts.clone(), open.clone());
         rt.spawn(async move {
             while let Ok((actor, _)) = listener.accept().await {
                 let Ok(learner) = tokio::net::TcpStream::connect(to).await else {
                     continue;
                 };
                 let mut cut = cut.subscribe();
-                let (held, lost) = (held.clone(), lost.clone());
+                let generation = *cut.borrow_and_update();
+                live.lock().unwrap().push(generation);
+                let (held, lost, live) = (held.clone(), lost.clone(), live.clone());
                 tokio::spawn(async move {
                     let (mut ar, mut aw) = actor.into_split();
                     let (mut lr, mut lw) = learner.into_split();
@@ -556,6 +561,10 @@ impl Proxy {
                         _ = down => {}
                         _ = cut.changed() => {}
                     }
+                    drop((ar, aw, lr, lw));
+                    let mut live = live.lock().unwrap();
+                    let at = live.iter().position(|&g| g == generation).unwrap();
+                    live.swap_remove(at);
                 });
             }
         });
@@ -564,12 +573,21 @@ impl Proxy {
             hold,
             dropped,
             cuts,
+            open,
         }
     }
 
-    /// Breaks every connection open now; new ones are carried again.
+    /// Breaks every connection open now, and returns once each is closed (so nothing sent
+    /// after the cut crosses it); new ones are carried again.
     fn cut(&self) {
-        self.cuts.send_modify(|n| *n += 1);
+        let mut generation = 0;
+        self.cuts.send_modify(|n| {
+            *n += 1;
+            generation = *n;
+        });
+        wait_until("the proxy's connections closed", || {
+            self.open.lock().unwrap().iter().all(|&g| g >= generation)
+        });
     }
 }
 
