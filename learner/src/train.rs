@@ -660,11 +660,14 @@ impl Trainer {
                 .observations
                 .extend_from_slice(&normalized[..len * width]);
             // The network is trained on what it adds to the prior's action (policy::prior).
-            let mut actions = chunk.actions.clone();
-            self.cfg
-                .prior
-                .add(&chunk.observations, STATE_DIM, &mut actions, -1.0);
-            batch.actions.extend_from_slice(&actions);
+            let at = batch.actions.len();
+            batch.actions.extend_from_slice(&chunk.actions);
+            self.cfg.prior.add(
+                &chunk.observations,
+                STATE_DIM,
+                &mut batch.actions[at..],
+                -1.0,
+            );
             batch.log_probs.extend_from_slice(&chunk.log_probs);
             batch.advantages.extend_from_slice(&adv);
             batch.returns.extend_from_slice(&returns);

@@ -140,13 +140,12 @@ fn env1_test_arrivals(cfg: TrainConfig) -> usize {
     arrived
 }
 
-fn real_task(prior: policy::Prior) -> TrainConfig {
+fn real_task() -> TrainConfig {
     TrainConfig {
         env: 1,
         episodes: Some(1000),
         seed: 7,
         transport: learner::LocalTransport::Inproc,
-        prior,
         ..TrainConfig::default()
     }
 }
@@ -154,7 +153,7 @@ fn real_task(prior: policy::Prior) -> TrainConfig {
 /// The real task with every default. About 15 s on one core.
 #[test]
 fn the_defaults_learn_to_navigate_env1() {
-    let arrived = env1_test_arrivals(real_task(policy::Prior::None));
+    let arrived = env1_test_arrivals(real_task());
     // Measured with the fused update (the CPU default): 47 of 50 (training: 753 arrivals, 83
     // crashes); with the surrogate's sign flipped, 0 (845 crashes in training). On burn's
     // update the same seed gave 45 (628 / 162).
@@ -167,7 +166,10 @@ fn the_defaults_learn_to_navigate_env1() {
 /// test above does). About 15 s on one core.
 #[test]
 fn training_with_the_baseline_prior_keeps_it_navigating_env1() {
-    let arrived = env1_test_arrivals(real_task(policy::Prior::Baseline));
+    let arrived = env1_test_arrivals(TrainConfig {
+        prior: policy::Prior::Baseline,
+        ..real_task()
+    });
     // Measured: 46 of 50 (training: 908 arrivals, 92 crashes); with the surrogate's sign
     // flipped, 7 (894 crashes in training).
     assert!(arrived >= 40, "{arrived} of 50 arrived");
