@@ -329,6 +329,7 @@ mod tests {
             preset: Preset::cpu(),
             encoding: Encoding::Egocentric,
             prior: policy::Prior::None,
+            prior_gain: policy::prior::FULL_GAIN,
             obs_dim: STATE_DIM,
             action_dim: ACTION_DIM,
             version,

@@ -353,10 +353,14 @@ struct RunSettings {
     /// The hidden layers' nonlinearity: `relu` (the paper's) or `tanh`.
     #[arg(long, conflicts_with = "resume")]
     activation: Option<policy::Activation>,
-    /// A controller the network's output is added to: `none`, or `baseline` (the network
-    /// learns a correction of the baseline controller's action).
+    /// A controller the network's output is added to: `baseline` (the default: the network
+    /// learns a correction of the baseline controller's action) or `none`.
     #[arg(long, conflicts_with = "resume")]
     prior: Option<policy::Prior>,
+    /// The share of the prior's action that is added, ΔVx and ΔWz, each in [0, 1]
+    /// (default 0.5,0.5).
+    #[arg(long, conflicts_with = "resume", value_name = "VX,WZ", value_parser = parse_gain)]
+    prior_gain: Option<[f32; 2]>,
     /// What runs the PPO update: `auto` (`fused` on the CPU backend, `burn` on the others),
     /// `fused` (forward, backward and Adam without a graph) or `burn` (its autodiff graph).
     #[arg(long, conflicts_with = "resume", value_enum)]
@@ -438,6 +442,20 @@ struct EvalArgs {
     json: bool,
 }
 
+/// `--prior-gain VX,WZ`: two numbers, each checked by the config's validation.
+fn parse_gain(s: &str) -> std::result::Result<[f32; 2], String> {
+    let parts: Vec<&str> = s.split(',').collect();
+    let [vx, wz] = parts[..] else {
+        return Err(format!("`{s}`: expected two numbers, VX,WZ (e.g. 0.5,0.5)"));
+    };
+    let number = |p: &str| {
+        p.trim()
+            .parse::<f32>()
+            .map_err(|e| format!("`{p}` in `{s}`: {e}"))
+    };
+    Ok([number(vx)?, number(wz)?])
+}
+
 fn resolve(args: &RunSettings, episodes: Option<u64>, steps: Option<u64>) -> Result<TrainConfig> {
     let mut cfg = match &args.config {
         Some(p) => {
@@ -486,6 +504,7 @@ fn resolve(args: &RunSettings, episodes: Option<u64>, steps: Option<u64>) -> Res
         encoding,
         activation,
         prior,
+        prior_gain,
         actors,
         envs_per_actor,
         horizon,
@@ -1166,5 +1185,20 @@ pub fn main() -> Result<()> {
             Ok(())
         }
         Command::Eval(a) => eval(a),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::parse_gain;
+
+    #[test]
+    fn a_prior_gain_is_two_numbers() {
+        assert_eq!(parse_gain("0.5,0.25"), Ok([0.5, 0.25]));
+        assert_eq!(parse_gain("0, 1"), Ok([0.0, 1.0]));
+        for bad in ["0.5", "0.5,0.5,0.5", "half,0.5", ""] {
+            let e = parse_gain(bad).unwrap_err();
+            assert!(e.contains(&format!("`{bad}`")) || e.contains("in `"), "{e}");
+        }
     }
 }

@@ -29,11 +29,15 @@ pub struct TrainConfig {
     /// its blob names it. See docs/learner.md.
     pub activation: Activation,
     /// A controller whose action the network's output is added to (residual policy
-    /// learning): `none` (the network's output is the action mean) or `baseline` (the
-    /// reactive controller of docs/baseline.md; the network learns its correction). Part of
-    /// the policy: its blob names it. Not the default: it arrives more often in Env 1 and 3
-    /// but crashes three times as often in Env 2 and 4 (docs/learner.md).
+    /// learning): `baseline` (the default: the reactive controller of docs/baseline.md; the
+    /// network learns its correction) or `none` (the network's output is the action mean).
+    /// Part of the policy: its blob names it. See docs/learner.md.
     pub prior: Prior,
+    /// The share of the prior's action that is added, per component (ΔVx, ΔWz), each in
+    /// [0, 1]: default [0.5, 0.5]. The whole action ([1, 1]) starts the policy driving into
+    /// moving obstacles and crashes three times as often in Env 2 and 4 (docs/learner.md).
+    /// Unused without a prior.
+    pub prior_gain: [f32; 2],
     /// The actor's log-std at the start: −0.5 (σ ≈ 0.61 in action units; CleanRL starts at
     /// 0, σ = 1, which sends a third of the samples past the ±1 action clip).
     pub init_log_std: f32,
@@ -88,7 +92,8 @@ impl Default for TrainConfig {
             preset: "cpu".into(),
             encoding: Encoding::Egocentric,
             activation: Activation::Relu,
-            prior: Prior::None,
+            prior: Prior::Baseline,
+            prior_gain: [0.5, 0.5],
             init_log_std: -0.5,
             actors: 1,
             transport: LocalTransport::Shm,
@@ -145,6 +150,7 @@ impl TrainConfig {
         }
         self.encoding.check(STATE_DIM)?;
         self.sim.world.validate()?;
+        policy::prior::check_gain(self.prior_gain)?;
         if self.prior == Prior::Baseline {
             let w = &self.sim.world;
             let c = sim_core::BaselineConfig::default();
@@ -152,7 +158,7 @@ impl TrainConfig {
                 w.action_scale == c.action_scale
                     && [w.robot.max_linear_speed, w.robot.max_angular_speed] == c.max_speed,
                 "the `baseline` prior plans with an action scale of {} and speed limits of {:?}; \
-                 this world has {} and [{}, {}]",
+                 this world has {} and [{}, {}] (set `prior = \"none\"` to train without it)",
                 c.action_scale,
                 c.max_speed,
                 w.action_scale,
@@ -211,17 +217,30 @@ mod tests {
 
     #[test]
     fn the_baseline_prior_is_refused_in_a_world_it_does_not_plan_for() {
-        let mut cfg = TrainConfig {
-            prior: Prior::Baseline,
-            ..TrainConfig::default()
-        };
+        let mut cfg = TrainConfig::default();
+        assert_eq!(cfg.prior, Prior::Baseline);
         assert!(cfg.validate().is_ok());
         cfg.sim.world.action_scale = 0.1;
         let e = cfg.validate().unwrap_err().to_string();
-        assert!(e.contains("`baseline` prior") && e.contains("0.1"), "{e}");
+        assert!(
+            e.contains("`baseline` prior") && e.contains("0.1") && e.contains("prior = \"none\""),
+            "{e}"
+        );
         cfg.sim.world.action_scale = 0.05;
         cfg.sim.world.robot.max_angular_speed = 0.5;
         assert!(cfg.validate().is_err());
+        cfg.prior = Prior::None;
+        assert!(cfg.validate().is_ok());
+    }
+
+    #[test]
+    fn a_prior_gain_outside_zero_to_one_is_refused() {
+        let cfg = TrainConfig {
+            prior_gain: [0.5, 1.5],
+            ..TrainConfig::default()
+        };
+        let e = cfg.validate().unwrap_err().to_string();
+        assert!(e.contains("prior gain [0.5, 1.5]"), "{e}");
     }
 
     #[test]

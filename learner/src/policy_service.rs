@@ -334,6 +334,7 @@ mod tests {
             preset: policy::Preset::cpu(),
             encoding: policy::Encoding::Raw,
             prior: policy::Prior::None,
+            prior_gain: policy::prior::FULL_GAIN,
             obs_dim: STATE_DIM,
             action_dim: ACTION_DIM,
             version,

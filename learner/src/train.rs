@@ -417,7 +417,7 @@ impl Trainer {
             STATE_DIM,
             ACTION_DIM,
         )?
-        .with_prior(self.cfg.prior))
+        .with_prior(self.cfg.prior, self.cfg.prior_gain))
     }
 
     /// The current policy as an encoded blob.
@@ -427,6 +427,7 @@ impl Trainer {
             preset: self.preset.clone(),
             encoding: self.cfg.encoding,
             prior: self.cfg.prior,
+            prior_gain: self.cfg.prior_gain,
             obs_dim: STATE_DIM,
             action_dim: ACTION_DIM,
             version: self.version,
@@ -663,6 +664,7 @@ impl Trainer {
             let at = batch.actions.len();
             batch.actions.extend_from_slice(&chunk.actions);
             self.cfg.prior.add(
+                self.cfg.prior_gain,
                 &chunk.observations,
                 STATE_DIM,
                 &mut batch.actions[at..],
@@ -1053,20 +1055,38 @@ mod tests {
         };
         let device = Device::default();
         let (mut plain, mut residual) = (with_prior(Prior::None), with_prior(Prior::Baseline));
+        let gain = residual.cfg.prior_gain;
+        assert_eq!(gain, [0.5, 0.5], "the default gain");
         let blob = PolicyBlob::decode(&residual.policy_blob()).unwrap();
-        assert_eq!(blob.header.prior, Prior::Baseline);
-        // A fresh network adds almost nothing: the policy acts as the controller does.
+        assert_eq!(
+            (blob.header.prior, blob.header.prior_gain),
+            (Prior::Baseline, gain)
+        );
+        // A fresh network adds almost nothing: the policy acts as its share of the
+        // controller does.
         let loaded =
             LoadedPolicy::from_blob(&residual.policy_blob(), STATE_DIM, ACTION_DIM, &device)
                 .unwrap();
         let s = chunk().observations;
         let want = sim_core::Baseline::default().act(s[..STATE_DIM].try_into().unwrap());
         let got = loaded.means(&s[..STATE_DIM], &device);
-        assert!((got[0] - want[0]).abs() < 0.05 && (got[1] - want[1]).abs() < 0.05);
-        // The same chunk with the controller's action added to every action trains the
+        assert!(want.iter().all(|w| w.abs() > 0.2), "{want:?}");
+        for d in 0..2 {
+            assert!(
+                (got[d] - gain[d] * want[d]).abs() < 0.05,
+                "{got:?} {want:?}"
+            );
+        }
+        // The same chunk with the prior's action added to every action trains the
         // residual run's network as the plain run's (to the rounding of a + b − b).
         let mut shifted = chunk();
-        Prior::Baseline.add(&shifted.observations, STATE_DIM, &mut shifted.actions, 1.0);
+        Prior::Baseline.add(
+            gain,
+            &shifted.observations,
+            STATE_DIM,
+            &mut shifted.actions,
+            1.0,
+        );
         plain.iterate(&mut [chunk()]).unwrap();
         residual.iterate(&mut [shifted]).unwrap();
         let (a, b) = (

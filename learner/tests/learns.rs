@@ -150,29 +150,28 @@ fn real_task() -> TrainConfig {
     }
 }
 
-/// The real task with every default. About 15 s on one core.
+/// The real task with every default (half the baseline controller's action under the
+/// network). About 15 s on one core.
 #[test]
 fn the_defaults_learn_to_navigate_env1() {
     let arrived = env1_test_arrivals(real_task());
+    // Measured: 50 of 50 (training: 918 arrivals, 78 crashes); with the surrogate's sign
+    // flipped, 0 (968 crashes in training) — the controller's share alone does not pass.
+    assert!(arrived >= 42, "{arrived} of 50 arrived");
+}
+
+/// The real task with no prior: the network alone must learn to navigate (the controller's
+/// share in the defaults could carry a policy that learned nothing). About 15 s on one core.
+#[test]
+fn the_network_alone_learns_to_navigate_env1() {
+    let arrived = env1_test_arrivals(TrainConfig {
+        prior: policy::Prior::None,
+        ..real_task()
+    });
     // Measured with the fused update (the CPU default): 47 of 50 (training: 753 arrivals, 83
     // crashes); with the surrogate's sign flipped, 0 (845 crashes in training). On burn's
     // update the same seed gave 45 (628 / 162).
     assert!(arrived >= 35, "{arrived} of 50 arrived");
-}
-
-/// The real task with the baseline controller under the network: training must keep what
-/// the prior does well (the controller alone arrives in every Env-1 test, so this checks
-/// that PPO's corrections do not undo it, not that the network learned to navigate — the
-/// test above does). About 15 s on one core.
-#[test]
-fn training_with_the_baseline_prior_keeps_it_navigating_env1() {
-    let arrived = env1_test_arrivals(TrainConfig {
-        prior: policy::Prior::Baseline,
-        ..real_task()
-    });
-    // Measured: 46 of 50 (training: 908 arrivals, 92 crashes); with the surrogate's sign
-    // flipped, 7 (894 crashes in training).
-    assert!(arrived >= 40, "{arrived} of 50 arrived");
 }
 
 /// The first updates of the real task stay near the policy that collected them (the previous

@@ -48,6 +48,14 @@ pub struct PolicyHeader {
     /// in blobs without one, and in every blob written before priors existed.
     #[serde(default, skip_serializing_if = "Prior::is_none")]
     pub prior: Prior,
+    /// The share of the prior's action (ΔVx, ΔWz) that is added; absent when it is the
+    /// whole action ([`crate::prior::FULL_GAIN`]), as in every blob written before gains
+    /// existed.
+    #[serde(
+        default = "full_gain",
+        skip_serializing_if = "crate::prior::is_full_gain"
+    )]
+    pub prior_gain: [f32; 2],
     /// State length (11 for fuzzynav's state S(k)); the network reads
     /// [`PolicyHeader::input_dim`] features computed from it.
     pub obs_dim: usize,
@@ -57,6 +65,10 @@ pub struct PolicyHeader {
     pub version: u64,
     /// The normaliser of the encoded features the weights were trained with.
     pub normalizer: ObsNormalizer,
+}
+
+fn full_gain() -> [f32; 2] {
+    crate::prior::FULL_GAIN
 }
 
 impl PolicyHeader {
@@ -188,6 +200,7 @@ impl PolicyBlob {
         }
         h.encoding.check(h.obs_dim)?;
         h.prior.check(h.obs_dim, h.action_dim)?;
+        crate::prior::check_gain(h.prior_gain)?;
         // Before anything is allocated for it: the network the header describes must fit
         // in the weights that came with it (4 bytes a parameter, and burnpack's framing),
         // so a hostile header cannot make a loader build a network of any size.
@@ -256,6 +269,7 @@ mod tests {
             preset,
             encoding: Encoding::Raw,
             prior: Prior::None,
+            prior_gain: crate::prior::FULL_GAIN,
             obs_dim: 11,
             action_dim: 2,
             version,
@@ -400,16 +414,26 @@ mod tests {
         let plain = PolicyBlob::new(&actor, header(Preset::cpu(), 4)).unwrap();
         let json = serde_json::to_value(&plain.header).unwrap();
         assert!(json.get("prior").is_none(), "{json}");
+        assert!(json.get("prior_gain").is_none(), "{json}");
         assert_eq!(
             PolicyBlob::decode(&plain.encode()).unwrap().header.prior,
             Prior::None
         );
         let mut h = header(Preset::cpu(), 4);
         h.prior = Prior::Baseline;
+        h.prior_gain = [0.5, 0.25];
         let with = PolicyBlob::new(&actor, h).unwrap();
         let back = PolicyBlob::decode(&with.encode()).unwrap();
         assert_eq!(back.header.prior, Prior::Baseline);
+        assert_eq!(back.header.prior_gain, [0.5, 0.25]);
         let mut json = serde_json::to_value(&with.header).unwrap();
+        // A blob from before gains existed added the controller's whole action.
+        json.as_object_mut().unwrap().remove("prior_gain");
+        let old = PolicyBlob::decode(&frame(&json, &with.weights)).unwrap();
+        assert_eq!(old.header.prior_gain, crate::prior::FULL_GAIN);
+        json["prior_gain"] = serde_json::json!([0.5, 7.0]);
+        let e = PolicyBlob::decode(&frame(&json, &with.weights)).unwrap_err();
+        assert!(e.to_string().contains("prior gain [0.5, 7.0]"), "{e}");
         json["prior"] = "oracle".into();
         let e = PolicyBlob::decode(&frame(&json, &with.weights)).unwrap_err();
         assert!(e.to_string().contains("oracle"), "{e}");

@@ -20,6 +20,8 @@ pub struct LoadedPolicy {
     pub encoding: Encoding,
     /// The controller whose action its means include.
     pub prior: Prior,
+    /// The share of the controller's action (ΔVx, ΔWz) its means include.
+    pub prior_gain: [f32; 2],
     /// The normaliser of those features.
     pub normalizer: ObsNormalizer,
     /// Its version.
@@ -58,7 +60,7 @@ impl LoadedPolicy {
             state_dim,
             action_dim,
         )?
-        .with_prior(h.prior))
+        .with_prior(h.prior, h.prior_gain))
     }
 
     /// A policy of an actor in memory (a trainer's own), without encoding it into a blob:
@@ -83,6 +85,7 @@ impl LoadedPolicy {
             actor,
             encoding,
             prior: Prior::None,
+            prior_gain: crate::prior::FULL_GAIN,
             normalizer,
             version,
             state_dim,
@@ -91,9 +94,11 @@ impl LoadedPolicy {
         })
     }
 
-    /// The same policy with `prior`'s action added to its means.
-    pub fn with_prior(mut self, prior: Prior) -> Self {
+    /// The same policy with `prior`'s action times `gain` (per component) added to its
+    /// means.
+    pub fn with_prior(mut self, prior: Prior, gain: [f32; 2]) -> Self {
         self.prior = prior;
+        self.prior_gain = gain;
         self
     }
 
@@ -112,7 +117,8 @@ impl LoadedPolicy {
     /// network's output plus the prior's action.
     pub fn means(&self, raw: &[f32], device: &Device) -> Vec<f32> {
         let mut means = self.network_means(raw, device);
-        self.prior.add(raw, self.state_dim, &mut means, 1.0);
+        self.prior
+            .add(self.prior_gain, raw, self.state_dim, &mut means, 1.0);
         means
     }
 
@@ -156,10 +162,10 @@ mod tests {
     use rand::SeedableRng;
 
     fn blob(encoding: Encoding) -> Vec<u8> {
-        blob_with(encoding, Prior::None)
+        blob_with(encoding, Prior::None, crate::prior::FULL_GAIN)
     }
 
-    fn blob_with(encoding: Encoding, prior: Prior) -> Vec<u8> {
+    fn blob_with(encoding: Encoding, prior: Prior, prior_gain: [f32; 2]) -> Vec<u8> {
         let device = Device::default();
         let width = encoding.width(11);
         let model = ActorCritic::new(&Preset::cpu(), width, 2, 3, &device);
@@ -169,6 +175,7 @@ mod tests {
             preset: Preset::cpu(),
             encoding,
             prior,
+            prior_gain,
             obs_dim: 11,
             action_dim: 2,
             version: 7,
@@ -188,21 +195,22 @@ mod tests {
     }
 
     #[test]
-    fn a_blob_with_the_baseline_prior_adds_the_controllers_action_to_the_networks() {
+    fn a_blob_with_the_baseline_prior_adds_its_share_of_the_controllers_action() {
         let device = Device::default();
         let mut states = vec![0.5f32; 2 * 11];
         states[3] = 1.0; // the first state's goal 1 rad to the left
         states[11 + 5] = 0.2; // the second already at full speed
         let plain = LoadedPolicy::from_blob(&blob(Encoding::Egocentric), 11, 2, &device).unwrap();
-        let with = blob_with(Encoding::Egocentric, Prior::Baseline);
+        let gain = [0.5, 0.25];
+        let with = blob_with(Encoding::Egocentric, Prior::Baseline, gain);
         let p = LoadedPolicy::from_blob(&with, 11, 2, &device).unwrap();
-        assert_eq!(p.prior, Prior::Baseline);
+        assert_eq!((p.prior, p.prior_gain), (Prior::Baseline, gain));
         let (a, b) = (plain.means(&states, &device), p.means(&states, &device));
         let controller = sim_core::Baseline::default();
         for (i, s) in states.chunks_exact(11).enumerate() {
             let want = controller.act(s.try_into().unwrap());
             for d in 0..2 {
-                assert!((b[2 * i + d] - a[2 * i + d] - want[d]).abs() < 1e-6);
+                assert!((b[2 * i + d] - a[2 * i + d] - gain[d] * want[d]).abs() < 1e-6);
             }
         }
         assert_ne!(a, b);

@@ -7,6 +7,12 @@
 //!
 //! PPO needs nothing else: N(a; b(s) + μθ(s), σ) = N(a − b(s); μθ(s), σ), so the learner
 //! trains the network on a − b(s) and every log-probability, ratio and entropy is unchanged.
+//!
+//! The prior is added with a gain per action component, b(s) = g ⊙ controller(s): the
+//! controller's whole action (g = 1) makes the policy start by driving into the moving
+//! obstacles it cannot see coming, and half of it (the learner's default, 0.5) starts it
+//! turning round the static obstacle at half the controller's push, which the network
+//! learns to correct (docs/learner.md).
 
 use serde::{Deserialize, Serialize};
 use std::fmt;
@@ -28,6 +34,27 @@ pub enum Prior {
     /// docs/baseline.md), for the SPEC's action scale (0.05) and speed limits (0.2 m/s,
     /// 0.2 rad/s).
     Baseline,
+}
+
+/// The gain a blob without one was written with: the controller's whole action.
+pub const FULL_GAIN: [f32; 2] = [1.0, 1.0];
+
+/// Whether `gain` is the full gain (the header leaves it out then).
+pub fn is_full_gain(gain: &[f32; 2]) -> bool {
+    *gain == FULL_GAIN
+}
+
+/// Checks a prior gain: each component in [0, 1], the share of the controller's action
+/// (ΔVx, ΔWz) that is added.
+pub fn check_gain(gain: [f32; 2]) -> Result<(), PolicyError> {
+    if gain.iter().all(|g| (0.0..=1.0).contains(g)) {
+        Ok(())
+    } else {
+        Err(PolicyError::Shape(format!(
+            "prior gain {gain:?}: each component must be within [0, 1] (the share of the \
+             controller's ΔVx and ΔWz that is added)"
+        )))
+    }
 }
 
 impl Prior {
@@ -59,9 +86,17 @@ impl Prior {
         }
     }
 
-    /// Adds the prior's action for each row of `states` (rows of `state_dim` values) to the
-    /// matching row of `actions` (rows of `action_dim` values); `sign` −1 takes it away.
-    pub fn add(self, states: &[f32], state_dim: usize, actions: &mut [f32], sign: f32) {
+    /// Adds the prior's action times `gain` (per component) for each row of `states` (rows
+    /// of `state_dim` values) to the matching row of `actions` (rows of `action_dim`
+    /// values); `sign` −1 takes it away.
+    pub fn add(
+        self,
+        gain: [f32; 2],
+        states: &[f32],
+        state_dim: usize,
+        actions: &mut [f32],
+        sign: f32,
+    ) {
         let Prior::Baseline = self else {
             return;
         };
@@ -72,8 +107,8 @@ impl Prior {
         {
             let s: &[f32; STATE_DIM] = s.try_into().expect("checked state width");
             let b = controller.act(s);
-            a[0] += sign * b[0];
-            a[1] += sign * b[1];
+            a[0] += sign * gain[0] * b[0];
+            a[1] += sign * gain[1] * b[1];
         }
     }
 }
@@ -107,13 +142,26 @@ mod tests {
         s[3] = 0.4; // the goal 0.4 rad to the left, nothing near
         s[5] = 0.0;
         let want = Baseline::default().act(&s);
+        assert!(want[0] != 0.0 && want[1] != 0.0, "{want:?}");
         let mut a = [0.25f32, -0.5];
-        Prior::Baseline.add(&s, STATE_DIM, &mut a, 1.0);
+        Prior::Baseline.add(FULL_GAIN, &s, STATE_DIM, &mut a, 1.0);
         assert_eq!(a, [0.25 + want[0], -0.5 + want[1]]);
-        Prior::Baseline.add(&s, STATE_DIM, &mut a, -1.0);
+        Prior::Baseline.add(FULL_GAIN, &s, STATE_DIM, &mut a, -1.0);
         assert_eq!(a, [0.25, -0.5]);
-        Prior::None.add(&s, STATE_DIM, &mut a, 1.0);
+        Prior::None.add(FULL_GAIN, &s, STATE_DIM, &mut a, 1.0);
         assert_eq!(a, [0.25, -0.5]);
+        // The gain scales each component on its own: here half the push, none of the turn.
+        Prior::Baseline.add([0.5, 0.0], &s, STATE_DIM, &mut a, 1.0);
+        assert_eq!(a, [0.25 + 0.5 * want[0], -0.5]);
+    }
+
+    #[test]
+    fn a_gain_outside_zero_to_one_is_refused_by_value() {
+        assert!(check_gain([0.5, 0.5]).is_ok() && check_gain([0.0, 1.0]).is_ok());
+        for bad in [[1.5, 0.5], [0.5, -0.1], [f32::NAN, 0.5]] {
+            let e = check_gain(bad).unwrap_err().to_string();
+            assert!(e.contains("prior gain") && e.contains("[0, 1]"), "{e}");
+        }
     }
 
     #[test]

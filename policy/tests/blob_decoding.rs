@@ -19,6 +19,7 @@ fn blob() -> Vec<u8> {
         preset,
         encoding: Encoding::Raw,
         prior: policy::Prior::None,
+        prior_gain: policy::prior::FULL_GAIN,
         obs_dim: 11,
         action_dim: 2,
         version: 3,
