@@ -150,7 +150,12 @@ impl TrainConfig {
         }
         self.encoding.check(STATE_DIM)?;
         self.sim.world.validate()?;
-        policy::prior::check_gain(self.prior_gain)?;
+        anyhow::ensure!(
+            policy::prior::gain_in_range(self.prior_gain),
+            "prior_gain {:?}: each component must be within [0, 1] (the share of the \
+             baseline controller's ΔVx and ΔWz that is added)",
+            self.prior_gain
+        );
         if self.prior == Prior::Baseline {
             let w = &self.sim.world;
             let c = sim_core::BaselineConfig::default();
@@ -240,7 +245,10 @@ mod tests {
             ..TrainConfig::default()
         };
         let e = cfg.validate().unwrap_err().to_string();
-        assert!(e.contains("prior gain [0.5, 1.5]"), "{e}");
+        assert!(
+            e.contains("prior_gain [0.5, 1.5]") && e.contains("[0, 1]"),
+            "{e}"
+        );
     }
 
     #[test]

@@ -44,10 +44,15 @@ pub fn is_full_gain(gain: &[f32; 2]) -> bool {
     *gain == FULL_GAIN
 }
 
-/// Checks a prior gain: each component in [0, 1], the share of the controller's action
-/// (ΔVx, ΔWz) that is added.
+/// Whether each component of a prior gain is within [0, 1], the share of the controller's
+/// action (ΔVx, ΔWz) that is added.
+pub fn gain_in_range(gain: [f32; 2]) -> bool {
+    gain.iter().all(|g| (0.0..=1.0).contains(g))
+}
+
+/// [`gain_in_range`] as a header check.
 pub fn check_gain(gain: [f32; 2]) -> Result<(), PolicyError> {
-    if gain.iter().all(|g| (0.0..=1.0).contains(g)) {
+    if gain_in_range(gain) {
         Ok(())
     } else {
         Err(PolicyError::Shape(format!(
