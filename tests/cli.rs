@@ -166,7 +166,8 @@ fn train_writes_a_run_directory_and_eval_reads_it() {
 
 /// A run that validates writes the policy validation chose as `policy.blob` (what `eval`,
 /// `serve` and sweeps read) and its last policy beside it; `summary.json` and
-/// `updates.jsonl` say which validations there were.
+/// `updates.jsonl` say which validations there were. The network alone (no prior): with this
+/// seed its best validation is an earlier policy than its last, which the test needs.
 #[test]
 fn a_validating_run_writes_the_selected_policy_and_the_last_one() {
     let dir = tempfile::tempdir().unwrap();
@@ -175,7 +176,8 @@ fn a_validating_run_writes_the_selected_policy_and_the_last_one() {
     std::fs::write(
         &config,
         "env = 1\nsteps = 4096\nenvs_per_actor = 8\nhorizon = 64\npreset = \"16\"\n\
-         transport = \"inproc\"\nvalidation_episodes = 4\nvalidate_every = 3\nseed = 5\n",
+         transport = \"inproc\"\nvalidation_episodes = 4\nvalidate_every = 3\nseed = 5\n\
+         prior = \"none\"\n",
     )
     .unwrap();
     let o = learner(&[
