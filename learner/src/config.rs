@@ -152,9 +152,9 @@ impl TrainConfig {
         self.sim.world.validate()?;
         anyhow::ensure!(
             policy::prior::gain_in_range(self.prior_gain),
-            "prior_gain {:?}: each component must be within [0, 1] (the share of the \
-             baseline controller's ΔVx and ΔWz that is added)",
-            self.prior_gain
+            "prior_gain {:?}: {}",
+            self.prior_gain,
+            policy::prior::GAIN_RANGE
         );
         if self.prior == Prior::Baseline {
             let w = &self.sim.world;

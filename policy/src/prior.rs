@@ -44,8 +44,10 @@ pub fn is_full_gain(gain: &[f32; 2]) -> bool {
     *gain == FULL_GAIN
 }
 
-/// Whether each component of a prior gain is within [0, 1], the share of the controller's
-/// action (ΔVx, ΔWz) that is added.
+/// What a prior gain must be, for the errors that refuse one.
+pub const GAIN_RANGE: &str = "each component must be within [0, 1] (the share of the controller's ΔVx and ΔWz that is added)";
+
+/// Whether each component of a prior gain is within [0, 1] ([`GAIN_RANGE`]).
 pub fn gain_in_range(gain: [f32; 2]) -> bool {
     gain.iter().all(|g| (0.0..=1.0).contains(g))
 }
@@ -56,8 +58,7 @@ pub fn check_gain(gain: [f32; 2]) -> Result<(), PolicyError> {
         Ok(())
     } else {
         Err(PolicyError::Shape(format!(
-            "prior gain {gain:?}: each component must be within [0, 1] (the share of the \
-             controller's ΔVx and ΔWz that is added)"
+            "prior gain {gain:?}: {GAIN_RANGE}"
         )))
     }
 }
