@@ -11,7 +11,8 @@
 //! overlap and the breakdown adds up to the loop's time.
 //!
 //! Beside them, a **bound**: forward and backward passes of the same two networks over one
-//! large batch ([`BOUND_BATCH`] rows) on the same engine and backend, the arithmetic a PPO update
+//! large batch ([`BOUND_BATCH`] rows) on the same engine and backend (on the fused engine
+//! the two networks side by side, as its steps run them), the arithmetic a PPO update
 //! cannot avoid with none of its per-minibatch costs. Each epoch passes every env step
 //! through both networks once, so the bound on env-steps/s is that rate over the epochs, and
 //! the loop's share of it judges a change on one machine without trusting absolute figures.

@@ -7,7 +7,10 @@
 //! parameter tensor and reads the diagnostics back. Here one minibatch step is a forward
 //! and a backward pass of each network on the host ([`policy::host`]: eight matrix products
 //! for two hidden layers), a few loops over the rows and one pass of Adam over every
-//! parameter at once. The mathematics is the same as
+//! parameter at once. The actor's terms and the critic's touch disjoint parameters, so the
+//! two networks' passes run on two threads where there are two cores, each computing what
+//! it would alone: the result does not depend on the thread count. The mathematics is the
+//! same as
 //! [`crate::ppo`]'s burn path — the same losses, gradient-norm clip and Adam (burn's: the
 //! bias-corrected ε) — and the tests below check its gradients and its Adam steps against
 //! burn's on random networks.
@@ -60,7 +63,12 @@ pub struct FusedPpo {
     actor: HostNet,
     log_std: usize,
     action_dim: usize,
+    /// The critic, its offsets counted from `critic_start`: the critic's parameters are the
+    /// buffers' tail, so the two networks' gradients are disjoint slices.
     critic: HostNet,
+    critic_start: usize,
+    /// Whether the two networks' passes run on two threads (more than one core).
+    parallel: bool,
     params: Vec<f32>,
     grads: Vec<f32>,
     moment_1: Vec<f32>,
@@ -193,7 +201,11 @@ impl FusedPpo {
             "actor",
         )?;
         let log_std = layout.take(&[action_dim], "actor log-std")?;
-        let critic = layout.net(obs_dim, &preset.hidden, 1, preset.activation, "critic")?;
+        let critic_start = layout.offsets.get(layout.next).copied().unwrap_or(total);
+        let critic = rebase(
+            layout.net(obs_dim, &preset.hidden, 1, preset.activation, "critic")?,
+            critic_start,
+        );
         if layout.next != tensors.len() {
             return Err(FusedError::Shape(format!(
                 "{} tensors where the preset has {}",
@@ -220,6 +232,8 @@ impl FusedPpo {
             log_std,
             action_dim,
             critic,
+            critic_start,
+            parallel: std::thread::available_parallelism().is_ok_and(|n| n.get() > 1),
             grads: vec![0.0; total],
             moment_1: vec![0.0; total],
             moment_2: vec![0.0; total],
@@ -245,25 +259,32 @@ impl FusedPpo {
     /// V(s) `[rows]` for normalised observations `obs` (`[rows, obs_dim]`).
     pub fn values(&mut self, obs: &[f32], rows: usize) -> Vec<f32> {
         let mut s = std::mem::take(&mut self.scratch);
-        self.critic.forward(&self.params, obs, rows, &mut s.critic);
+        let critic_params = &self.params[self.critic_start..];
+        self.critic.forward(critic_params, obs, rows, &mut s.critic);
         let values = s.critic.out.clone();
         self.scratch = s;
         values
     }
 
     /// A forward and a backward pass of both networks over `rows` rows of `obs` from the
-    /// gradient of Σ outputs: the arithmetic of an update with none of its per-step work
-    /// (the benchmark's bound).
+    /// gradient of Σ outputs, side by side as in a step: the arithmetic of an update with
+    /// none of its per-step work (the benchmark's bound).
     pub fn forward_backward(&mut self, obs: &[f32], rows: usize) {
         let mut s = std::mem::take(&mut self.scratch);
         self.grads.iter_mut().for_each(|g| *g = 0.0);
-        for net in [&self.actor, &self.critic] {
-            let trace = &mut s.actor;
-            net.forward(&self.params, obs, rows, trace);
+        let (actor_params, critic_params) = self.params.split_at(self.critic_start);
+        let (actor_grads, critic_grads) = self.grads.split_at_mut(self.critic_start);
+        let pass = |net: &HostNet, params: &[f32], grads: &mut [f32], trace: &mut Trace| {
+            net.forward(params, obs, rows, trace);
             trace.grad.clear();
             trace.grad.resize(trace.out.len(), 1.0);
-            net.backward(&self.params, obs, rows, trace, &mut self.grads);
-        }
+            net.backward(params, obs, rows, trace, grads);
+        };
+        both(
+            self.parallel,
+            || pass(&self.actor, actor_params, actor_grads, &mut s.actor),
+            || pass(&self.critic, critic_params, critic_grads, &mut s.critic),
+        );
         self.scratch = s;
     }
 
@@ -377,115 +398,46 @@ impl FusedPpo {
 
     /// The minibatch's losses and diagnostics, with the gradient of
     /// L = L^CLIP + c_v·L^V − c_e·H in `self.grads` (PPO Eq. 9, as a loss to minimise).
+    ///
+    /// The actor's terms depend on the actor's parameters only and the critic's on the
+    /// critic's, so the two networks' passes run side by side; each computes exactly what it
+    /// would alone, so the result does not depend on whether they do.
     fn gradients(&mut self, mb: &Batch, cfg: &PpoConfig, s: &mut Scratch) -> StepStats {
-        let n = mb.len();
-        let a_dim = self.action_dim;
         self.grads.iter_mut().for_each(|g| *g = 0.0);
-        let inv_n = 1.0 / n as f32;
-
-        // Actor: log π(a|s) of a diagonal Gaussian, ρ = π/π_old, the clipped surrogate (Eq. 7).
-        self.actor
-            .forward(&self.params, &mb.observations, n, &mut s.actor);
-        let log_std = &self.params[self.log_std..self.log_std + a_dim];
-        let inv_sigma: Vec<f32> = log_std.iter().map(|l| (-l).exp()).collect();
-        let ls_sum: f32 = log_std.iter().sum();
-        let (lo, hi) = (1.0 - cfg.clip_eps, 1.0 + cfg.clip_eps);
-        let (mut pg, mut kl, mut clipped) = (0.0f64, 0.0f64, 0usize);
-        let mut d_log_std = vec![0.0f32; a_dim];
-        s.actor.grad.clear();
-        s.actor.grad.resize(n * a_dim, 0.0);
-        for i in 0..n {
-            let mean = &s.actor.out[i * a_dim..(i + 1) * a_dim];
-            let act = &mb.actions[i * a_dim..(i + 1) * a_dim];
-            let mut sq = 0.0f32;
-            for j in 0..a_dim {
-                let z = (act[j] - mean[j]) * inv_sigma[j];
-                sq += z * z;
-            }
-            let logp = -0.5 * sq - ls_sum - a_dim as f32 * HALF_LN_2PI;
-            let log_ratio = logp - mb.log_probs[i];
-            let ratio = log_ratio.exp();
-            let adv = mb.advantages[i];
-            let unclipped = -adv * ratio;
-            let clip = -adv * ratio.clamp(lo, hi);
-            pg += f64::from(unclipped.max(clip));
-            kl += f64::from((ratio - 1.0) - log_ratio);
-            clipped += usize::from((ratio - 1.0).abs() > cfg.clip_eps);
-            // ∂/∂ρ of max(−Âρ, −Â·clip(ρ)): −Â where the unclipped term is the one taken
-            // or the clip is inactive, else 0; then ∂ρ/∂log π = ρ.
-            let d_ratio = if (lo..=hi).contains(&ratio) || unclipped > clip {
-                -adv * inv_n
-            } else {
-                0.0
-            };
-            let d_logp = d_ratio * ratio;
-            for j in 0..a_dim {
-                let z = (act[j] - mean[j]) * inv_sigma[j];
-                s.actor.grad[i * a_dim + j] = d_logp * z * inv_sigma[j];
-                d_log_std[j] += d_logp * (z * z - 1.0);
-            }
-        }
-        let entropy = ls_sum + a_dim as f32 * (0.5 + HALF_LN_2PI);
-        for (j, d) in d_log_std.iter().enumerate() {
-            self.grads[self.log_std + j] = d - cfg.ent_coef;
-        }
-        self.actor.backward(
-            &self.params,
-            &mb.observations,
-            n,
-            &mut s.actor,
-            &mut self.grads,
+        let (actor_params, critic_params) = self.params.split_at(self.critic_start);
+        let (actor_grads, critic_grads) = self.grads.split_at_mut(self.critic_start);
+        let policy = ActorTerms {
+            net: &self.actor,
+            log_std: self.log_std,
+            action_dim: self.action_dim,
+        };
+        let (actor, value_loss) = both(
+            self.parallel,
+            || policy.loss(actor_params, actor_grads, mb, cfg, &mut s.actor),
+            || {
+                value_loss(
+                    &self.critic,
+                    critic_params,
+                    critic_grads,
+                    mb,
+                    cfg,
+                    &mut s.critic,
+                )
+            },
         );
-
-        // Critic: ½·mean((V − R)²), or CleanRL's clipped form.
-        self.critic
-            .forward(&self.params, &mb.observations, n, &mut s.critic);
-        let mut value_loss = 0.0f64;
-        s.critic.grad.clear();
-        s.critic.grad.resize(n, 0.0);
-        for i in 0..n {
-            let (v, ret) = (s.critic.out[i], mb.returns[i]);
-            let err = v - ret;
-            let (loss, d) = if cfg.clip_value_loss {
-                let old = mb.values[i];
-                let inside = (v - old).abs() <= cfg.clip_eps;
-                let v_clipped = old + (v - old).clamp(-cfg.clip_eps, cfg.clip_eps);
-                let err_clipped = v_clipped - ret;
-                if err * err >= err_clipped * err_clipped {
-                    (err * err, err)
-                } else {
-                    (
-                        err_clipped * err_clipped,
-                        if inside { err_clipped } else { 0.0 },
-                    )
-                }
-            } else {
-                (err * err, err)
-            };
-            value_loss += f64::from(loss);
-            s.critic.grad[i] = cfg.vf_coef * d * inv_n;
-        }
-        self.critic.backward(
-            &self.params,
-            &mb.observations,
-            n,
-            &mut s.critic,
-            &mut self.grads,
-        );
-
         let grad_norm = self
             .grads
             .iter()
             .map(|g| f64::from(*g) * f64::from(*g))
             .sum::<f64>()
             .sqrt();
-        let n64 = n as f64;
+        let n64 = mb.len() as f64;
         StepStats {
-            policy_loss: pg / n64,
+            policy_loss: actor.policy_loss / n64,
             value_loss: 0.5 * value_loss / n64,
-            entropy: f64::from(entropy),
-            approx_kl: kl / n64,
-            clip_fraction: clipped as f64 / n64,
+            entropy: actor.entropy,
+            approx_kl: actor.approx_kl / n64,
+            clip_fraction: actor.clipped as f64 / n64,
             grad_norm,
         }
     }
@@ -518,6 +470,157 @@ impl FusedPpo {
             }
         }
     }
+}
+
+/// Runs `a` and `b`, on two threads when `parallel`, and returns both results.
+fn both<A, B: Send>(parallel: bool, a: impl FnOnce() -> A, b: impl FnOnce() -> B + Send) -> (A, B) {
+    if !parallel {
+        return (a(), b());
+    }
+    std::thread::scope(|scope| {
+        let b = scope.spawn(b);
+        let a = a();
+        (a, b.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+    })
+}
+
+/// `net` with every offset counted from `start` instead of from 0.
+fn rebase(net: HostNet, start: usize) -> HostNet {
+    let shift = |d: Dense| Dense {
+        weight: d.weight - start,
+        bias: d.bias - start,
+        ..d
+    };
+    HostNet {
+        hidden: net.hidden.into_iter().map(shift).collect(),
+        head: shift(net.head),
+        activation: net.activation,
+    }
+}
+
+/// The policy's side of a minibatch step: the actor MLP and the log-std after it.
+struct ActorTerms<'a> {
+    net: &'a HostNet,
+    log_std: usize,
+    action_dim: usize,
+}
+
+/// The actor's sums over a minibatch (divided by its rows by the caller).
+struct ActorSums {
+    policy_loss: f64,
+    approx_kl: f64,
+    clipped: usize,
+    entropy: f64,
+}
+
+impl ActorTerms<'_> {
+    /// log π(a|s) of a diagonal Gaussian, ρ = π/π_old and the clipped surrogate (Eq. 7)
+    /// minus c_e·H, with their gradient added into `grads` (the actor's parameters).
+    fn loss(
+        &self,
+        params: &[f32],
+        grads: &mut [f32],
+        mb: &Batch,
+        cfg: &PpoConfig,
+        trace: &mut Trace,
+    ) -> ActorSums {
+        let n = mb.len();
+        let a_dim = self.action_dim;
+        let inv_n = 1.0 / n as f32;
+        self.net.forward(params, &mb.observations, n, trace);
+        let log_std = &params[self.log_std..self.log_std + a_dim];
+        let inv_sigma: Vec<f32> = log_std.iter().map(|l| (-l).exp()).collect();
+        let ls_sum: f32 = log_std.iter().sum();
+        let (lo, hi) = (1.0 - cfg.clip_eps, 1.0 + cfg.clip_eps);
+        let (mut pg, mut kl, mut clipped) = (0.0f64, 0.0f64, 0usize);
+        let mut d_log_std = vec![0.0f32; a_dim];
+        trace.grad.clear();
+        trace.grad.resize(n * a_dim, 0.0);
+        for i in 0..n {
+            let mean = &trace.out[i * a_dim..(i + 1) * a_dim];
+            let act = &mb.actions[i * a_dim..(i + 1) * a_dim];
+            let mut sq = 0.0f32;
+            for j in 0..a_dim {
+                let z = (act[j] - mean[j]) * inv_sigma[j];
+                sq += z * z;
+            }
+            let logp = -0.5 * sq - ls_sum - a_dim as f32 * HALF_LN_2PI;
+            let log_ratio = logp - mb.log_probs[i];
+            let ratio = log_ratio.exp();
+            let adv = mb.advantages[i];
+            let unclipped = -adv * ratio;
+            let clip = -adv * ratio.clamp(lo, hi);
+            pg += f64::from(unclipped.max(clip));
+            kl += f64::from((ratio - 1.0) - log_ratio);
+            clipped += usize::from((ratio - 1.0).abs() > cfg.clip_eps);
+            // ∂/∂ρ of max(−Âρ, −Â·clip(ρ)): −Â where the unclipped term is the one taken
+            // or the clip is inactive, else 0; then ∂ρ/∂log π = ρ.
+            let d_ratio = if (lo..=hi).contains(&ratio) || unclipped > clip {
+                -adv * inv_n
+            } else {
+                0.0
+            };
+            let d_logp = d_ratio * ratio;
+            for j in 0..a_dim {
+                let z = (act[j] - mean[j]) * inv_sigma[j];
+                trace.grad[i * a_dim + j] = d_logp * z * inv_sigma[j];
+                d_log_std[j] += d_logp * (z * z - 1.0);
+            }
+        }
+        let entropy = ls_sum + a_dim as f32 * (0.5 + HALF_LN_2PI);
+        for (j, d) in d_log_std.iter().enumerate() {
+            grads[self.log_std + j] = d - cfg.ent_coef;
+        }
+        self.net.backward(params, &mb.observations, n, trace, grads);
+        ActorSums {
+            policy_loss: pg,
+            approx_kl: kl,
+            clipped,
+            entropy: f64::from(entropy),
+        }
+    }
+}
+
+/// Σ (V − R)² over the minibatch, or CleanRL's clipped form, with the gradient of
+/// c_v·½·mean(·) added into `grads` (the critic's parameters).
+fn value_loss(
+    critic: &HostNet,
+    params: &[f32],
+    grads: &mut [f32],
+    mb: &Batch,
+    cfg: &PpoConfig,
+    trace: &mut Trace,
+) -> f64 {
+    let n = mb.len();
+    let inv_n = 1.0 / n as f32;
+    critic.forward(params, &mb.observations, n, trace);
+    let mut value_loss = 0.0f64;
+    trace.grad.clear();
+    trace.grad.resize(n, 0.0);
+    for i in 0..n {
+        let (v, ret) = (trace.out[i], mb.returns[i]);
+        let err = v - ret;
+        let (loss, d) = if cfg.clip_value_loss {
+            let old = mb.values[i];
+            let inside = (v - old).abs() <= cfg.clip_eps;
+            let v_clipped = old + (v - old).clamp(-cfg.clip_eps, cfg.clip_eps);
+            let err_clipped = v_clipped - ret;
+            if err * err >= err_clipped * err_clipped {
+                (err * err, err)
+            } else {
+                (
+                    err_clipped * err_clipped,
+                    if inside { err_clipped } else { 0.0 },
+                )
+            }
+        } else {
+            (err * err, err)
+        };
+        value_loss += f64::from(loss);
+        trace.grad[i] = cfg.vf_coef * d * inv_n;
+    }
+    critic.backward(params, &mb.observations, n, trace, grads);
+    value_loss
 }
 
 #[cfg(test)]
@@ -652,6 +755,33 @@ mod tests {
                     );
                 }
             }
+        }
+    }
+
+    #[test]
+    fn two_threads_compute_what_one_does_bit_for_bit() {
+        for (k, cfg) in configs().iter().enumerate() {
+            let m = model(Activation::Relu, 31 + k as u64);
+            let run = |parallel: bool| {
+                let mut fused =
+                    FusedPpo::from_model(&m, &preset(Activation::Relu), OBS, ACT, None).unwrap();
+                fused.parallel = parallel;
+                let mut stats = Vec::new();
+                for step in 0..4 {
+                    let rows: Vec<usize> = (0..24).map(|i| (i * 5 + step) % 32).collect();
+                    let mb = batch(32).rows(&rows, cfg.norm_adv);
+                    let s = fused.step(&mb, cfg, cfg.learning_rate).unwrap();
+                    stats.push([s.policy_loss, s.value_loss, s.approx_kl, s.grad_norm]);
+                }
+                let values = fused.values(&batch(8).observations, 8);
+                fused.forward_backward(&batch(16).observations, 16);
+                (fused.params, fused.grads, stats, values)
+            };
+            let (one, two) = (run(false), run(true));
+            assert_eq!(one.0, two.0, "weights after four steps (config {k})");
+            assert_eq!(one.1, two.1, "gradients of the bound's pass (config {k})");
+            assert_eq!(one.2, two.2, "step statistics (config {k})");
+            assert_eq!(one.3, two.3, "values (config {k})");
         }
     }
 
