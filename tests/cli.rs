@@ -376,6 +376,20 @@ fn bad_flags_and_configs_are_refused() {
         assert!(err.contains(&format!("--features {device}")), "{err}");
         assert!(!run.exists(), "a refused run leaves nothing behind");
     }
+    // An update needs a thread.
+    for threads in ["0", "two"] {
+        let o = learner(&[
+            "--threads",
+            threads,
+            "train",
+            "--run-dir",
+            run.to_str().unwrap(),
+        ]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{err}");
+        assert!(err.contains("--threads"), "{err}");
+        assert!(!run.exists(), "a refused run leaves nothing behind");
+    }
 }
 
 #[test]

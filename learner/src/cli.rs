@@ -30,6 +30,11 @@ struct Cli {
     /// Actor processes the learner starts infer on the CPU.
     #[arg(long, global = true, value_enum, default_value_t = Backend::Cpu)]
     device: Backend,
+    /// Threads the PPO update may use: with 2 or more the fused update runs the actor's
+    /// and the critic's passes side by side, with 1 in turn; the same results either way.
+    /// Default: the machine's cores. (`learner sweep` gives each trial its share.)
+    #[arg(long, global = true, value_parser = clap::value_parser!(u16).range(1..))]
+    threads: Option<u16>,
     #[command(subcommand)]
     command: Command,
 }
@@ -1135,6 +1140,9 @@ pub fn main() -> Result<()> {
     // SAFETY: nothing else runs yet (no thread is started before this), and every device
     // in this process comes from `Device::default()`, which reads BURN_DEVICE.
     unsafe { std::env::set_var("BURN_DEVICE", device) };
+    if let Some(threads) = cli.threads {
+        crate::fused::set_threads(usize::from(threads));
+    }
     match cli.command {
         Command::Sweep(a) => sweep(a),
         Command::Soak(a) => {

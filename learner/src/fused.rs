@@ -25,6 +25,7 @@
 //! `cuda`, `wgpu`).
 
 use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamId};
 use burn::tensor::{Bytes, Tensor, TensorData};
@@ -32,6 +33,24 @@ use policy::host::{Dense, HostNet, Trace};
 use policy::{Activation, ActorCritic, Preset, gaussian::HALF_LN_2PI};
 
 use crate::ppo::{Batch, PpoConfig, StepStats};
+
+/// Threads an update may use, set once per process ([`set_threads`]); 0: the machine's
+/// cores.
+static THREADS: AtomicUsize = AtomicUsize::new(0);
+
+/// Caps the threads every fused update of this process uses at `threads` (`learner
+/// --threads`): 1 runs the two networks' passes in turn. Results do not depend on it.
+pub fn set_threads(threads: usize) {
+    THREADS.store(threads, Ordering::Relaxed);
+}
+
+/// Whether an update runs the two networks side by side: more than one thread allowed.
+fn side_by_side() -> bool {
+    match THREADS.load(Ordering::Relaxed) {
+        0 => std::thread::available_parallelism().is_ok_and(|n| n.get() > 1),
+        n => n > 1,
+    }
+}
 
 /// Adam's β₁ and β₂: burn's defaults, which [`crate::ppo::adam`] keeps.
 const BETA_1: f32 = 0.9;
@@ -67,7 +86,7 @@ pub struct FusedPpo {
     /// buffers' tail, so the two networks' gradients are disjoint slices.
     critic: HostNet,
     critic_start: usize,
-    /// Whether the two networks' passes run on two threads (more than one core).
+    /// Whether the two networks' passes run on two threads ([`set_threads`]).
     parallel: bool,
     params: Vec<f32>,
     grads: Vec<f32>,
@@ -233,7 +252,7 @@ impl FusedPpo {
             action_dim,
             critic,
             critic_start,
-            parallel: std::thread::available_parallelism().is_ok_and(|n| n.get() > 1),
+            parallel: side_by_side(),
             grads: vec![0.0; total],
             moment_1: vec![0.0; total],
             moment_2: vec![0.0; total],

@@ -444,6 +444,9 @@ pub fn run(
         .or(file.sweep.jobs)
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
         .max(1);
+    // Each trial's share of the cores, so that `jobs` trials do not oversubscribe them.
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let threads = (cores / jobs).max(1);
     let queue: Mutex<VecDeque<&Trial>> = Mutex::new(
         trials
             .iter()
@@ -463,7 +466,13 @@ pub fn run(
                     let Some(trial) = queue.lock().expect("queue").pop_front() else {
                         return;
                     };
-                    match run_trial(trial, &dir.join(&trial.id), &file.sweep, &opts.learner) {
+                    match run_trial(
+                        trial,
+                        &dir.join(&trial.id),
+                        &file.sweep,
+                        &opts.learner,
+                        threads,
+                    ) {
                         Ok(r) => {
                             let mut f = finished.lock().expect("progress");
                             f.0 += 1;
@@ -552,12 +561,14 @@ fn run_step(
     Ok(())
 }
 
-/// Trains and tests one trial in `dir`, resuming a run that has a checkpoint.
+/// Trains and tests one trial in `dir` on `threads` threads, resuming a run that has a
+/// checkpoint.
 fn run_trial(
     trial: &Trial,
     dir: &Path,
     s: &Settings,
     learner: &Path,
+    threads: usize,
 ) -> Result<TrialResult, SweepError> {
     std::fs::create_dir_all(dir).map_err(io(dir))?;
     let trial_json = serde_json::to_vec_pretty(trial).expect("trials serialise");
@@ -565,6 +576,7 @@ fn run_trial(
     let run = RunDir::new(dir.join("run"));
     if !finished(&run, &trial.config)? {
         let mut cmd = Command::new(learner);
+        cmd.arg("--threads").arg(threads.to_string());
         if run.holds_run() {
             cmd.arg("train").arg("--resume").arg(run.path());
         } else {
