@@ -492,15 +492,17 @@ impl FusedPpo {
 }
 
 /// Runs `a` and `b`, on two threads when `parallel`, and returns both results.
-fn both<A, B: Send>(parallel: bool, a: impl FnOnce() -> A, b: impl FnOnce() -> B + Send) -> (A, B) {
+fn both<A: Send, B: Send>(
+    parallel: bool,
+    a: impl FnOnce() -> A + Send,
+    b: impl FnOnce() -> B + Send,
+) -> (A, B) {
     if !parallel {
         return (a(), b());
     }
-    std::thread::scope(|scope| {
-        let b = scope.spawn(b);
-        let a = a();
-        (a, b.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
-    })
+    // rayon's pool keeps its threads between steps: starting a thread per step costs ≈ 0.1
+    // ms on these VMs, a tenth of a step.
+    rayon::join(a, b)
 }
 
 /// `net` with every offset counted from `start` instead of from 0.
