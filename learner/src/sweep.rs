@@ -601,6 +601,17 @@ fn run_trial(
             &dir.join("train.log"),
             Stdio::null(),
         )?;
+        // A run stopped by a signal exits cleanly; testing it would report a policy trained
+        // on part of the budget as the trial's.
+        if !finished(&run, &trial.config)? {
+            return Err(SweepError::Trial {
+                trial: format!("{}, seed {}", trial.setting, trial.seed),
+                reason: format!(
+                    "training stopped before its budget (log: {}); the next sweep resumes it",
+                    dir.join("train.log").display()
+                ),
+            });
+        }
     }
     let tested = Instant::now();
     let eval_path = dir.join("eval.json");
@@ -1007,6 +1018,19 @@ set = { encoding = "raw", ppo = { learning_rate = 3e-4 } }
         assert_eq!(t[0].setting, "defaults · env=1, ppo.gamma=0.99");
         // Ids are stable: the same file plans the same trials.
         assert_eq!(f.trials().unwrap()[3].id, t[3].id);
+    }
+
+    #[test]
+    fn a_run_that_stops_before_its_budget_is_not_tested() {
+        let f = file("[sweep]\nseeds = [1]\n[base]\nepisodes = 50\n").unwrap();
+        let trial = &f.trials().unwrap()[0];
+        let dir = tempfile::tempdir().unwrap();
+        // `true` exits cleanly and trains nothing, as a run stopped by a signal at once.
+        let err = run_trial(trial, dir.path(), &f.sweep, Path::new("true"), 1)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("training stopped before its budget"), "{err}");
+        assert!(!dir.path().join("eval.json").exists(), "no test was run");
     }
 
     #[test]

@@ -959,7 +959,7 @@ mod tests {
     }
 
     /// Two environments × two steps of version 0; env 1 crashes at its second step.
-    fn chunk() -> RolloutChunk {
+    pub(super) fn chunk() -> RolloutChunk {
         let state = [1.0, -0.5, 1.118, -0.46, 0.3, 0.1, 0.05, 0.5, 0.5, 0.4, 0.5];
         RolloutChunk {
             format_version: FORMAT_VERSION,

@@ -13,7 +13,7 @@ use proto::{PolicyUpdate, RolloutChunk};
 use sim_core::{EnvKind, RewardModel};
 
 use super::{Source, Trainer};
-use crate::hub::{Hub, HubConfig, Via};
+use crate::hub::{Hub, HubConfig, RejectReason, Via};
 use crate::ppo::UpdateStats;
 use crate::progress::{Progress, RunSummary};
 
@@ -35,7 +35,18 @@ impl Source for Threads<'_> {
             Some(mut c) => {
                 // The threads run this learner's policies and no other.
                 c.learner_session = self.hub.session();
-                Ok(self.hub.admit(c, Via::InProcess).ok())
+                let (actor, sequence) = (c.actor_id, c.sequence);
+                match self.hub.admit(c, Via::InProcess) {
+                    Ok(c) => Ok(Some(c)),
+                    Err(RejectReason::Stale) => Ok(None),
+                    // The threads run this process's own simulator, so anything else is a
+                    // bug, not a hostile peer; and a synchronous actor whose chunk is dropped
+                    // waits for a policy that would never come.
+                    Err(reason) => anyhow::bail!(
+                        "the in-process actor {actor}'s chunk {sequence} was refused: {reason} \
+                         (the simulator produced what the run's checks do not accept)"
+                    ),
+                }
             }
             None if self.handles.iter().all(|h| h.is_finished()) => {
                 anyhow::bail!("every actor has stopped")
@@ -147,5 +158,46 @@ impl Trainer {
             }
         }
         result
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::TrainConfig;
+    use actor::Transport;
+
+    #[test]
+    fn a_chunk_of_its_own_actor_that_the_hub_refuses_ends_the_run_naming_why() {
+        let hub = Hub::new(HubConfig::for_run(&TrainConfig::default(), 1).unwrap());
+        hub.register_in_process(0);
+        let end = in_process(4);
+        let mut threads = Threads {
+            end: &end,
+            hub,
+            handles: &[],
+        };
+        threads.publish(PolicyUpdate {
+            version: 0,
+            blob: Arc::new(vec![]),
+        });
+        let mut actor = end.connect();
+        actor.send(super::super::tests::chunk()).unwrap();
+        let good = threads.next(Duration::from_secs(5)).unwrap();
+        assert!(good.is_some(), "a good chunk is admitted");
+
+        let mut bad = super::super::tests::chunk();
+        bad.sequence = 1;
+        bad.rewards[0] = f32::NAN;
+        actor.send(bad).unwrap();
+        // Dropping it instead would leave a synchronous actor waiting for a policy forever.
+        let err = threads
+            .next(Duration::from_secs(5))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("actor 0's chunk 1 was refused: a non-finite value"),
+            "{err}"
+        );
     }
 }
