@@ -16,6 +16,9 @@
 //! cannot avoid with none of its per-minibatch costs. Each epoch passes every env step
 //! through both networks once, so the bound on env-steps/s is that rate over the epochs, and
 //! the loop's share of it judges a change on one machine without trusting absolute figures.
+//! The same passes at the minibatch's rows give a second bound, the update's own shape: the
+//! gap between the two is what small products (and, on two threads, the hand-offs) cost;
+//! the gap between the second and the update is the update's other work.
 //!
 //! And the update's arithmetic rate: its FLOPs (≈ 6 per parameter per row per epoch: 2 in
 //! the forward pass, 4 in the backward) over its seconds, beside a plain matrix product of
@@ -117,6 +120,15 @@ pub struct ThroughputReport {
     pub share_of_bound: f64,
     /// Rows per minibatch.
     pub minibatch_rows: usize,
+    /// The same forward and backward passes as [`Self::network_rows_per_second`], at the
+    /// minibatch's rows: what the update's own shape allows, small products and thread
+    /// hand-offs included, with none of its other work (losses, gradient norm, Adam,
+    /// gathering the minibatch).
+    pub minibatch_rows_per_second: f64,
+    /// `minibatch_rows_per_second / epochs`, env-steps/s.
+    pub minibatch_bound_env_steps_per_second: f64,
+    /// The loop's (else the breakdown run's) env-steps/s over the minibatch bound.
+    pub share_of_minibatch_bound: f64,
     /// The update's arithmetic per env step: 6 FLOPs per parameter per row per epoch.
     pub update_flops_per_env_step: f64,
     /// The update's FLOPs over its seconds in the breakdown run, in GFLOP/s.
@@ -146,6 +158,8 @@ pub fn network_throughput(cfg: &TrainConfig, batch: usize, seconds: f64) -> anyh
         .collect();
     if cfg.ppo.engine.resolve() == Engine::Fused {
         let mut fused = FusedPpo::from_model(&model, &preset, width, ACTION_DIM, None)?;
+        // The passes as the machine runs them fastest at this shape, as a run would.
+        fused.choose_threads(batch, &cfg.ppo);
         let pass = || {
             fused.forward_backward(&rows, batch);
             std::hint::black_box(&fused);
@@ -267,6 +281,8 @@ pub fn throughput(
     let minibatch_rows = batch / cfg.ppo.minibatches.max(1);
     let update_flops_per_env_step = 6.0 * parameters as f64 * cfg.ppo.epochs as f64;
     let update_gflops = update_flops_per_env_step * steps / seconds.update / 1e9;
+    let minibatch_rows_per_second = network_throughput(&cfg, minibatch_rows.max(1), 2.0)?;
+    let minibatch_bound = minibatch_rows_per_second / cfg.ppo.epochs.max(1) as f64;
     let width = cfg.validate()?.hidden.into_iter().max().unwrap_or(1);
     let matmul_gflops = matmul_gflops(minibatch_rows, width, 2.0);
     Ok(ThroughputReport {
@@ -290,6 +306,9 @@ pub fn throughput(
         bound_env_steps_per_second: bound,
         share_of_bound: achieved / bound,
         minibatch_rows,
+        minibatch_rows_per_second,
+        minibatch_bound_env_steps_per_second: minibatch_bound,
+        share_of_minibatch_bound: achieved / minibatch_bound,
         update_flops_per_env_step,
         update_gflops,
         matmul_width: width,
@@ -342,6 +361,13 @@ mod tests {
         let share = r.loop_env_steps_per_second.unwrap() / r.bound_env_steps_per_second;
         assert!((r.share_of_bound - share).abs() < 1e-12);
         assert_eq!((r.minibatch_rows, r.matmul_width), (8, 8));
+        assert!(r.minibatch_rows_per_second > 0.0);
+        assert_eq!(
+            r.minibatch_bound_env_steps_per_second,
+            r.minibatch_rows_per_second
+        );
+        let share = r.loop_env_steps_per_second.unwrap() / r.minibatch_bound_env_steps_per_second;
+        assert!((r.share_of_minibatch_bound - share).abs() < 1e-12);
         // One epoch: 6 FLOPs per parameter per row.
         assert_eq!(r.update_flops_per_env_step, 6.0 * r.parameters as f64);
         assert!(r.update_gflops > 0.0 && r.matmul_gflops > 0.0);

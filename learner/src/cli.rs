@@ -804,6 +804,14 @@ fn bench(args: BenchArgs) -> Result<()> {
         100.0 * r.share_of_bound
     );
     println!(
+        "  the same passes at the minibatch's {} rows: {:.0} rows/s = {:.0} env-steps/s; \
+         {:.1} % of it",
+        r.minibatch_rows,
+        r.minibatch_rows_per_second,
+        r.minibatch_bound_env_steps_per_second,
+        100.0 * r.share_of_minibatch_bound
+    );
+    println!(
         "  update: {:.1} GFLOP/s (6 FLOPs per parameter per row per epoch); a plain \
          [{} × {w}] × [{w} × {w}] matrix product on the same backend: {:.1} GFLOP/s ({:.0} %)",
         r.update_gflops,

@@ -8,8 +8,9 @@
 //! and a backward pass of each network on the host ([`policy::host`]: eight matrix products
 //! for two hidden layers), a few loops over the rows and one pass of Adam over every
 //! parameter at once. The actor's terms and the critic's touch disjoint parameters, so the
-//! two networks' passes run on two threads where there are two cores, each computing what
-//! it would alone: the result does not depend on the thread count. The mathematics is the
+//! two networks' passes run on two threads where there are two cores and that is faster
+//! ([`FusedPpo::choose_threads`] times both), each computing what it would alone: the
+//! result does not depend on the thread count. The mathematics is the
 //! same as
 //! [`crate::ppo`]'s burn path — the same losses, gradient-norm clip and Adam (burn's: the
 //! bias-corrected ε) — and the tests below check its gradients and its Adam steps against
@@ -26,11 +27,14 @@
 
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::{Duration, Instant};
 
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamId};
 use burn::tensor::{Bytes, Tensor, TensorData};
 use policy::host::{Dense, HostNet, Trace};
 use policy::{Activation, ActorCritic, Preset, gaussian::HALF_LN_2PI};
+use rand::{RngExt, SeedableRng};
+use rand_pcg::Pcg64Mcg;
 
 use crate::ppo::{Batch, PpoConfig, StepStats};
 
@@ -401,6 +405,57 @@ impl FusedPpo {
         Ok(())
     }
 
+    /// Whether its steps run the actor's and the critic's passes on two threads.
+    pub fn side_by_side(&self) -> bool {
+        self.parallel
+    }
+
+    /// Where no thread count was set ([`set_threads`]), keeps the two networks' passes side
+    /// by side only if that is faster on this machine: times minibatch steps of `rows`
+    /// random rows both ways, then puts the weights and Adam's state back as they were.
+    /// The results are the same either way; the speed is not: on some machines handing the
+    /// critic to the other core every step costs more than its pass (docs/learner.md).
+    pub fn choose_threads(&mut self, rows: usize, cfg: &PpoConfig) {
+        if !self.parallel || THREADS.load(Ordering::Relaxed) != 0 || rows == 0 {
+            return;
+        }
+        let obs_dim = self
+            .actor
+            .hidden
+            .first()
+            .map_or(self.actor.head.inputs, |d| d.inputs);
+        let mb = calibration_batch(rows, obs_dim, self.action_dim);
+        let kept = (
+            self.params.clone(),
+            self.moment_1.clone(),
+            self.moment_2.clone(),
+            self.time.clone(),
+        );
+        let mut time = |parallel: bool| {
+            self.parallel = parallel;
+            let start = Instant::now();
+            for _ in 0..CALIBRATION_STEPS {
+                self.step(&mb, cfg, 0.0);
+            }
+            start.elapsed()
+        };
+        time(true);
+        time(false);
+        let (mut two, mut one) = (Duration::MAX, Duration::MAX);
+        for _ in 0..3 {
+            two = two.min(time(true));
+            one = one.min(time(false));
+        }
+        (self.params, self.moment_1, self.moment_2, self.time) = kept;
+        self.parallel = two < one;
+        tracing::debug!(
+            ?one,
+            ?two,
+            side_by_side = self.parallel,
+            "fused update threads"
+        );
+    }
+
     /// One PPO minibatch step: losses, gradients, the global norm clip and, when every value
     /// is finite, Adam at `learning_rate`; `None`, and the weights left as they were, when
     /// one is not.
@@ -488,6 +543,26 @@ impl FusedPpo {
                 *p -= (*m * combined / (v.sqrt() + eps)) * lr;
             }
         }
+    }
+}
+
+/// Minibatch steps per timing of [`FusedPpo::choose_threads`].
+const CALIBRATION_STEPS: usize = 8;
+
+/// `rows` rows of seeded random inputs, actions and targets.
+fn calibration_batch(rows: usize, obs_dim: usize, action_dim: usize) -> Batch {
+    let mut rng = Pcg64Mcg::seed_from_u64(rows as u64);
+    let mut random =
+        |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-1.0..1.0)).collect() };
+    Batch {
+        obs_dim,
+        action_dim,
+        observations: random(rows * obs_dim),
+        actions: random(rows * action_dim),
+        log_probs: random(rows),
+        advantages: random(rows),
+        returns: random(rows),
+        values: random(rows),
     }
 }
 
@@ -804,6 +879,26 @@ mod tests {
             assert_eq!(one.2, two.2, "step statistics (config {k})");
             assert_eq!(one.3, two.3, "values (config {k})");
         }
+    }
+
+    #[test]
+    fn choosing_the_threads_leaves_the_weights_and_adams_state() {
+        let cfg = &configs()[0];
+        let m = model(Activation::Relu, 41);
+        let run = |choose: bool| {
+            let mut fused =
+                FusedPpo::from_model(&m, &preset(Activation::Relu), OBS, ACT, None).unwrap();
+            for step in 0..4 {
+                if choose && step == 2 {
+                    fused.parallel = true;
+                    fused.choose_threads(24, cfg);
+                }
+                let rows: Vec<usize> = (0..24).map(|i| (i * 7 + step) % 32).collect();
+                fused.step(&batch(32).rows(&rows, cfg.norm_adv), cfg, cfg.learning_rate);
+            }
+            (fused.params, fused.moment_1, fused.moment_2, fused.time)
+        };
+        assert_eq!(run(false), run(true));
     }
 
     #[test]

@@ -116,7 +116,10 @@ impl Optimiser {
     ) -> anyhow::Result<Self> {
         if cfg.ppo.engine.resolve() == Engine::Fused {
             let width = cfg.encoding.width(STATE_DIM);
-            let fused = FusedPpo::from_model(model, preset, width, ACTION_DIM, adam.as_deref())?;
+            let mut fused =
+                FusedPpo::from_model(model, preset, width, ACTION_DIM, adam.as_deref())?;
+            let batch = cfg.actors.max(1) * cfg.envs_per_actor * cfg.horizon;
+            fused.choose_threads(batch / cfg.ppo.minibatches.max(1), &cfg.ppo);
             return Ok(Self::Fused(Box::new(fused)));
         }
         let optim = ppo::adam(&cfg.ppo);
