@@ -8,9 +8,11 @@
 //! and a backward pass of each network on the host ([`policy::host`]: eight matrix products
 //! for two hidden layers), a few loops over the rows and one pass of Adam over every
 //! parameter at once. The actor's terms and the critic's touch disjoint parameters, so the
-//! two networks' passes run on two threads where there are two cores and that is faster
-//! ([`FusedPpo::choose_threads`] times both), each computing what it would alone: the
-//! result does not depend on the thread count. The mathematics is the
+//! two networks' halves of each step — pass, share of the gradient norm, Adam — run on two
+//! threads where there are two cores and that is faster ([`FusedPpo::choose_threads`]
+//! times both; the critic's thread lives for a whole update and spins between steps,
+//! [`FusedPpo::run_steps`]), each computing what it would alone: the result does not depend
+//! on the thread count. The mathematics is the
 //! same as
 //! [`crate::ppo`]'s burn path — the same losses, gradient-norm clip and Adam (burn's: the
 //! bias-corrected ε) — and the tests below check its gradients and its Adam steps against
@@ -26,7 +28,8 @@
 //! `cuda`, `wgpu`).
 
 use std::collections::BTreeMap;
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamId};
@@ -434,15 +437,17 @@ impl FusedPpo {
         let mut time = |parallel: bool| {
             self.parallel = parallel;
             let start = Instant::now();
-            for _ in 0..CALIBRATION_STEPS {
-                self.step(&mb, cfg, 0.0);
-            }
+            self.run_steps(cfg, 0.0, |step| {
+                for _ in 0..CALIBRATION_STEPS {
+                    step(&mb);
+                }
+            });
             start.elapsed()
         };
         time(true);
         time(false);
         let (mut two, mut one) = (Duration::MAX, Duration::MAX);
-        for _ in 0..3 {
+        for _ in 0..5 {
             two = two.min(time(true));
             one = one.min(time(false));
         }
@@ -460,64 +465,132 @@ impl FusedPpo {
     /// is finite, Adam at `learning_rate`; `None`, and the weights left as they were, when
     /// one is not.
     pub fn step(&mut self, mb: &Batch, cfg: &PpoConfig, learning_rate: f64) -> Option<StepStats> {
+        self.run_steps(cfg, learning_rate, |step| step(mb))
+    }
+
+    /// Runs `drive`, which makes its minibatch steps through the function it is given (see
+    /// [`Self::step`]). When [`Self::side_by_side`], the critic's half of every step — its
+    /// pass, its share of the gradient norm and its Adam step — runs on a second thread kept
+    /// for the whole of `drive`, which waits for the next minibatch by spinning: the critic's
+    /// weights, gradients and moments stay in that core's cache, and no thread is put to
+    /// sleep and woken between steps (a wake-up costs about as much as the critic's pass on
+    /// fast cores). Either way each step computes the same numbers.
+    pub fn run_steps<R>(
+        &mut self,
+        cfg: &PpoConfig,
+        learning_rate: f64,
+        drive: impl FnOnce(&mut dyn FnMut(&Batch) -> Option<StepStats>) -> R,
+    ) -> R {
+        let parallel = self.parallel;
         let mut scratch = std::mem::take(&mut self.scratch);
-        let stats = self.gradients(mb, cfg, &mut scratch);
+        let (mut actor, mut critic) = self.sides();
+        let result = if parallel {
+            side_by_side_steps(
+                &mut actor,
+                &mut critic,
+                &mut scratch,
+                cfg,
+                learning_rate,
+                drive,
+            )
+        } else {
+            drive(&mut |mb: &Batch| {
+                let sums = actor.gradients(mb, cfg, &mut scratch.actor);
+                let (value_loss, critic_sq) = critic.gradients(mb, cfg, &mut scratch.critic);
+                let grad_norm = (sums.squared_norm + critic_sq).sqrt();
+                let stats = sums.stats(value_loss, grad_norm, mb.len());
+                if !stats.finite() {
+                    return None;
+                }
+                actor.side.clip_and_adam(grad_norm, cfg, learning_rate);
+                critic.side.clip_and_adam(grad_norm, cfg, learning_rate);
+                Some(stats)
+            })
+        };
         self.scratch = scratch;
-        if !stats.finite() {
-            return None;
-        }
-        self.clip_and_adam(stats.grad_norm, cfg, learning_rate);
-        Some(stats)
+        result
+    }
+
+    /// The actor's and the critic's halves of the buffers and slots.
+    fn sides(&mut self) -> (ActorHalf<'_>, CriticHalf<'_>) {
+        let start = self.critic_start;
+        let split = self
+            .slots
+            .iter()
+            .position(|slot| slot.offset >= start)
+            .unwrap_or(self.slots.len());
+        let (actor_slots, critic_slots) = self.slots.split_at(split);
+        let (actor_time, critic_time) = self.time.split_at_mut(split);
+        let (actor_params, critic_params) = self.params.split_at_mut(start);
+        let (actor_grads, critic_grads) = self.grads.split_at_mut(start);
+        let (actor_m1, critic_m1) = self.moment_1.split_at_mut(start);
+        let (actor_m2, critic_m2) = self.moment_2.split_at_mut(start);
+        let actor = ActorHalf {
+            terms: ActorTerms {
+                net: &self.actor,
+                log_std: self.log_std,
+                action_dim: self.action_dim,
+            },
+            side: Side {
+                params: actor_params,
+                grads: actor_grads,
+                moment_1: actor_m1,
+                moment_2: actor_m2,
+                slots: actor_slots,
+                time: actor_time,
+                start: 0,
+            },
+        };
+        let critic = CriticHalf {
+            net: &self.critic,
+            side: Side {
+                params: critic_params,
+                grads: critic_grads,
+                moment_1: critic_m1,
+                moment_2: critic_m2,
+                slots: critic_slots,
+                time: critic_time,
+                start,
+            },
+        };
+        (actor, critic)
     }
 
     /// The minibatch's losses and diagnostics, with the gradient of
     /// L = L^CLIP + c_v·L^V − c_e·H in `self.grads` (PPO Eq. 9, as a loss to minimise).
-    ///
-    /// The actor's terms depend on the actor's parameters only and the critic's on the
-    /// critic's, so the two networks' passes run side by side; each computes exactly what it
-    /// would alone, so the result does not depend on whether they do.
+    #[cfg(test)]
     fn gradients(&mut self, mb: &Batch, cfg: &PpoConfig, s: &mut Scratch) -> StepStats {
-        self.grads.iter_mut().for_each(|g| *g = 0.0);
-        let (actor_params, critic_params) = self.params.split_at(self.critic_start);
-        let (actor_grads, critic_grads) = self.grads.split_at_mut(self.critic_start);
-        let policy = ActorTerms {
-            net: &self.actor,
-            log_std: self.log_std,
-            action_dim: self.action_dim,
-        };
-        let (actor, value_loss) = both(
-            self.parallel,
-            || policy.loss(actor_params, actor_grads, mb, cfg, &mut s.actor),
-            || {
-                value_loss(
-                    &self.critic,
-                    critic_params,
-                    critic_grads,
-                    mb,
-                    cfg,
-                    &mut s.critic,
-                )
-            },
-        );
-        let grad_norm = self
-            .grads
+        let (mut actor, mut critic) = self.sides();
+        let sums = actor.gradients(mb, cfg, &mut s.actor);
+        let (value_loss, critic_sq) = critic.gradients(mb, cfg, &mut s.critic);
+        sums.stats(value_loss, (sums.squared_norm + critic_sq).sqrt(), mb.len())
+    }
+}
+
+/// One network's slices of the flat buffers: parameters, gradient and Adam's state.
+struct Side<'a> {
+    params: &'a mut [f32],
+    grads: &'a mut [f32],
+    moment_1: &'a mut [f32],
+    moment_2: &'a mut [f32],
+    /// Its tensors' slots, offsets counted in the whole buffer, and their Adam step counts.
+    slots: &'a [Slot],
+    time: &'a mut [usize],
+    /// Where its slices start in the whole buffer.
+    start: usize,
+}
+
+impl Side<'_> {
+    /// Σ g² over its gradient.
+    fn squared_norm(&self) -> f64 {
+        self.grads
             .iter()
             .map(|g| f64::from(*g) * f64::from(*g))
-            .sum::<f64>()
-            .sqrt();
-        let n64 = mb.len() as f64;
-        StepStats {
-            policy_loss: actor.policy_loss / n64,
-            value_loss: 0.5 * value_loss / n64,
-            entropy: actor.entropy,
-            approx_kl: actor.approx_kl / n64,
-            clip_fraction: actor.clipped as f64 / n64,
-            grad_norm,
-        }
+            .sum()
     }
 
-    /// Scales the gradient to `max_grad_norm` when its norm is above (torch's
-    /// `clip_grad_norm_`), then one Adam step over every parameter (burn's Adam: moments,
+    /// Scales the gradient to `max_grad_norm` when the global `norm` is above (torch's
+    /// `clip_grad_norm_`), then one Adam step over its parameters (burn's Adam: moments,
     /// bias correction, ε scaled by √(1 − β₂ᵗ)).
     fn clip_and_adam(&mut self, norm: f64, cfg: &PpoConfig, learning_rate: f64) {
         if norm > cfg.max_grad_norm {
@@ -531,7 +604,7 @@ impl FusedPpo {
             let bc2_sqrt = (1.0 - BETA_2.powi(t)).sqrt();
             let combined = bc2_sqrt / (1.0 - BETA_1.powi(t));
             let eps = cfg.adam_eps * bc2_sqrt;
-            let range = slot.offset..slot.offset + slot.len;
+            let range = slot.offset - self.start..slot.offset - self.start + slot.len;
             let it = self.params[range.clone()]
                 .iter_mut()
                 .zip(&self.grads[range.clone()])
@@ -546,8 +619,161 @@ impl FusedPpo {
     }
 }
 
+/// The actor's half of a step: the policy's terms and its slices.
+struct ActorHalf<'a> {
+    terms: ActorTerms<'a>,
+    side: Side<'a>,
+}
+
+impl ActorHalf<'_> {
+    fn gradients(&mut self, mb: &Batch, cfg: &PpoConfig, trace: &mut Trace) -> ActorSums {
+        self.side.grads.iter_mut().for_each(|g| *g = 0.0);
+        let mut sums = self
+            .terms
+            .loss(self.side.params, self.side.grads, mb, cfg, trace);
+        sums.squared_norm = self.side.squared_norm();
+        sums
+    }
+}
+
+/// The critic's half of a step: its network and its slices.
+struct CriticHalf<'a> {
+    net: &'a HostNet,
+    side: Side<'a>,
+}
+
+impl CriticHalf<'_> {
+    /// Σ of the value loss over the minibatch and Σ g² of the critic's gradient.
+    fn gradients(&mut self, mb: &Batch, cfg: &PpoConfig, trace: &mut Trace) -> (f64, f64) {
+        self.side.grads.iter_mut().for_each(|g| *g = 0.0);
+        let loss = value_loss(self.net, self.side.params, self.side.grads, mb, cfg, trace);
+        (loss, self.side.squared_norm())
+    }
+}
+
+/// What the two threads of [`side_by_side_steps`] pass each other, step by step: each
+/// generation counter is stored after the values it announces (release) and read before
+/// them (acquire).
+#[derive(Default)]
+struct Handoff {
+    minibatch: Mutex<Option<Arc<Batch>>>,
+    /// The step whose minibatch is posted.
+    posted: AtomicU64,
+    /// The step whose critic gradient is done, with its value loss and Σ g².
+    graded: AtomicU64,
+    value_loss: AtomicU64,
+    critic_sq: AtomicU64,
+    /// The step whose outcome is decided: Adam with `norm`, or nothing when not `finite`.
+    decided: AtomicU64,
+    finite: AtomicBool,
+    norm: AtomicU64,
+    /// No more steps.
+    done: AtomicBool,
+}
+
+/// Sets its flag when dropped.
+struct Stop<'a>(&'a AtomicBool);
+
+impl Drop for Stop<'_> {
+    fn drop(&mut self) {
+        self.0.store(true, Ordering::Release);
+    }
+}
+
+/// Spins until `ready`; false when `gone` first.
+fn spin_until(ready: impl Fn() -> bool, gone: impl Fn() -> bool) -> bool {
+    let mut spins = 0u32;
+    while !ready() {
+        if gone() {
+            return false;
+        }
+        spins = spins.wrapping_add(1);
+        if spins.is_multiple_of(4096) {
+            std::thread::yield_now();
+        } else {
+            std::hint::spin_loop();
+        }
+    }
+    true
+}
+
+/// [`FusedPpo::run_steps`] with the critic's half of every step on a second thread.
+fn side_by_side_steps<R>(
+    actor: &mut ActorHalf<'_>,
+    critic: &mut CriticHalf<'_>,
+    scratch: &mut Scratch,
+    cfg: &PpoConfig,
+    learning_rate: f64,
+    drive: impl FnOnce(&mut dyn FnMut(&Batch) -> Option<StepStats>) -> R,
+) -> R {
+    let handoff = Handoff::default();
+    let Scratch {
+        actor: actor_trace,
+        critic: critic_trace,
+    } = scratch;
+    std::thread::scope(|scope| {
+        let h = &handoff;
+        let worker = scope.spawn(move || {
+            let mut step = 0;
+            loop {
+                step += 1;
+                let posted = || h.posted.load(Ordering::Acquire) >= step;
+                if !spin_until(posted, || h.done.load(Ordering::Acquire)) {
+                    return;
+                }
+                let mb = h.minibatch.lock().expect("minibatch").clone();
+                let mb = mb.expect("a posted minibatch");
+                let (loss, sq) = critic.gradients(&mb, cfg, critic_trace);
+                h.value_loss.store(loss.to_bits(), Ordering::Relaxed);
+                h.critic_sq.store(sq.to_bits(), Ordering::Relaxed);
+                h.graded.store(step, Ordering::Release);
+                let decided = || h.decided.load(Ordering::Acquire) >= step;
+                if !spin_until(decided, || h.done.load(Ordering::Acquire)) {
+                    return;
+                }
+                if h.finite.load(Ordering::Relaxed) {
+                    let norm = f64::from_bits(h.norm.load(Ordering::Relaxed));
+                    critic.side.clip_and_adam(norm, cfg, learning_rate);
+                }
+            }
+        });
+        let mut step = 0;
+        // Set on the way out, a panic's included: the scope waits for the critic's thread.
+        let stop = Stop(&h.done);
+        let result = drive(&mut |mb: &Batch| {
+            step += 1;
+            *h.minibatch.lock().expect("minibatch") = Some(Arc::new(mb.clone()));
+            h.posted.store(step, Ordering::Release);
+            let sums = actor.gradients(mb, cfg, actor_trace);
+            let graded = || h.graded.load(Ordering::Acquire) >= step;
+            // A critic thread that has ended has panicked: its join below says so.
+            if !spin_until(graded, || worker.is_finished()) {
+                return None;
+            }
+            let value_loss = f64::from_bits(h.value_loss.load(Ordering::Relaxed));
+            let critic_sq = f64::from_bits(h.critic_sq.load(Ordering::Relaxed));
+            let grad_norm = (sums.squared_norm + critic_sq).sqrt();
+            let stats = sums.stats(value_loss, grad_norm, mb.len());
+            let finite = stats.finite();
+            h.finite.store(finite, Ordering::Relaxed);
+            h.norm.store(grad_norm.to_bits(), Ordering::Relaxed);
+            h.decided.store(step, Ordering::Release);
+            if !finite {
+                return None;
+            }
+            actor.side.clip_and_adam(grad_norm, cfg, learning_rate);
+            Some(stats)
+        });
+        drop(stop);
+        if let Err(panic) = worker.join() {
+            std::panic::resume_unwind(panic);
+        }
+        result
+    })
+}
+
 /// Minibatch steps per timing of [`FusedPpo::choose_threads`].
-const CALIBRATION_STEPS: usize = 8;
+const CALIBRATION_STEPS: usize = 16;
 
 /// `rows` rows of seeded random inputs, actions and targets.
 fn calibration_batch(rows: usize, obs_dim: usize, action_dim: usize) -> Batch {
@@ -566,7 +792,9 @@ fn calibration_batch(rows: usize, obs_dim: usize, action_dim: usize) -> Batch {
     }
 }
 
-/// Runs `a` and `b`, on two threads when `parallel`, and returns both results.
+/// Runs `a` and `b`, on two threads when `parallel`, and returns both results: the
+/// bound's single passes ([`FusedPpo::forward_backward`]), where a step's hand-off is
+/// small beside 2 048 rows.
 fn both<A: Send, B: Send>(
     parallel: bool,
     a: impl FnOnce() -> A + Send,
@@ -575,8 +803,7 @@ fn both<A: Send, B: Send>(
     if !parallel {
         return (a(), b());
     }
-    // rayon's pool keeps its threads between steps: starting a thread per step costs ≈ 0.1
-    // ms on these VMs, a tenth of a step.
+    // rayon's pool keeps its threads between passes: starting one costs ≈ 0.1 ms here.
     rayon::join(a, b)
 }
 
@@ -607,6 +834,23 @@ struct ActorSums {
     approx_kl: f64,
     clipped: usize,
     entropy: f64,
+    /// Σ g² of the actor's gradient.
+    squared_norm: f64,
+}
+
+impl ActorSums {
+    /// The step's statistics, with the critic's Σ value loss and the global gradient norm.
+    fn stats(&self, value_loss: f64, grad_norm: f64, rows: usize) -> StepStats {
+        let n64 = rows as f64;
+        StepStats {
+            policy_loss: self.policy_loss / n64,
+            value_loss: 0.5 * value_loss / n64,
+            entropy: self.entropy,
+            approx_kl: self.approx_kl / n64,
+            clip_fraction: self.clipped as f64 / n64,
+            grad_norm,
+        }
+    }
 }
 
 impl ActorTerms<'_> {
@@ -673,6 +917,7 @@ impl ActorTerms<'_> {
             approx_kl: kl,
             clipped,
             entropy: f64::from(entropy),
+            squared_norm: 0.0,
         }
     }
 }
@@ -899,6 +1144,25 @@ mod tests {
             (fused.params, fused.moment_1, fused.moment_2, fused.time)
         };
         assert_eq!(run(false), run(true));
+    }
+
+    #[test]
+    fn a_panic_between_steps_ends_the_critics_thread_too() {
+        let cfg = &configs()[0];
+        let m = model(Activation::Relu, 43);
+        let mut fused =
+            FusedPpo::from_model(&m, &preset(Activation::Relu), OBS, ACT, None).unwrap();
+        fused.parallel = true;
+        let mb = batch(32).rows(&(0..24).collect::<Vec<_>>(), cfg.norm_adv);
+        // Without the stop flag set on unwinding, the scope would wait for the spinning
+        // thread for ever.
+        let caught = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            fused.run_steps(cfg, cfg.learning_rate, |step| {
+                step(&mb).unwrap();
+                panic!("the trainer's heartbeat failed");
+            })
+        }));
+        assert!(caught.is_err());
     }
 
     #[test]

@@ -519,22 +519,11 @@ pub fn update_fused(
     batch: &Batch,
     cfg: &PpoConfig,
     rng: &mut Pcg64Mcg,
-    on_step: &mut (dyn FnMut() + Send),
+    on_step: &mut dyn FnMut(),
 ) -> UpdateStats {
-    let side_by_side = fused.side_by_side();
-    let mut epochs = move || {
-        run_epochs(batch, cfg, rng, on_step, &mut |mb| {
-            fused.step(mb, cfg, cfg.learning_rate)
-        })
-    };
-    if side_by_side {
-        // On one of rayon's threads each step's join leaves the critic to the other worker;
-        // from outside the pool every join is handed in and waited for, two thread
-        // wake-ups a step, which cost more than the critic's pass on fast cores.
-        rayon::scope(|_| epochs())
-    } else {
-        epochs()
-    }
+    fused.run_steps(cfg, cfg.learning_rate, |step| {
+        run_epochs(batch, cfg, rng, on_step, step)
+    })
 }
 
 /// The Adam optimiser of SPEC §10 (ε = 1e-5).
