@@ -556,13 +556,13 @@ fn train(args: TrainArgs) -> Result<()> {
         unsafe { std::env::set_var("RUST_LOG", level) };
     }
     init_logging(level);
-    if let Some(addr) = args.metrics {
-        crate::metrics::install(addr).with_context(|| format!("serving metrics on {addr}"))?;
-    }
     let (mut trainer, dir) = start(&args)?;
-    // A resumed run reads as its own version from the first scrape, not as 0 until its
-    // first update.
-    crate::metrics::starting_version(trainer.version());
+    // Served once the trainer stands, so that a resumed run reads as its own version from
+    // the first scrape, not as 0 while its checkpoint loads.
+    if let Some(addr) = args.metrics {
+        crate::metrics::install(addr, trainer.version())
+            .with_context(|| format!("serving metrics on {addr}"))?;
+    }
     let cfg = trainer.config().clone();
     if cfg.transport != crate::LocalTransport::Inproc {
         args.access.check(&args.grpc, "the run")?;
@@ -829,7 +829,7 @@ fn serve(args: ServeArgs) -> Result<()> {
     init_logging("info");
     args.access.check(&args.grpc, "the policy")?;
     if let Some(addr) = args.metrics {
-        crate::metrics::install(addr).with_context(|| format!("serving metrics on {addr}"))?;
+        crate::metrics::install(addr, 0).with_context(|| format!("serving metrics on {addr}"))?;
     }
     let (blob, _) = crate::run_dir::policy_source(&args.checkpoint)?;
     let bytes = std::fs::read(&blob).with_context(|| format!("reading {}", blob.display()))?;

@@ -18,8 +18,9 @@ use crate::hub::{RejectReason, Via};
 
 use crate::progress::{Progress, WINDOW};
 
-/// Serves the metrics at `addr/metrics` for the rest of the process.
-pub fn install(addr: SocketAddr) -> Result<(), BuildError> {
+/// Serves the metrics at `addr/metrics` for the rest of the process, the policy version
+/// reading `policy_version` from the first scrape (a resumed run's own, not 0).
+pub fn install(addr: SocketAddr, policy_version: u64) -> Result<(), BuildError> {
     let seconds = [
         1e-3, 3e-3, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0, 300.0,
     ];
@@ -51,13 +52,8 @@ pub fn install(addr: SocketAddr) -> Result<(), BuildError> {
     counter!(names::CHECKPOINT_FAILURES).increment(0);
     counter!(names::SKIPPED_STEPS).increment(0);
     counter!(names::ENV_STEPS).increment(0);
-    gauge!(names::POLICY_VERSION).set(0.0);
+    gauge!(names::POLICY_VERSION).set(policy_version as f64);
     Ok(())
-}
-
-/// Publishes the policy version a run starts from: a resumed run's own, not 0.
-pub fn starting_version(version: u64) {
-    gauge!(names::POLICY_VERSION).set(version as f64);
 }
 
 /// Per-environment windows of the last [`WINDOW`] outcomes.

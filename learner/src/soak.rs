@@ -120,7 +120,7 @@ pub fn run(args: SoakArgs) -> Result<SoakSummary> {
     trainer.checkpoint_to(dir.checkpoint());
     trainer.log_episodes_to(dir.open_episode_log(0)?)?;
     let metrics = free_loopback_port()?;
-    crate::metrics::install(metrics).context("serving the soak's metrics")?;
+    crate::metrics::install(metrics, trainer.version()).context("serving the soak's metrics")?;
 
     let stop = Arc::new(AtomicBool::new(false));
     let (addr_tx, addr_rx) = mpsc::channel::<SocketAddr>();
