@@ -113,6 +113,11 @@ impl Default for TrainConfig {
 }
 
 impl TrainConfig {
+    /// Transitions per update: `max(actors, 1) × envs_per_actor × horizon`.
+    pub fn batch_transitions(&self) -> usize {
+        self.actors.max(1) * self.envs_per_actor * self.horizon
+    }
+
     /// Checks everything a run needs before it starts; returns the network preset.
     pub fn validate(&self) -> anyhow::Result<Preset> {
         EnvKind::from_number(self.env)?;

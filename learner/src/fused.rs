@@ -408,11 +408,6 @@ impl FusedPpo {
         Ok(())
     }
 
-    /// Whether its steps run the actor's and the critic's passes on two threads.
-    pub fn side_by_side(&self) -> bool {
-        self.parallel
-    }
-
     /// Where no thread count was set ([`set_threads`]), keeps the two networks' passes side
     /// by side only if that is faster on this machine: times minibatch steps of `rows`
     /// random rows both ways, then puts the weights and Adam's state back as they were.

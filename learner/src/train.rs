@@ -118,8 +118,10 @@ impl Optimiser {
             let width = cfg.encoding.width(STATE_DIM);
             let mut fused =
                 FusedPpo::from_model(model, preset, width, ACTION_DIM, adam.as_deref())?;
-            let batch = cfg.actors.max(1) * cfg.envs_per_actor * cfg.horizon;
-            fused.choose_threads(batch / cfg.ppo.minibatches.max(1), &cfg.ppo);
+            fused.choose_threads(
+                cfg.batch_transitions() / cfg.ppo.minibatches.max(1),
+                &cfg.ppo,
+            );
             return Ok(Self::Fused(Box::new(fused)));
         }
         let optim = ppo::adam(&cfg.ppo);
@@ -562,7 +564,7 @@ impl Trainer {
 
     /// Transitions per update.
     pub fn batch_transitions(&self) -> usize {
-        self.cfg.actors.max(1) * self.cfg.envs_per_actor * self.cfg.horizon
+        self.cfg.batch_transitions()
     }
 
     /// Keeps each consumed chunk's actor state for checkpoints. In a synchronous run the
