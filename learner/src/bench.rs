@@ -16,6 +16,9 @@
 //! cannot avoid with none of its per-minibatch costs. Each epoch passes every env step
 //! through both networks once, so the bound on env-steps/s is that rate over the epochs, and
 //! the loop's share of it judges a change on one machine without trusting absolute figures.
+//! The loop and the bounds are timed in turns, [`ROUNDS`] times, and the share is the
+//! median of the rounds' shares: on a VM whose speed drifts, figures timed a minute apart
+//! do not compare.
 //! The same passes at the minibatch's rows give a second bound, the update's own shape: the
 //! gap between the two is what small products (and, on two threads, the hand-offs) cost;
 //! the gap between the second and the update is the update's other work.
@@ -109,15 +112,20 @@ pub struct ThroughputReport {
     pub share: Breakdown,
     /// Microseconds per environment step, per phase.
     pub micros_per_env_step: Breakdown,
-    /// Env-steps/s of [`Trainer::run`] on the same config (actor threads), when measured.
+    /// Env-steps/s of [`Trainer::run`] on the same config (actor threads), when measured:
+    /// the median of the rounds.
     pub loop_env_steps_per_second: Option<f64>,
     /// Rows per second through forward and backward passes of both networks at
-    /// [`BOUND_BATCH`] rows.
+    /// [`BOUND_BATCH`] rows: the median of the rounds.
     pub network_rows_per_second: f64,
-    /// The compute bound on env-steps/s: `network_rows_per_second / epochs`.
+    /// The compute bound on env-steps/s: `network_rows_per_second / epochs` (over twice
+    /// the epochs when each step is also trained on as its mirror image).
     pub bound_env_steps_per_second: f64,
-    /// The loop's (else the breakdown run's) env-steps/s over the bound.
+    /// The loop's (else the breakdown run's) env-steps/s over the bound: the median over
+    /// [`ROUNDS`] rounds, each timing the loop and then the bound.
     pub share_of_bound: f64,
+    /// Each round's share of the bound.
+    pub share_of_bound_by_round: Vec<f64>,
     /// Rows per minibatch.
     pub minibatch_rows: usize,
     /// The same forward and backward passes as [`Self::network_rows_per_second`], at the
@@ -125,11 +133,13 @@ pub struct ThroughputReport {
     /// hand-offs included, with none of its other work (losses, gradient norm, Adam,
     /// gathering the minibatch).
     pub minibatch_rows_per_second: f64,
-    /// `minibatch_rows_per_second / epochs`, env-steps/s.
+    /// `minibatch_rows_per_second` over the epochs as for the bound, env-steps/s.
     pub minibatch_bound_env_steps_per_second: f64,
-    /// The loop's (else the breakdown run's) env-steps/s over the minibatch bound.
+    /// The loop's (else the breakdown run's) env-steps/s over the minibatch bound, the
+    /// median of the rounds' shares.
     pub share_of_minibatch_bound: f64,
-    /// The update's arithmetic per env step: 6 FLOPs per parameter per row per epoch.
+    /// The update's arithmetic per env step: 6 FLOPs per parameter per row per epoch (two
+    /// rows with its mirror image).
     pub update_flops_per_env_step: f64,
     /// The update's FLOPs over its seconds in the breakdown run, in GFLOP/s.
     pub update_gflops: f64,
@@ -143,6 +153,19 @@ pub struct ThroughputReport {
 
 /// Rows per pass of the bound: large enough that per-operation overhead is small.
 pub const BOUND_BATCH: usize = 2048;
+
+/// Rounds of the loop and the bounds, measured in turns.
+pub const ROUNDS: usize = 3;
+
+/// Seconds each bound is timed for in a round.
+const BOUND_SECONDS: f64 = 1.0;
+
+/// One round's figures: the loop's env-steps/s (when measured) and the two bounds' rows/s.
+struct Round {
+    loop_rate: Option<f64>,
+    rows: f64,
+    minibatch: f64,
+}
 
 /// Rows per second through a forward and a backward pass of `cfg`'s actor and critic
 /// together, `batch` rows at a time, on the engine and backend that train, for at least
@@ -260,29 +283,56 @@ pub fn throughput(
     seconds.inference = timings.inference;
     let steps = timings.env_steps as f64;
     let total = seconds.total();
-    let loop_rate = if whole_loop {
-        let batch = (cfg.envs_per_actor * cfg.horizon) as u64;
-        let mut t = Trainer::new(TrainConfig {
-            episodes: None,
-            steps: Some(batch * updates as u64),
-            checkpoint_every: 0,
-            ..cfg.clone()
-        })?;
-        let summary = t.run(&AtomicBool::new(false), |_| {})?;
-        Some(summary.last.env_steps as f64 / summary.seconds)
-    } else {
-        None
-    };
-    let network_rows_per_second = network_throughput(&cfg, BOUND_BATCH, 2.0)?;
-    let bound = network_rows_per_second / cfg.ppo.epochs.max(1) as f64;
-    let achieved = loop_rate.unwrap_or(steps / wall);
-    let parameters = flat_parameters(&trainer.model()).len();
+    // Rows each env step puts through the networks per epoch: 2 with its mirror image.
     let batch = cfg.envs_per_actor * cfg.horizon;
-    let minibatch_rows = batch / cfg.ppo.minibatches.max(1);
-    let update_flops_per_env_step = 6.0 * parameters as f64 * cfg.ppo.epochs as f64;
+    let passes = (cfg.update_rows() / batch * cfg.ppo.epochs.max(1)) as f64;
+    let minibatch_rows = (cfg.update_rows() / cfg.ppo.minibatches.max(1)).max(1);
+    let breakdown_rate = steps / wall;
+    // The loop and the bounds in turns: a VM whose speed drifts over seconds moves the
+    // figures of one round alike, so the median of the rounds' shares is what a change of
+    // the code moves rather than what the machine did meanwhile.
+    let mut rounds = Vec::with_capacity(ROUNDS);
+    for _ in 0..ROUNDS {
+        let loop_rate = if whole_loop {
+            let mut t = Trainer::new(TrainConfig {
+                episodes: None,
+                steps: Some((batch * updates) as u64),
+                checkpoint_every: 0,
+                ..cfg.clone()
+            })?;
+            let summary = t.run(&AtomicBool::new(false), |_| {})?;
+            Some(summary.last.env_steps as f64 / summary.seconds)
+        } else {
+            None
+        };
+        let rows = network_throughput(&cfg, BOUND_BATCH, BOUND_SECONDS)?;
+        let minibatch = network_throughput(&cfg, minibatch_rows, BOUND_SECONDS)?;
+        rounds.push(Round {
+            loop_rate,
+            rows,
+            minibatch,
+        });
+    }
+    let achieved = |r: &Round| r.loop_rate.unwrap_or(breakdown_rate);
+    let share_by_round: Vec<f64> = rounds
+        .iter()
+        .map(|r| achieved(r) * passes / r.rows)
+        .collect();
+    let median = |f: &dyn Fn(&Round) -> f64| {
+        let mut xs: Vec<f64> = rounds.iter().map(f).collect();
+        xs.sort_by(f64::total_cmp);
+        xs[xs.len() / 2]
+    };
+    let loop_rate = whole_loop.then(|| median(&|r| r.loop_rate.unwrap_or(0.0)));
+    let network_rows_per_second = median(&|r| r.rows);
+    let bound = network_rows_per_second / passes;
+    let share_of_bound = median(&|r| achieved(r) * passes / r.rows);
+    let minibatch_rows_per_second = median(&|r| r.minibatch);
+    let minibatch_bound = minibatch_rows_per_second / passes;
+    let share_of_minibatch_bound = median(&|r| achieved(r) * passes / r.minibatch);
+    let parameters = flat_parameters(&trainer.model()).len();
+    let update_flops_per_env_step = 6.0 * parameters as f64 * passes;
     let update_gflops = update_flops_per_env_step * steps / seconds.update / 1e9;
-    let minibatch_rows_per_second = network_throughput(&cfg, minibatch_rows.max(1), 2.0)?;
-    let minibatch_bound = minibatch_rows_per_second / cfg.ppo.epochs.max(1) as f64;
     let width = cfg.validate()?.hidden.into_iter().max().unwrap_or(1);
     let matmul_gflops = matmul_gflops(minibatch_rows, width, 2.0);
     Ok(ThroughputReport {
@@ -297,18 +347,19 @@ pub fn throughput(
         minibatches: cfg.ppo.minibatches,
         updates,
         batch,
-        breakdown_env_steps_per_second: steps / wall,
+        breakdown_env_steps_per_second: breakdown_rate,
         share: seconds.scaled(1.0 / total),
         micros_per_env_step: seconds.scaled(1e6 / steps),
         seconds,
         loop_env_steps_per_second: loop_rate,
         network_rows_per_second,
         bound_env_steps_per_second: bound,
-        share_of_bound: achieved / bound,
+        share_of_bound,
+        share_of_bound_by_round: share_by_round,
         minibatch_rows,
         minibatch_rows_per_second,
         minibatch_bound_env_steps_per_second: minibatch_bound,
-        share_of_minibatch_bound: achieved / minibatch_bound,
+        share_of_minibatch_bound,
         update_flops_per_env_step,
         update_gflops,
         matmul_width: width,
@@ -358,19 +409,42 @@ mod tests {
         assert!(r.loop_env_steps_per_second.is_some_and(|v| v > 0.0));
         assert!(r.network_rows_per_second > 0.0);
         assert_eq!(r.bound_env_steps_per_second, r.network_rows_per_second);
-        let share = r.loop_env_steps_per_second.unwrap() / r.bound_env_steps_per_second;
-        assert!((r.share_of_bound - share).abs() < 1e-12);
+        // The share is the median round's: each round its own loop over its own bound.
+        let mut by_round = r.share_of_bound_by_round.clone();
+        assert_eq!(by_round.len(), ROUNDS);
+        assert!(by_round.iter().all(|x| x.is_finite() && *x > 0.0));
+        by_round.sort_by(f64::total_cmp);
+        assert_eq!(r.share_of_bound, by_round[ROUNDS / 2]);
         assert_eq!((r.minibatch_rows, r.matmul_width), (8, 8));
         assert!(r.minibatch_rows_per_second > 0.0);
         assert_eq!(
             r.minibatch_bound_env_steps_per_second,
             r.minibatch_rows_per_second
         );
-        let share = r.loop_env_steps_per_second.unwrap() / r.minibatch_bound_env_steps_per_second;
-        assert!((r.share_of_minibatch_bound - share).abs() < 1e-12);
+        assert!(r.share_of_minibatch_bound.is_finite() && r.share_of_minibatch_bound > 0.0);
         // One epoch: 6 FLOPs per parameter per row.
         assert_eq!(r.update_flops_per_env_step, 6.0 * r.parameters as f64);
         assert!(r.update_gflops > 0.0 && r.matmul_gflops > 0.0);
         assert!((r.update_share_of_matmul - r.update_gflops / r.matmul_gflops).abs() < 1e-12);
+        // Each step's mirror image doubles the rows per epoch, the minibatch and the FLOPs.
+        let mirrored = throughput(
+            &TrainConfig {
+                mirror: true,
+                ..cfg
+            },
+            1,
+            false,
+        )
+        .unwrap();
+        assert_eq!(mirrored.batch, 16);
+        assert_eq!(mirrored.minibatch_rows, 16);
+        assert_eq!(
+            mirrored.bound_env_steps_per_second,
+            mirrored.network_rows_per_second / 2.0
+        );
+        assert_eq!(
+            mirrored.update_flops_per_env_step,
+            12.0 * mirrored.parameters as f64
+        );
     }
 }

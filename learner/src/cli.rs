@@ -366,6 +366,10 @@ struct RunSettings {
     /// (default 0.5,0.5).
     #[arg(long, conflicts_with = "resume", value_name = "VX,WZ", value_parser = parse_gain)]
     prior_gain: Option<[f32; 2]>,
+    /// Train on every transition's mirror image too (`true` or `false`): twice the rows per
+    /// update from the same episodes.
+    #[arg(long, conflicts_with = "resume", value_name = "BOOL")]
+    mirror: Option<bool>,
     /// What runs the PPO update: `auto` (`fused` on the CPU backend, `burn` on the others),
     /// `fused` (forward, backward and Adam without a graph) or `burn` (its autodiff graph).
     #[arg(long, conflicts_with = "resume", value_enum)]
@@ -510,6 +514,7 @@ fn resolve(args: &RunSettings, episodes: Option<u64>, steps: Option<u64>) -> Res
         activation,
         prior,
         prior_gain,
+        mirror,
         actors,
         envs_per_actor,
         horizon,
@@ -790,18 +795,23 @@ fn bench(args: BenchArgs) -> Result<()> {
         println!("  training loop: {v:.0} env-steps/s");
     }
     println!(
-        "  bound: {:.0} rows/s forward+backward of both networks at {} rows, / {} epochs = \
-         {:.0} env-steps/s; {} at {:.1} % of it",
+        "  bound: {:.0} rows/s forward+backward of both networks at {} rows = {:.0} \
+         env-steps/s; {} at {:.1} % of it (median of {} rounds: {})",
         r.network_rows_per_second,
         crate::bench::BOUND_BATCH,
-        r.epochs,
         r.bound_env_steps_per_second,
         if r.loop_env_steps_per_second.is_some() {
             "the loop"
         } else {
             "the breakdown run"
         },
-        100.0 * r.share_of_bound
+        100.0 * r.share_of_bound,
+        r.share_of_bound_by_round.len(),
+        r.share_of_bound_by_round
+            .iter()
+            .map(|x| format!("{:.1} %", 100.0 * x))
+            .collect::<Vec<_>>()
+            .join(", ")
     );
     println!(
         "  the same passes at the minibatch's {} rows: {:.0} rows/s = {:.0} env-steps/s; \

@@ -38,6 +38,11 @@ pub struct TrainConfig {
     /// moving obstacles and crashes three times as often in Env 2 and 4 (docs/learner.md).
     /// Unused without a prior.
     pub prior_gain: [f32; 2],
+    /// Train on every transition's mirror image too (the world reflected in its x axis,
+    /// `sim_core::symmetry`): the same episodes give twice the rows per update, and a
+    /// lesson learnt turning left is learnt turning right. Part of the learner, not of the
+    /// policy. See docs/learner.md.
+    pub mirror: bool,
     /// The actor's log-std at the start: −0.5 (σ ≈ 0.61 in action units; CleanRL starts at
     /// 0, σ = 1, which sends a third of the samples past the ±1 action clip).
     pub init_log_std: f32,
@@ -94,6 +99,7 @@ impl Default for TrainConfig {
             activation: Activation::Relu,
             prior: Prior::Baseline,
             prior_gain: [0.5, 0.5],
+            mirror: false,
             init_log_std: -0.5,
             actors: 1,
             transport: LocalTransport::Shm,
@@ -116,6 +122,11 @@ impl TrainConfig {
     /// Transitions per update: `max(actors, 1) × envs_per_actor × horizon`.
     pub fn batch_transitions(&self) -> usize {
         self.actors.max(1) * self.envs_per_actor * self.horizon
+    }
+
+    /// Rows per update: the transitions, and their mirror images when [`Self::mirror`].
+    pub fn update_rows(&self) -> usize {
+        self.batch_transitions() * if self.mirror { 2 } else { 1 }
     }
 
     /// Checks everything a run needs before it starts; returns the network preset.

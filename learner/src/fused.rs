@@ -292,6 +292,20 @@ impl FusedPpo {
         values
     }
 
+    /// The actor's action means `[rows, action_dim]` for normalised observations `obs`.
+    pub fn means(&mut self, obs: &[f32], rows: usize) -> Vec<f32> {
+        let mut s = std::mem::take(&mut self.scratch);
+        self.actor.forward(&self.params, obs, rows, &mut s.actor);
+        let means = s.actor.out.clone();
+        self.scratch = s;
+        means
+    }
+
+    /// The actor's log-std, one per action component.
+    pub fn log_std(&self) -> &[f32] {
+        &self.params[self.log_std..self.log_std + self.action_dim]
+    }
+
     /// A forward and a backward pass of both networks over `rows` rows of `obs` from the
     /// gradient of Σ outputs, side by side as in a step: the arithmetic of an update with
     /// none of its per-step work (the benchmark's bound).

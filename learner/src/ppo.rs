@@ -261,6 +261,17 @@ pub struct Batch {
 }
 
 impl Batch {
+    /// Appends `other`'s rows (of the same widths).
+    pub fn append(&mut self, mut other: Batch) {
+        debug_assert!(other.obs_dim == self.obs_dim && other.action_dim == self.action_dim);
+        self.observations.append(&mut other.observations);
+        self.actions.append(&mut other.actions);
+        self.log_probs.append(&mut other.log_probs);
+        self.advantages.append(&mut other.advantages);
+        self.returns.append(&mut other.returns);
+        self.values.append(&mut other.values);
+    }
+
     /// Number of transitions.
     pub fn len(&self) -> usize {
         self.log_probs.len()

@@ -22,12 +22,16 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use actor::ActorResume;
+use policy::gaussian::log_prob_f32;
 use policy::{
     ActorCritic, Device, LoadedPolicy, ObsNormalizer, PolicyBlob, PolicyHeader, Preset,
     flat_parameters,
 };
 use proto::{EpisodeOutcome, EpisodeReport, PolicyUpdate, RolloutChunk};
-use sim_core::{ACTION_DIM, EnvKind, Outcome, RewardModel, RunningTable3, STATE_DIM, World};
+use sim_core::{
+    ACTION_DIM, EnvKind, Outcome, RewardModel, RunningTable3, STATE_DIM, World, mirror_action,
+    mirror_state,
+};
 
 use crate::checkpoint::{CHECKPOINT_VERSION, Checkpoint, LearnerState};
 use crate::config::{LocalTransport, TrainConfig};
@@ -97,6 +101,12 @@ pub struct Trainer {
 }
 
 /// What runs the update and holds Adam's state (`ppo.engine` resolved).
+/// A chunk's mirror images: the batch rows, and the features the normaliser learns from.
+struct MirrorImages {
+    features: Vec<f32>,
+    rows: Batch,
+}
+
 enum Optimiser {
     /// burn's optimiser over the model's own parameters.
     Burn(ModuleOptimizer),
@@ -118,10 +128,7 @@ impl Optimiser {
             let width = cfg.encoding.width(STATE_DIM);
             let mut fused =
                 FusedPpo::from_model(model, preset, width, ACTION_DIM, adam.as_deref())?;
-            fused.choose_threads(
-                cfg.batch_transitions() / cfg.ppo.minibatches.max(1),
-                &cfg.ppo,
-            );
+            fused.choose_threads(cfg.update_rows() / cfg.ppo.minibatches.max(1), &cfg.ppo);
             return Ok(Self::Fused(Box::new(fused)));
         }
         let optim = ppo::adam(&cfg.ppo);
@@ -682,6 +689,11 @@ impl Trainer {
             all_values.extend_from_slice(values);
             all_returns.extend_from_slice(&returns);
             self.normalizer.stats.update(&features[..len * width]);
+            if self.cfg.mirror {
+                let mirrored = self.mirror_images(chunk, &norm, &adv, &returns);
+                self.normalizer.stats.update(&mirrored.features);
+                batch.append(mirrored.rows);
+            }
             self.env_steps += len as u64;
             for e in chunk.episodes.drain(..) {
                 self.record(outcome(e.outcome));
@@ -689,6 +701,78 @@ impl Trainer {
             }
         }
         (batch, explained_variance(&all_values, &all_returns))
+    }
+
+    /// The mirror images of `chunk`'s transitions (`sim_core::symmetry`), as rows of the
+    /// update's batch: the mirrored state, normalised as the chunk's own were; the mirrored
+    /// action less the prior's action in the mirrored state; its log-probability and value
+    /// under the policy being updated (the one that collected the chunk, in a synchronous
+    /// run; with `max_policy_lag` above 0 the current one stands in for an older one); and
+    /// the original's advantage and return, which the mirror image earns alike (up to Eq.
+    /// 10's one asymmetry at Wz = 0).
+    fn mirror_images(
+        &mut self,
+        chunk: &RolloutChunk,
+        norm: &ObsNormalizer,
+        advantages: &[f32],
+        returns: &[f32],
+    ) -> MirrorImages {
+        let len = chunk.len();
+        let encoding = self.cfg.encoding;
+        let width = encoding.width(STATE_DIM);
+        let states: Vec<f32> = chunk.observations[..len * STATE_DIM]
+            .chunks_exact(STATE_DIM)
+            .flat_map(|s| mirror_state(s.try_into().expect("checked state width")))
+            .collect();
+        let features = encoding.encode(&states, STATE_DIM);
+        let mut observations = vec![0.0; features.len()];
+        norm.normalize(&features, &mut observations);
+        let mut actions: Vec<f32> = chunk.actions[..len * ACTION_DIM]
+            .chunks_exact(ACTION_DIM)
+            .flat_map(|a| mirror_action(a.try_into().expect("checked action width")))
+            .collect();
+        self.cfg
+            .prior
+            .add(self.cfg.prior_gain, &states, STATE_DIM, &mut actions, -1.0);
+        let (means, log_std, values) = match &mut self.optim {
+            Optimiser::Fused(fused) => (
+                fused.means(&observations, len),
+                fused.log_std().to_vec(),
+                fused.values(&observations, len),
+            ),
+            Optimiser::Burn(_) => {
+                let model = self.model.as_ref().expect("model");
+                let (actor, critic) = (model.actor.valid(), model.critic.valid());
+                let x = Tensor::<2>::from_data(
+                    TensorData::new(observations.clone(), [len, width]),
+                    &self.device.clone().inner(),
+                );
+                let floats = |t: TensorData| t.try_to_vec::<f32>().expect("f32 values");
+                (
+                    floats(actor.forward(x.clone()).into_data()),
+                    floats(actor.log_std().into_data()),
+                    floats(critic.forward(x).into_data()),
+                )
+            }
+        };
+        let log_probs = means
+            .chunks_exact(ACTION_DIM)
+            .zip(actions.chunks_exact(ACTION_DIM))
+            .map(|(m, a)| log_prob_f32(m, &log_std, a))
+            .collect();
+        MirrorImages {
+            features,
+            rows: Batch {
+                obs_dim: width,
+                action_dim: ACTION_DIM,
+                observations,
+                actions,
+                log_probs,
+                advantages: advantages.to_vec(),
+                returns: returns.to_vec(),
+                values,
+            },
+        }
     }
 
     fn progress(
@@ -1049,6 +1133,87 @@ mod tests {
         let mut t = t;
         t.version = 6;
         assert!(t.produced_by(&current, &forged));
+    }
+
+    #[test]
+    fn a_chunks_mirror_images_are_assembled_as_the_mirrored_chunk_would_be() {
+        for engine in [Engine::Fused, Engine::Burn] {
+            let with_mirror = |mirror| {
+                let mut t = trainer(10);
+                t.cfg.mirror = mirror;
+                t.cfg.ppo.engine = engine;
+                t.optim = Optimiser::new(
+                    &t.cfg,
+                    t.model.as_ref().unwrap(),
+                    &t.cfg.validate().unwrap(),
+                    None,
+                )
+                .unwrap();
+                t
+            };
+            let device = Device::default();
+            let mut original = chunk();
+            // Distinct states and actions, so that a row taken from the wrong place shows.
+            for (k, s) in original
+                .observations
+                .chunks_exact_mut(STATE_DIM)
+                .enumerate()
+            {
+                s[1] -= 0.3 * k as f32;
+                s[6] = -0.1 + 0.07 * k as f32;
+                s[8] = 0.2 + 0.05 * k as f32;
+            }
+            for (k, a) in original.actions.iter_mut().enumerate() {
+                *a = 0.9 - 0.25 * k as f32;
+            }
+            // The mirrored chunk as an actor of the current policy would have sent it.
+            let current = with_mirror(false).current_policy().unwrap();
+            let mut mirrored = original.clone();
+            for s in mirrored.observations.chunks_exact_mut(STATE_DIM) {
+                let m = mirror_state(s.as_ref().try_into().unwrap());
+                s.copy_from_slice(&m);
+            }
+            for a in mirrored.actions.chunks_exact_mut(ACTION_DIM) {
+                let m = mirror_action(a.as_ref().try_into().unwrap());
+                a.copy_from_slice(&m);
+            }
+            let means = current.means(&mirrored.observations, &device);
+            mirrored.log_probs = means
+                .chunks_exact(ACTION_DIM)
+                .zip(mirrored.actions.chunks_exact(ACTION_DIM))
+                .map(|(m, a)| log_prob_f32(m, current.log_std(), a))
+                .collect();
+            let (plain, _) = with_mirror(false).assemble(&mut [original.clone()]);
+            let (alone, _) = with_mirror(false).assemble(&mut [mirrored]);
+            let (both, _) = with_mirror(true).assemble(&mut [original]);
+            let n = plain.len();
+            assert_eq!(both.len(), 2 * n, "{engine:?}");
+            let w = plain.obs_dim;
+            assert_eq!(
+                both.observations[..n * w],
+                plain.observations[..],
+                "{engine:?}"
+            );
+            assert_eq!(
+                both.observations[n * w..],
+                alone.observations[..],
+                "{engine:?}"
+            );
+            assert_eq!(
+                both.actions[n * ACTION_DIM..],
+                alone.actions[..],
+                "{engine:?}"
+            );
+            for (got, want) in both.log_probs[n..].iter().zip(&alone.log_probs) {
+                assert!(
+                    (got - want).abs() < 1e-4,
+                    "{engine:?}: {got} against {want}"
+                );
+            }
+            // Each image earns its original's advantage and return.
+            assert_eq!(both.advantages[n..], plain.advantages[..], "{engine:?}");
+            assert_eq!(both.returns[n..], plain.returns[..], "{engine:?}");
+        }
     }
 
     #[test]

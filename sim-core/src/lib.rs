@@ -43,6 +43,7 @@ pub mod reward;
 pub mod robot;
 pub mod scenario;
 pub mod stats;
+pub mod symmetry;
 pub mod vec_env;
 pub mod world;
 
@@ -61,6 +62,7 @@ pub use reward::{
 pub use robot::Velocity;
 pub use scenario::Scenario;
 pub use stats::{Counts, MeanSd, MinMaxMedian, RunningTable3, Table3, Table4, table3, table4};
+pub use symmetry::{mirror_action, mirror_layout, mirror_state};
 pub use vec_env::{EpisodeSummary, StepBatch, VecEnv, VecEnvState, derive_seed};
 pub use world::{
     ACTION_DIM, CrashCause, EnvKind, Layout, Outcome, RobotLayout, STATE_DIM, StepInfo, World,
