@@ -100,13 +100,13 @@ pub struct Trainer {
     selected: Option<(Validation, Vec<u8>)>,
 }
 
-/// What runs the update and holds Adam's state (`ppo.engine` resolved).
 /// A chunk's mirror images: the batch rows, and the features the normaliser learns from.
 struct MirrorImages {
     features: Vec<f32>,
     rows: Batch,
 }
 
+/// What runs the update and holds Adam's state (`ppo.engine` resolved).
 enum Optimiser {
     /// burn's optimiser over the model's own parameters.
     Burn(ModuleOptimizer),
