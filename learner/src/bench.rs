@@ -314,22 +314,15 @@ pub fn throughput(
         });
     }
     let achieved = |r: &Round| r.loop_rate.unwrap_or(breakdown_rate);
-    let share_by_round: Vec<f64> = rounds
-        .iter()
-        .map(|r| achieved(r) * passes / r.rows)
-        .collect();
-    let median = |f: &dyn Fn(&Round) -> f64| {
-        let mut xs: Vec<f64> = rounds.iter().map(f).collect();
-        xs.sort_by(f64::total_cmp);
-        xs[xs.len() / 2]
-    };
-    let loop_rate = whole_loop.then(|| median(&|r| r.loop_rate.unwrap_or(0.0)));
-    let network_rows_per_second = median(&|r| r.rows);
+    let each = |f: &dyn Fn(&Round) -> f64| rounds.iter().map(f).collect::<Vec<f64>>();
+    let share_by_round = each(&|r| achieved(r) * passes / r.rows);
+    let loop_rate = whole_loop.then(|| median(each(&|r| r.loop_rate.unwrap_or(0.0))));
+    let network_rows_per_second = median(each(&|r| r.rows));
     let bound = network_rows_per_second / passes;
-    let share_of_bound = median(&|r| achieved(r) * passes / r.rows);
-    let minibatch_rows_per_second = median(&|r| r.minibatch);
+    let share_of_bound = median(share_by_round.clone());
+    let minibatch_rows_per_second = median(each(&|r| r.minibatch));
     let minibatch_bound = minibatch_rows_per_second / passes;
-    let share_of_minibatch_bound = median(&|r| achieved(r) * passes / r.minibatch);
+    let share_of_minibatch_bound = median(each(&|r| achieved(r) * passes / r.minibatch));
     let parameters = flat_parameters(&trainer.model()).len();
     let update_flops_per_env_step = 6.0 * parameters as f64 * passes;
     let update_gflops = update_flops_per_env_step * steps / seconds.update / 1e9;
@@ -366,6 +359,12 @@ pub fn throughput(
         matmul_gflops,
         update_share_of_matmul: update_gflops / matmul_gflops,
     })
+}
+
+/// The middle value of `xs` (the upper one of an even count); `xs` is not empty.
+fn median(mut xs: Vec<f64>) -> f64 {
+    xs.sort_by(f64::total_cmp);
+    xs[xs.len() / 2]
 }
 
 /// The `q` quantile (0–1) of sorted `xs`, by nearest rank; 0 for none.
