@@ -227,7 +227,7 @@ fn a_validating_run_writes_the_selected_policy_and_the_last_one() {
 /// threads and metric series are what they were after the warm-up (within the one or two
 /// series a slow start can add late, far below one per churned actor), the checkpoint grows
 /// by no more than the digits of its growing numbers, and resident memory stays within a bound set from measurement
-/// (+1.7 % over 40 s here; an hour's figures are in docs/operations.md).
+/// (+1.7 % over 40 s and +1.4 % over 60 s here; an hour's figures are in docs/operations.md).
 #[test]
 fn a_soak_with_churning_actors_leaks_nothing() {
     let dir = tempfile::tempdir().unwrap();
@@ -273,7 +273,9 @@ fn a_soak_with_churning_actors_leaks_nothing() {
         n(last, "checkpoint_bytes") <= n(warm, "checkpoint_bytes") + 1024,
         "the checkpoint grew with the run: {s}"
     );
-    assert!(s["rss_growth_percent"].as_f64().unwrap() < 50.0, "{s}");
+    // The fused update's write-back once leaked ≈ 18 KB an update: +56 % in these 30 s on
+    // a fast machine, ≈ +20 % on one five times slower.
+    assert!(s["rss_growth_percent"].as_f64().unwrap() < 10.0, "{s}");
     let samples = std::fs::read_to_string(out.join("soak.jsonl")).unwrap();
     assert!(samples.lines().count() >= 10, "{samples}");
     // A second soak into the same directory is refused: nothing stored is overwritten.

@@ -124,11 +124,9 @@ impl ModuleMapper for WriteBack<'_> {
     fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
         let slot = self.slots.next().expect("one slot per parameter");
         let values = self.params[slot.offset..slot.offset + slot.len].to_vec();
-        param.map(|t| {
-            let grad = t.is_require_grad();
-            let fresh = Tensor::from_data(TensorData::new(values, t.shape()), &t.device());
-            if grad { fresh.require_grad() } else { fresh }
-        })
+        // Untracked: an autodiff leaf registered per tensor per update and never consumed by
+        // a backward pass stayed in burn's graph, ≈ 18 KB of resident memory per update.
+        param.map(|t| Tensor::from_data(TensorData::new(values, t.shape()), &t.device()))
     }
 }
 
@@ -328,7 +326,9 @@ impl FusedPpo {
         self.scratch = s;
     }
 
-    /// `model` with this path's current weights (ids, shapes and devices kept).
+    /// `model` with this path's current weights (ids, shapes and devices kept), for
+    /// reading — publishing, checkpoints, inference. Its tensors are not tracked by autodiff:
+    /// [`Module::train`](burn::module::Module::train) makes it trainable by burn again.
     pub fn write_into(&self, model: ActorCritic) -> ActorCritic {
         model.map(&mut WriteBack {
             params: &self.params,
@@ -1232,7 +1232,7 @@ mod tests {
 
         // fused → burn: the fused record loaded into a fresh burn optimiser.
         fused.step(&mb(3), cfg, cfg.learning_rate).unwrap();
-        let m = fused.write_into(m);
+        let m = fused.write_into(m).train();
         let mut optim = adam(cfg)
             .from_bytes(Bytes::from_bytes_vec(fused.adam_record().unwrap()))
             .unwrap();
