@@ -478,7 +478,7 @@ impl FusedPpo {
     }
 
     /// Runs `drive`, which makes its minibatch steps through the function it is given (see
-    /// [`Self::step`]). When [`Self::side_by_side`], the critic's half of every step — its
+    /// [`Self::step`]). When the passes run side by side ([`Self::choose_threads`]), the critic's half of every step — its
     /// pass, its share of the gradient norm and its Adam step — runs on a second thread kept
     /// for the whole of `drive`, which waits for the next minibatch by spinning: the critic's
     /// weights, gradients and moments stay in that core's cache, and no thread is put to
@@ -504,15 +504,16 @@ impl FusedPpo {
             )
         } else {
             drive(&mut |mb: &Batch| {
-                let sums = actor.gradients(mb, cfg, &mut scratch.actor);
-                let (value_loss, critic_sq) = critic.gradients(mb, cfg, &mut scratch.critic);
-                let grad_norm = (sums.squared_norm + critic_sq).sqrt();
-                let stats = sums.stats(value_loss, grad_norm, mb.len());
+                let stats = gradients_in_turn(&mut actor, &mut critic, mb, cfg, &mut scratch);
                 if !stats.finite() {
                     return None;
                 }
-                actor.side.clip_and_adam(grad_norm, cfg, learning_rate);
-                critic.side.clip_and_adam(grad_norm, cfg, learning_rate);
+                actor
+                    .side
+                    .clip_and_adam(stats.grad_norm, cfg, learning_rate);
+                critic
+                    .side
+                    .clip_and_adam(stats.grad_norm, cfg, learning_rate);
                 Some(stats)
             })
         };
@@ -570,10 +571,21 @@ impl FusedPpo {
     #[cfg(test)]
     fn gradients(&mut self, mb: &Batch, cfg: &PpoConfig, s: &mut Scratch) -> StepStats {
         let (mut actor, mut critic) = self.sides();
-        let sums = actor.gradients(mb, cfg, &mut s.actor);
-        let (value_loss, critic_sq) = critic.gradients(mb, cfg, &mut s.critic);
-        sums.stats(value_loss, (sums.squared_norm + critic_sq).sqrt(), mb.len())
+        gradients_in_turn(&mut actor, &mut critic, mb, cfg, s)
     }
+}
+
+/// One step's losses and gradients on one thread, the actor's half and then the critic's.
+fn gradients_in_turn(
+    actor: &mut ActorHalf<'_>,
+    critic: &mut CriticHalf<'_>,
+    mb: &Batch,
+    cfg: &PpoConfig,
+    s: &mut Scratch,
+) -> StepStats {
+    let sums = actor.gradients(mb, cfg, &mut s.actor);
+    let (value_loss, critic_sq) = critic.gradients(mb, cfg, &mut s.critic);
+    sums.stats(value_loss, critic_sq, mb.len())
 }
 
 /// One network's slices of the flat buffers: parameters, gradient and Adam's state.
@@ -761,16 +773,17 @@ fn side_by_side_steps<R>(
             }
             let value_loss = f64::from_bits(h.value_loss.load(Ordering::Relaxed));
             let critic_sq = f64::from_bits(h.critic_sq.load(Ordering::Relaxed));
-            let grad_norm = (sums.squared_norm + critic_sq).sqrt();
-            let stats = sums.stats(value_loss, grad_norm, mb.len());
+            let stats = sums.stats(value_loss, critic_sq, mb.len());
             let finite = stats.finite();
             h.finite.store(finite, Ordering::Relaxed);
-            h.norm.store(grad_norm.to_bits(), Ordering::Relaxed);
+            h.norm.store(stats.grad_norm.to_bits(), Ordering::Relaxed);
             h.decided.store(step, Ordering::Release);
             if !finite {
                 return None;
             }
-            actor.side.clip_and_adam(grad_norm, cfg, learning_rate);
+            actor
+                .side
+                .clip_and_adam(stats.grad_norm, cfg, learning_rate);
             Some(stats)
         });
         drop(stop);
@@ -848,9 +861,11 @@ struct ActorSums {
 }
 
 impl ActorSums {
-    /// The step's statistics, with the critic's Σ value loss and the global gradient norm.
-    fn stats(&self, value_loss: f64, grad_norm: f64, rows: usize) -> StepStats {
+    /// The step's statistics, with the critic's Σ value loss and Σ g²: the gradient norm is
+    /// global, over both networks.
+    fn stats(&self, value_loss: f64, critic_sq: f64, rows: usize) -> StepStats {
         let n64 = rows as f64;
+        let grad_norm = (self.squared_norm + critic_sq).sqrt();
         StepStats {
             policy_loss: self.policy_loss / n64,
             value_loss: 0.5 * value_loss / n64,
