@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 use std::fmt;
 use std::str::FromStr;
 
-use sim_core::{Baseline, STATE_DIM};
+use sim_core::{Baseline, Detour, STATE_DIM};
 
 use crate::error::PolicyError;
 
@@ -34,6 +34,10 @@ pub enum Prior {
     /// docs/baseline.md), for the SPEC's action scale (0.05) and speed limits (0.2 m/s,
     /// 0.2 rad/s).
     Baseline,
+    /// `sim_core::Detour` with its default tuning (an arc round the start–goal midpoint,
+    /// then the baseline near the goal and by obstacles; docs/baseline.md), for the same
+    /// action scale and limits.
+    Detour,
 }
 
 /// The gain a blob without one was written with: the controller's whole action.
@@ -65,13 +69,14 @@ pub fn check_gain(gain: [f32; 2]) -> Result<(), PolicyError> {
 
 impl Prior {
     /// Every prior, in the order the CLI lists them.
-    pub const ALL: [Prior; 2] = [Prior::None, Prior::Baseline];
+    pub const ALL: [Prior; 3] = [Prior::None, Prior::Baseline, Prior::Detour];
 
     /// The prior's name in configs and blob headers.
     pub fn name(self) -> &'static str {
         match self {
             Prior::None => "none",
             Prior::Baseline => "baseline",
+            Prior::Detour => "detour",
         }
     }
 
@@ -84,9 +89,9 @@ impl Prior {
     pub fn check(self, state_dim: usize, action_dim: usize) -> Result<(), PolicyError> {
         match self {
             Prior::None => Ok(()),
-            Prior::Baseline if state_dim == STATE_DIM && action_dim == 2 => Ok(()),
-            Prior::Baseline => Err(PolicyError::Shape(format!(
-                "the `baseline` prior reads states of {STATE_DIM} values and acts in 2, not \
+            _ if state_dim == STATE_DIM && action_dim == 2 => Ok(()),
+            _ => Err(PolicyError::Shape(format!(
+                "the `{self}` prior reads states of {STATE_DIM} values and acts in 2, not \
                  {state_dim} and {action_dim}"
             ))),
         }
@@ -103,16 +108,23 @@ impl Prior {
         actions: &mut [f32],
         sign: f32,
     ) {
-        let Prior::Baseline = self else {
-            return;
+        let act: Box<dyn Fn(&[f32; STATE_DIM]) -> [f32; 2]> = match self {
+            Prior::None => return,
+            Prior::Baseline => {
+                let controller = Baseline::default();
+                Box::new(move |s| controller.act(s))
+            }
+            Prior::Detour => {
+                let controller = Detour::default();
+                Box::new(move |s| controller.act(s))
+            }
         };
-        let controller = Baseline::default();
         for (s, a) in states
             .chunks_exact(state_dim)
             .zip(actions.chunks_exact_mut(2))
         {
             let s: &[f32; STATE_DIM] = s.try_into().expect("checked state width");
-            let b = controller.act(s);
+            let b = act(s);
             a[0] += sign * gain[0] * b[0];
             a[1] += sign * gain[1] * b[1];
         }
@@ -133,7 +145,8 @@ impl FromStr for Prior {
             .into_iter()
             .find(|p| p.name() == s)
             .ok_or_else(|| {
-                PolicyError::Shape(format!("unknown prior `{s}` (known: `none`, `baseline`)"))
+                let known: Vec<String> = Self::ALL.iter().map(|p| format!("`{p}`")).collect();
+                PolicyError::Shape(format!("unknown prior `{s}` (known: {})", known.join(", ")))
             })
     }
 }
@@ -176,8 +189,26 @@ mod tests {
             assert_eq!(p.name().parse::<Prior>().unwrap(), p);
         }
         let e = "bug".parse::<Prior>().unwrap_err().to_string();
-        assert!(e.contains("unknown prior `bug`"), "{e}");
+        assert!(
+            e.contains("unknown prior `bug`") && e.contains("`detour`"),
+            "{e}"
+        );
         assert!(Prior::Baseline.check(11, 2).is_ok());
         assert!(Prior::Baseline.check(12, 2).is_err());
+        let e = Prior::Detour.check(12, 2).unwrap_err().to_string();
+        assert!(e.contains("`detour` prior"), "{e}");
+    }
+
+    #[test]
+    fn the_detour_prior_adds_the_detour_controllers_action() {
+        let mut s = [0.5f32; STATE_DIM];
+        s[2] = 4.0;
+        s[3] = 0.05; // standing 4 m from the goal, nearly facing it: it turns to its arc
+        s[5] = 0.0;
+        let want = Detour::default().act(&s);
+        assert_ne!(want, Baseline::default().act(&s));
+        let mut a = [0.0f32; 2];
+        Prior::Detour.add([0.5, 0.5], &s, STATE_DIM, &mut a, 1.0);
+        assert_eq!(a, [0.5 * want[0], 0.5 * want[1]]);
     }
 }

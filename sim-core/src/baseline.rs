@@ -71,32 +71,57 @@ impl Baseline {
         let error = wrap_angle(theta1 - heading);
         let front = front_left.min(front_right);
         let rear = rear_left.min(rear_right);
-        // Turn away from the nearer front side.
-        let away = if front_left < front_right {
-            -wmax
-        } else {
-            wmax
-        };
         if front < c.danger_distance && rear > c.danger_distance {
-            return (-c.reverse_speed, away);
+            return (-c.reverse_speed, self.away(front_left, front_right));
         }
-        let steer = (c.heading_gain * error).clamp(-wmax, wmax);
         let align = error.cos().max(0.0);
         if front < c.caution_distance {
-            let closeness = ((c.caution_distance - front)
-                / (c.caution_distance - c.danger_distance))
-                .clamp(0.0, 1.0);
-            let speed =
-                c.creep_speed + (c.cruise_speed - c.creep_speed) * (1.0 - closeness) * align;
-            return (speed, away);
+            return self.evade(front_left, front_right, c.caution_distance, align);
         }
+        let steer = (c.heading_gain * error).clamp(-wmax, wmax);
         // Aligning in place is slow at 0.2 rad/s, so keep moving forward while turning.
         ((c.cruise_speed * align * align).min(vmax), steer)
     }
 
+    /// Its tuning.
+    pub fn config(&self) -> &BaselineConfig {
+        &self.cfg
+    }
+
+    /// Full turn away from the nearer front side (rad/s).
+    fn away(&self, front_left: f32, front_right: f32) -> f32 {
+        let wmax = self.cfg.max_speed[1];
+        if front_left < front_right {
+            -wmax
+        } else {
+            wmax
+        }
+    }
+
+    /// The caution band below `caution` (m): turn away from the nearer front side while
+    /// creeping forward, faster the farther the obstacle and the better `align`ed (0–1)
+    /// with the way on.
+    pub(crate) fn evade(
+        &self,
+        front_left: f32,
+        front_right: f32,
+        caution: f32,
+        align: f32,
+    ) -> (f32, f32) {
+        let c = &self.cfg;
+        let front = front_left.min(front_right);
+        let closeness = ((caution - front) / (caution - c.danger_distance)).clamp(0.0, 1.0);
+        let speed = c.creep_speed + (c.cruise_speed - c.creep_speed) * (1.0 - closeness) * align;
+        (speed, self.away(front_left, front_right))
+    }
+
     /// The action (policy units, [−1, 1]²) that moves the velocity towards the target.
     pub fn act(&self, s: &[f32; STATE_DIM]) -> [f32; 2] {
-        let (vx, wz) = self.target_velocity(s);
+        self.action_towards(self.target_velocity(s), s)
+    }
+
+    /// The action (policy units, [−1, 1]²) that moves the velocity in `s` towards `(vx, wz)`.
+    pub(crate) fn action_towards(&self, (vx, wz): (f32, f32), s: &[f32; STATE_DIM]) -> [f32; 2] {
         let k = self.cfg.action_scale;
         [
             ((vx - s[5]) / k).clamp(-1.0, 1.0),

@@ -4,8 +4,8 @@
 //! TurtleBot3 Burger's kinematics, the 360-beam LiDAR and its 4-sector reduction, static and
 //! dynamic obstacles, Environments 1–4 and the multi-robot world, the 11-value state, γ and
 //! θ, termination, the classic and fuzzy rewards, a general Mamdani engine, a vectorised
-//! environment, the paper's Table 3 / Table 4 statistics and a classical baseline
-//! controller. The `navsim` binary (feature `cli`) is its command line.
+//! environment, the paper's Table 3 / Table 4 statistics and two classical controllers (a
+//! reactive baseline and one that plans a detour round the midpoint). The `navsim` binary (feature `cli`) is its command line.
 //!
 //! It knows nothing of tensors, async code, networks or processes.
 //!
@@ -32,6 +32,7 @@
 
 pub mod baseline;
 pub mod config;
+pub mod detour;
 pub mod episode;
 pub mod error;
 pub mod fuzzy;
@@ -52,6 +53,7 @@ pub use config::{
     LidarConfig, ObstacleConfig, ResetConfig, RobotConfig, SimConfig, TerminationConfig,
     WorldConfig,
 };
+pub use detour::{Detour, DetourConfig};
 pub use episode::{Trace, TraceStep, evaluate};
 pub use error::{ConfigError, LayoutError};
 pub use fuzzy::{FuzzyError, FuzzySpec, MamdaniEngine};

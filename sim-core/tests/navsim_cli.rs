@@ -285,6 +285,48 @@ fn eval_prints_table4_figures() {
     }
 }
 
+/// Table 4's arrived and crashed counts of `controller` over `episodes` Env-`env` test
+/// episodes of `seed`.
+fn arrived_and_crashed(controller: &str, env: &str, episodes: &str, seed: &str) -> (i64, i64) {
+    let o = navsim(&[
+        "eval",
+        "--controller",
+        controller,
+        "--env",
+        env,
+        "--episodes",
+        episodes,
+        "--seed",
+        seed,
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
+    assert_eq!(v["controller"], controller);
+    let t = &v["table4"];
+    (
+        t["arrived"].as_i64().unwrap(),
+        t["crashed"].as_i64().unwrap(),
+    )
+}
+
+#[test]
+fn the_detour_passes_the_orbit_the_baseline_is_caught_in() {
+    // Env 2, 50 of the tuning test episodes: the baseline heads through the moving
+    // obstacle's orbit and is caught in 19 (38 %); the detour's arc passes it outside and
+    // is caught in 1 (docs/baseline.md).
+    let (_, baseline_crashed) = arrived_and_crashed("baseline", "2", "50", "2000000");
+    let (arrived, crashed) = arrived_and_crashed("detour", "2", "50", "2000000");
+    assert!(
+        baseline_crashed >= 10,
+        "baseline crashed {baseline_crashed}"
+    );
+    assert!(
+        crashed <= 3 && arrived >= 46,
+        "detour {arrived} arrived, {crashed} crashed"
+    );
+}
+
 #[test]
 fn render_writes_png_and_svg() {
     let dir = temp_dir("render");
@@ -322,4 +364,25 @@ fn render_writes_png_and_svg() {
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(dir.join("scn.png").exists() && dir.join("scn.svg").exists());
+    // Any test episode of an eval can be drawn: `eval --seed S`'s episode N.
+    let stem = dir.join("detour");
+    let o = navsim(&[
+        "render",
+        "--controller",
+        "detour",
+        "--env",
+        "2",
+        "--seed",
+        "2000000",
+        "--episode",
+        "59",
+        "--out",
+        stem.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let svg = std::fs::read_to_string(stem.with_extension("svg")).unwrap();
+    assert!(
+        svg.contains("detour controller, seed 2000000, episode 59"),
+        "the title names the controller and the episode"
+    );
 }

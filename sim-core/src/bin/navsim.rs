@@ -14,8 +14,8 @@ use std::time::Instant;
 
 use sim_core::render::{FigureGeometry, render_episode};
 use sim_core::{
-    Baseline, EnvKind, EpisodeSummary, FuzzyReward, RewardModel, Scenario, SimConfig, StepBatch,
-    Table4, Trace, VecEnv, World, derive_seed, evaluate, table4,
+    Baseline, Detour, EnvKind, EpisodeSummary, FuzzyReward, RewardModel, STATE_DIM, Scenario,
+    SimConfig, StepBatch, Table4, Trace, VecEnv, World, derive_seed, evaluate, table4,
 };
 
 /// The fuzzynav simulator: the Bingol (2025) navigation world in 2D.
@@ -103,6 +103,31 @@ struct BenchArgs {
 enum Controller {
     /// The reactive go-to-goal controller of sim-core's `baseline` module.
     Baseline,
+    /// The controller of sim-core's `detour` module: an arc round the start–goal midpoint.
+    Detour,
+}
+
+impl Controller {
+    fn name(self) -> &'static str {
+        match self {
+            Controller::Baseline => "baseline",
+            Controller::Detour => "detour",
+        }
+    }
+
+    /// The controller's action for a state.
+    fn policy(self) -> Box<dyn Fn(&[f32; STATE_DIM]) -> [f32; 2]> {
+        match self {
+            Controller::Baseline => {
+                let baseline = Baseline::default();
+                Box::new(move |s| baseline.act(s))
+            }
+            Controller::Detour => {
+                let detour = Detour::default();
+                Box::new(move |s| detour.act(s))
+            }
+        }
+    }
 }
 
 #[derive(Args)]
@@ -119,6 +144,9 @@ struct RenderArgs {
     /// Seed of the episode's layout (with --controller).
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Which episode of that seed: `eval --seed S`'s N-th test episode (from 0).
+    #[arg(long, default_value_t = 0)]
+    episode: u64,
     /// Output path without extension; writes OUT.png and OUT.svg.
     #[arg(long, default_value = "episode")]
     out: PathBuf,
@@ -375,14 +403,22 @@ fn render(args: RenderArgs) -> Result<()> {
             let env = env_kind(args.env);
             let mut world =
                 World::new(Arc::new(cfg.world.clone()), model(&cfg)?, env, 1).map_err(input_err)?;
-            world.reset(&mut Pcg64Mcg::seed_from_u64(derive_seed(args.seed, 0)))?;
-            let baseline = Baseline::default();
-            let trace = Trace::record(&mut world, |s| Some(baseline.act(s)));
+            world.reset(&mut Pcg64Mcg::seed_from_u64(derive_seed(
+                args.seed,
+                args.episode,
+            )))?;
+            let act = args.controller.policy();
+            let trace = Trace::record(&mut world, |s| Some(act(s)));
+            let episode = match args.episode {
+                0 => String::new(),
+                n => format!(", episode {n}"),
+            };
             (
                 trace,
                 format!(
-                    "Env {} — baseline controller, seed {}",
+                    "Env {} — {} controller, seed {}{episode}",
                     env.number(),
+                    args.controller.name(),
                     args.seed
                 ),
             )
@@ -437,15 +473,9 @@ fn eval(args: EvalArgs) -> Result<()> {
         args.robots as usize,
     )
     .map_err(input_err)?;
-    let episodes: Vec<EpisodeSummary> = match args.controller {
-        Controller::Baseline => {
-            let baseline = Baseline::default();
-            evaluate(&mut world, args.episodes as usize, args.seed, |s| {
-                baseline.act(s)
-            })
-            .map_err(input_err)?
-        }
-    };
+    let act = args.controller.policy();
+    let episodes: Vec<EpisodeSummary> =
+        evaluate(&mut world, args.episodes as usize, args.seed, act).map_err(input_err)?;
     let mut crash_causes = BTreeMap::new();
     for e in &episodes {
         if let Some(c) = e.crash_cause {
@@ -453,7 +483,7 @@ fn eval(args: EvalArgs) -> Result<()> {
         }
     }
     let report = EvalReport {
-        controller: "baseline",
+        controller: args.controller.name(),
         env: args.env,
         episodes: args.episodes,
         robots: args.robots,
