@@ -18,11 +18,13 @@
 //! to the midpoint is `clearance` away has its centre h = (d² − c²)/2c beyond the midpoint
 //! on the other side, and leaves the start at θ = atan2(d, h) from the line to the goal
 //! (90° when d = c: the circle round the midpoint). It turns on the spot until the goal
-//! bears that way — to the side it already bears to — and sets off. Near the goal (within
-//! `direct_within`, inside the goal's own orbit in Env 3 and 4) and wherever anything is
-//! within `seen` (a wall the arc bulges into, an obstacle it meets), the baseline's
-//! straight approach and boundary following take over; in the band between `seen` and
-//! `caution_distance` in front it turns away while creeping, as the baseline does.
+//! bears that way — to the side it already bears to — and sets off. Wherever anything is
+//! within `seen` (a wall the arc bulges into, an obstacle it meets) the baseline's straight
+//! approach and boundary following take over, and in the band between `seen` and
+//! `caution_distance` in front it turns away while creeping, as the baseline does. Near the
+//! goal (within `direct_within`: the goal's own orbit in Env 3 and 4) the baseline drives
+//! too, but backs off from what it sees ahead at `goal_danger_distance` rather than at
+//! the baseline's 0.2 m, which lets the orbiting obstacle pass.
 //!
 //! The tuning was chosen on the tuning test episodes (seed 2 000 000, docs/baseline.md).
 
@@ -45,6 +47,11 @@ pub struct DetourConfig {
     pub seen: f32,
     /// A front sector under this makes the robot turn away while creeping (m).
     pub caution_distance: f32,
+    /// Within `direct_within` of the goal, a front sector under this makes the robot back
+    /// off (m): the baseline's danger distance there. The obstacle that orbits the goal
+    /// crosses the robot's path at up to 0.19 m/s; backing off from it at 0.4 m instead of
+    /// the baseline's 0.2 lets it pass.
+    pub goal_danger_distance: f32,
     /// Below this forward speed the robot is standing and plans its arc (m/s).
     pub start_speed: f32,
     /// How far from the planned bearing a standing robot may set off (rad).
@@ -60,6 +67,7 @@ impl Default for DetourConfig {
             direct_within: 1.8,
             seen: 0.3,
             caution_distance: 0.4,
+            goal_danger_distance: 0.4,
             start_speed: 0.05,
             start_tolerance: 0.15,
             baseline: BaselineConfig::default(),
@@ -72,6 +80,8 @@ impl Default for DetourConfig {
 pub struct Detour {
     cfg: DetourConfig,
     baseline: Baseline,
+    /// The baseline near the goal, backing off at `goal_danger_distance`.
+    near_goal: Baseline,
 }
 
 impl Default for Detour {
@@ -84,7 +94,15 @@ impl Detour {
     /// A controller with `cfg`.
     pub fn new(cfg: DetourConfig) -> Self {
         let baseline = Baseline::new(cfg.baseline.clone());
-        Self { cfg, baseline }
+        let near_goal = Baseline::new(BaselineConfig {
+            danger_distance: cfg.goal_danger_distance,
+            ..cfg.baseline.clone()
+        });
+        Self {
+            cfg,
+            baseline,
+            near_goal,
+        }
     }
 
     /// The bearing of the goal from the heading at which a robot standing `distance` (m)
@@ -103,7 +121,10 @@ impl Detour {
         let (distance, theta1, heading, vx) = (s[2], s[3], s[4], s[5]);
         let [rear_left, front_left, front_right, rear_right] = [s[7], s[8], s[9], s[10]];
         let nearest = front_left.min(front_right).min(rear_left).min(rear_right);
-        if distance < c.direct_within || nearest < c.seen {
+        if distance < c.direct_within {
+            return self.near_goal.target_velocity(s);
+        }
+        if nearest < c.seen {
             return self.baseline.target_velocity(s);
         }
         let bearing = wrap_angle(theta1 - heading);
@@ -198,5 +219,11 @@ mod tests {
         let mut blocked = standing(4.0, 0.7);
         blocked[9] = 0.25;
         assert_eq!(d.target_velocity(&blocked), b.target_velocity(&blocked));
+        // Near the goal it backs off from what it sees ahead at 0.4 m, not at the
+        // baseline's 0.2 m.
+        let mut ahead = standing(1.0, 0.0);
+        ahead[9] = 0.35;
+        let (v, _) = d.target_velocity(&ahead);
+        assert!(v < 0.0 && b.target_velocity(&ahead).0 > 0.0, "{v}");
     }
 }
