@@ -359,11 +359,12 @@ struct RunSettings {
     #[arg(long, conflicts_with = "resume")]
     activation: Option<policy::Activation>,
     /// A controller the network's output is added to: `baseline` (the default: the network
-    /// learns a correction of the baseline controller's action) or `none`.
+    /// learns a correction of the baseline controller's action), `detour` (the controller
+    /// that plans an arc round the start–goal midpoint) or `none`.
     #[arg(long, conflicts_with = "resume")]
     prior: Option<policy::Prior>,
     /// The share of the prior's action that is added, ΔVx and ΔWz, each in [0, 1]
-    /// (default 0.5,0.5).
+    /// (default 1,1).
     #[arg(long, conflicts_with = "resume", value_name = "VX,WZ", value_parser = parse_gain)]
     prior_gain: Option<[f32; 2]>,
     /// Train on every transition's mirror image too (`true` or `false`): twice the rows per

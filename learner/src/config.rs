@@ -29,14 +29,15 @@ pub struct TrainConfig {
     /// its blob names it. See docs/learner.md.
     pub activation: Activation,
     /// A controller whose action the network's output is added to (residual policy
-    /// learning): `baseline` (the default: the reactive controller of docs/baseline.md; the
-    /// network learns its correction) or `none` (the network's output is the action mean).
+    /// learning): `detour` (the default: the controller of docs/baseline.md that plans an
+    /// arc round the start–goal midpoint; the network learns its correction), `baseline`
+    /// (the reactive controller) or `none` (the network's output is the action mean).
     /// Part of the policy: its blob names it. See docs/learner.md.
     pub prior: Prior,
     /// The share of the prior's action that is added, per component (ΔVx, ΔWz), each in
-    /// [0, 1]: default [0.5, 0.5]. The whole action ([1, 1]) starts the policy driving into
-    /// moving obstacles and crashes three times as often in Env 2 and 4 (docs/learner.md).
-    /// Unused without a prior.
+    /// [0, 1]: default [1, 1], the whole of the detour's action (half of it leaves the
+    /// network to learn the rest and arrives 4–12 points less often; with the `baseline`
+    /// prior half was the better share, docs/learner.md). Unused without a prior.
     pub prior_gain: [f32; 2],
     /// Train on every transition's mirror image too (the world reflected in its x axis,
     /// `sim_core::symmetry`): the same episodes give twice the rows per update, and a
@@ -97,8 +98,8 @@ impl Default for TrainConfig {
             preset: "cpu".into(),
             encoding: Encoding::Egocentric,
             activation: Activation::Relu,
-            prior: Prior::Baseline,
-            prior_gain: [0.5, 0.5],
+            prior: Prior::Detour,
+            prior_gain: [1.0, 1.0],
             mirror: false,
             init_log_std: -0.5,
             actors: 1,
@@ -172,14 +173,15 @@ impl TrainConfig {
             self.prior_gain,
             policy::prior::GAIN_RANGE
         );
-        if self.prior == Prior::Baseline {
+        if !self.prior.is_none() {
             let w = &self.sim.world;
             let c = sim_core::BaselineConfig::default();
             anyhow::ensure!(
                 w.action_scale == c.action_scale
                     && [w.robot.max_linear_speed, w.robot.max_angular_speed] == c.max_speed,
-                "the `baseline` prior plans with an action scale of {} and speed limits of {:?}; \
+                "the `{}` prior plans with an action scale of {} and speed limits of {:?}; \
                  this world has {} and [{}, {}] (set `prior = \"none\"` to train without it)",
+                self.prior,
                 c.action_scale,
                 c.max_speed,
                 w.action_scale,
@@ -237,16 +239,19 @@ mod tests {
     }
 
     #[test]
-    fn the_baseline_prior_is_refused_in_a_world_it_does_not_plan_for() {
+    fn a_controller_prior_is_refused_in_a_world_it_does_not_plan_for() {
         let mut cfg = TrainConfig::default();
-        assert_eq!(cfg.prior, Prior::Baseline);
+        assert_eq!(cfg.prior, Prior::Detour);
         assert!(cfg.validate().is_ok());
         cfg.sim.world.action_scale = 0.1;
         let e = cfg.validate().unwrap_err().to_string();
         assert!(
-            e.contains("`baseline` prior") && e.contains("0.1") && e.contains("prior = \"none\""),
+            e.contains("`detour` prior") && e.contains("0.1") && e.contains("prior = \"none\""),
             "{e}"
         );
+        cfg.prior = Prior::Baseline;
+        let e = cfg.validate().unwrap_err().to_string();
+        assert!(e.contains("`baseline` prior"), "{e}");
         cfg.sim.world.action_scale = 0.05;
         cfg.sim.world.robot.max_angular_speed = 0.5;
         assert!(cfg.validate().is_err());

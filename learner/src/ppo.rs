@@ -27,7 +27,8 @@ pub struct PpoConfig {
     pub gamma: f32,
     /// GAE λ: 0.95.
     pub gae_lambda: f32,
-    /// Adam learning rate: 1e-4 (paper).
+    /// Adam learning rate: 3e-5 (the paper's 1e-4 moves the policy off the `detour` prior's
+    /// action and arrives 7–12 points less often in Env 2 and 4; docs/learner.md).
     pub learning_rate: f64,
     /// Anneal the learning rate linearly to 0 over the run's budget (episodes or steps,
     /// whichever is nearer its end), as CleanRL does: true.
@@ -134,7 +135,7 @@ impl Default for PpoConfig {
             clip_eps: 0.2,
             gamma: 0.99,
             gae_lambda: 0.95,
-            learning_rate: 1e-4,
+            learning_rate: 3e-5,
             anneal_lr: true,
             adam_eps: 1e-5,
             epochs: 10,

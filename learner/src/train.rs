@@ -1218,15 +1218,16 @@ mod tests {
 
     #[test]
     fn a_run_with_a_prior_publishes_it_and_trains_the_network_on_what_it_adds() {
+        // A share of the controller below the whole, so the gain's place is tested too.
         let with_prior = |prior| {
             let mut t = trainer(10);
             t.cfg.prior = prior;
+            t.cfg.prior_gain = [0.5, 0.5];
             t
         };
         let device = Device::default();
         let (mut plain, mut residual) = (with_prior(Prior::None), with_prior(Prior::Baseline));
         let gain = residual.cfg.prior_gain;
-        assert_eq!(gain, [0.5, 0.5], "the default gain");
         let blob = PolicyBlob::decode(&residual.policy_blob()).unwrap();
         assert_eq!(
             (blob.header.prior, blob.header.prior_gain),

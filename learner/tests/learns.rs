@@ -150,13 +150,14 @@ fn real_task() -> TrainConfig {
     }
 }
 
-/// The real task with every default (half the baseline controller's action under the
-/// network). About 15 s on one core.
+/// The real task with every default (the whole detour controller under the network, a
+/// learning rate of 3e-5). About 15 s on one core.
 #[test]
 fn the_defaults_learn_to_navigate_env1() {
     let arrived = env1_test_arrivals(real_task());
-    // Measured: 50 of 50 (training: 918 arrivals, 78 crashes); with the surrogate's sign
-    // flipped, 0 (968 crashes in training) — the controller's share alone does not pass.
+    // Measured: 50 of 50 (training: 931 arrivals, 48 crashes); with the surrogate's sign
+    // flipped, 0 (805 crashes in training) — the controller alone does not carry a policy
+    // that learns the wrong way.
     assert!(arrived >= 42, "{arrived} of 50 arrived");
 }
 
@@ -166,6 +167,12 @@ fn the_defaults_learn_to_navigate_env1() {
 fn the_network_alone_learns_to_navigate_env1() {
     let arrived = env1_test_arrivals(TrainConfig {
         prior: policy::Prior::None,
+        // The paper's rate, which the bound was measured with: slower rates suit a strong
+        // prior, not a network on its own.
+        ppo: PpoConfig {
+            learning_rate: 1e-4,
+            ..PpoConfig::default()
+        },
         ..real_task()
     });
     // Measured with the fused update (the CPU default): 47 of 50 (training: 753 arrivals, 83
@@ -193,6 +200,7 @@ fn the_first_updates_stay_close_to_the_behaviour_policy() {
             minibatches: 32,
             clip_value_loss: true,
             anneal_lr: false,
+            learning_rate: 1e-4,
             ..PpoConfig::default()
         },
         ..TrainConfig::default()

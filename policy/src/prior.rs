@@ -108,26 +108,51 @@ impl Prior {
         actions: &mut [f32],
         sign: f32,
     ) {
-        let act: Box<dyn Fn(&[f32; STATE_DIM]) -> [f32; 2]> = match self {
-            Prior::None => return,
+        match self {
+            Prior::None => {}
             Prior::Baseline => {
                 let controller = Baseline::default();
-                Box::new(move |s| controller.act(s))
+                add_each(
+                    |s| controller.act(s),
+                    gain,
+                    states,
+                    state_dim,
+                    actions,
+                    sign,
+                );
             }
             Prior::Detour => {
                 let controller = Detour::default();
-                Box::new(move |s| controller.act(s))
+                add_each(
+                    |s| controller.act(s),
+                    gain,
+                    states,
+                    state_dim,
+                    actions,
+                    sign,
+                );
             }
-        };
-        for (s, a) in states
-            .chunks_exact(state_dim)
-            .zip(actions.chunks_exact_mut(2))
-        {
-            let s: &[f32; STATE_DIM] = s.try_into().expect("checked state width");
-            let b = act(s);
-            a[0] += sign * gain[0] * b[0];
-            a[1] += sign * gain[1] * b[1];
         }
+    }
+}
+
+/// [`Prior::add`] with the controller's action `act`.
+fn add_each(
+    act: impl Fn(&[f32; STATE_DIM]) -> [f32; 2],
+    gain: [f32; 2],
+    states: &[f32],
+    state_dim: usize,
+    actions: &mut [f32],
+    sign: f32,
+) {
+    for (s, a) in states
+        .chunks_exact(state_dim)
+        .zip(actions.chunks_exact_mut(2))
+    {
+        let s: &[f32; STATE_DIM] = s.try_into().expect("checked state width");
+        let b = act(s);
+        a[0] += sign * gain[0] * b[0];
+        a[1] += sign * gain[1] * b[1];
     }
 }
 

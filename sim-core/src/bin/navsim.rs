@@ -107,6 +107,9 @@ enum Controller {
     Detour,
 }
 
+/// A controller's action for a state.
+type Act = Box<dyn Fn(&[f32; STATE_DIM]) -> [f32; 2]>;
+
 impl Controller {
     fn name(self) -> &'static str {
         match self {
@@ -116,7 +119,7 @@ impl Controller {
     }
 
     /// The controller's action for a state.
-    fn policy(self) -> Box<dyn Fn(&[f32; STATE_DIM]) -> [f32; 2]> {
+    fn policy(self) -> Act {
         match self {
             Controller::Baseline => {
                 let baseline = Baseline::default();
