@@ -358,9 +358,9 @@ struct RunSettings {
     /// The hidden layers' nonlinearity: `relu` (the paper's) or `tanh`.
     #[arg(long, conflicts_with = "resume")]
     activation: Option<policy::Activation>,
-    /// A controller the network's output is added to: `baseline` (the default: the network
-    /// learns a correction of the baseline controller's action), `detour` (the controller
-    /// that plans an arc round the start–goal midpoint) or `none`.
+    /// A controller the network's output is added to: `detour` (the default: the controller
+    /// that plans an arc round the start–goal midpoint; the network learns a correction of
+    /// its action), `baseline` (the reactive controller) or `none`.
     #[arg(long, conflicts_with = "resume")]
     prior: Option<policy::Prior>,
     /// The share of the prior's action that is added, ΔVx and ΔWz, each in [0, 1]
