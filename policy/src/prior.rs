@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 use std::fmt;
 use std::str::FromStr;
 
-use sim_core::{Baseline, Detour, STATE_DIM};
+use sim_core::{Baseline, Controller, Detour, STATE_DIM};
 
 use crate::error::PolicyError;
 
@@ -108,51 +108,20 @@ impl Prior {
         actions: &mut [f32],
         sign: f32,
     ) {
-        match self {
-            Prior::None => {}
-            Prior::Baseline => {
-                let controller = Baseline::default();
-                add_each(
-                    |s| controller.act(s),
-                    gain,
-                    states,
-                    state_dim,
-                    actions,
-                    sign,
-                );
-            }
-            Prior::Detour => {
-                let controller = Detour::default();
-                add_each(
-                    |s| controller.act(s),
-                    gain,
-                    states,
-                    state_dim,
-                    actions,
-                    sign,
-                );
-            }
+        let controller: Box<dyn Controller> = match self {
+            Prior::None => return,
+            Prior::Baseline => Box::new(Baseline::default()),
+            Prior::Detour => Box::new(Detour::default()),
+        };
+        for (s, a) in states
+            .chunks_exact(state_dim)
+            .zip(actions.chunks_exact_mut(2))
+        {
+            let s: &[f32; STATE_DIM] = s.try_into().expect("checked state width");
+            let b = controller.act(s);
+            a[0] += sign * gain[0] * b[0];
+            a[1] += sign * gain[1] * b[1];
         }
-    }
-}
-
-/// [`Prior::add`] with the controller's action `act`.
-fn add_each(
-    act: impl Fn(&[f32; STATE_DIM]) -> [f32; 2],
-    gain: [f32; 2],
-    states: &[f32],
-    state_dim: usize,
-    actions: &mut [f32],
-    sign: f32,
-) {
-    for (s, a) in states
-        .chunks_exact(state_dim)
-        .zip(actions.chunks_exact_mut(2))
-    {
-        let s: &[f32; STATE_DIM] = s.try_into().expect("checked state width");
-        let b = act(s);
-        a[0] += sign * gain[0] * b[0];
-        a[1] += sign * gain[1] * b[1];
     }
 }
 

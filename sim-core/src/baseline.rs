@@ -13,6 +13,19 @@ use serde::{Deserialize, Serialize};
 use crate::geometry::wrap_angle;
 use crate::world::STATE_DIM;
 
+/// A controller that reads the 11-value state and acts in policy units ([−1, 1]²): the
+/// baseline and the detour, as demos, comparison rows and priors under the network.
+pub trait Controller {
+    /// The action for state S(k).
+    fn act(&self, s: &[f32; STATE_DIM]) -> [f32; 2];
+}
+
+impl Controller for Baseline {
+    fn act(&self, s: &[f32; STATE_DIM]) -> [f32; 2] {
+        Baseline::act(self, s)
+    }
+}
+
 /// Tuning of the baseline (m, m/s, rad/s, 1/s).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]

@@ -30,7 +30,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::baseline::{Baseline, BaselineConfig};
+use crate::baseline::{Baseline, BaselineConfig, Controller};
 use crate::geometry::wrap_angle;
 use crate::world::STATE_DIM;
 
@@ -153,6 +153,12 @@ impl Detour {
     /// The action (policy units, [−1, 1]²) that moves the velocity towards the target.
     pub fn act(&self, s: &[f32; STATE_DIM]) -> [f32; 2] {
         self.baseline.action_towards(self.target_velocity(s), s)
+    }
+}
+
+impl Controller for Detour {
+    fn act(&self, s: &[f32; STATE_DIM]) -> [f32; 2] {
+        Detour::act(self, s)
     }
 }
 

@@ -48,7 +48,7 @@ pub mod symmetry;
 pub mod vec_env;
 pub mod world;
 
-pub use baseline::{Baseline, BaselineConfig};
+pub use baseline::{Baseline, BaselineConfig, Controller};
 pub use config::{
     LidarConfig, ObstacleConfig, ResetConfig, RobotConfig, SimConfig, TerminationConfig,
     WorldConfig,

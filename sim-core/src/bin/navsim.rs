@@ -14,8 +14,8 @@ use std::time::Instant;
 
 use sim_core::render::{FigureGeometry, render_episode};
 use sim_core::{
-    Baseline, Detour, EnvKind, EpisodeSummary, FuzzyReward, RewardModel, STATE_DIM, Scenario,
-    SimConfig, StepBatch, Table4, Trace, VecEnv, World, derive_seed, evaluate, table4,
+    Baseline, Detour, EnvKind, EpisodeSummary, FuzzyReward, RewardModel, Scenario, SimConfig,
+    StepBatch, Table4, Trace, VecEnv, World, derive_seed, evaluate, table4,
 };
 
 /// The fuzzynav simulator: the Bingol (2025) navigation world in 2D.
@@ -107,9 +107,6 @@ enum Controller {
     Detour,
 }
 
-/// A controller's action for a state.
-type Act = Box<dyn Fn(&[f32; STATE_DIM]) -> [f32; 2]>;
-
 impl Controller {
     fn name(self) -> &'static str {
         match self {
@@ -118,17 +115,10 @@ impl Controller {
         }
     }
 
-    /// The controller's action for a state.
-    fn policy(self) -> Act {
+    fn controller(self) -> Box<dyn sim_core::Controller> {
         match self {
-            Controller::Baseline => {
-                let baseline = Baseline::default();
-                Box::new(move |s| baseline.act(s))
-            }
-            Controller::Detour => {
-                let detour = Detour::default();
-                Box::new(move |s| detour.act(s))
-            }
+            Controller::Baseline => Box::new(Baseline::default()),
+            Controller::Detour => Box::new(Detour::default()),
         }
     }
 }
@@ -410,8 +400,8 @@ fn render(args: RenderArgs) -> Result<()> {
                 args.seed,
                 args.episode,
             )))?;
-            let act = args.controller.policy();
-            let trace = Trace::record(&mut world, |s| Some(act(s)));
+            let controller = args.controller.controller();
+            let trace = Trace::record(&mut world, |s| Some(controller.act(s)));
             let episode = match args.episode {
                 0 => String::new(),
                 n => format!(", episode {n}"),
@@ -476,9 +466,12 @@ fn eval(args: EvalArgs) -> Result<()> {
         args.robots as usize,
     )
     .map_err(input_err)?;
-    let act = args.controller.policy();
+    let controller = args.controller.controller();
     let episodes: Vec<EpisodeSummary> =
-        evaluate(&mut world, args.episodes as usize, args.seed, act).map_err(input_err)?;
+        evaluate(&mut world, args.episodes as usize, args.seed, |s| {
+            controller.act(s)
+        })
+        .map_err(input_err)?;
     let mut crash_causes = BTreeMap::new();
     for e in &episodes {
         if let Some(c) = e.crash_cause {
