@@ -96,11 +96,6 @@ impl Baseline {
         ((c.cruise_speed * align * align).min(vmax), steer)
     }
 
-    /// Its tuning.
-    pub fn config(&self) -> &BaselineConfig {
-        &self.cfg
-    }
-
     /// Full turn away from the nearer front side (rad/s).
     fn away(&self, front_left: f32, front_right: f32) -> f32 {
         let wmax = self.cfg.max_speed[1];
