@@ -446,7 +446,7 @@ impl FusedPpo {
         let mut time = |parallel: bool| {
             self.parallel = parallel;
             let start = Instant::now();
-            self.run_steps(cfg, 0.0, |step| {
+            self.run_steps(cfg, 0.0, true, |step| {
                 for _ in 0..CALIBRATION_STEPS {
                     step(&mb);
                 }
@@ -474,7 +474,7 @@ impl FusedPpo {
     /// is finite, Adam at `learning_rate`; `None`, and the weights left as they were, when
     /// one is not.
     pub fn step(&mut self, mb: &Batch, cfg: &PpoConfig, learning_rate: f64) -> Option<StepStats> {
-        self.run_steps(cfg, learning_rate, |step| step(mb))
+        self.run_steps(cfg, learning_rate, true, |step| step(mb))
     }
 
     /// Runs `drive`, which makes its minibatch steps through the function it is given (see
@@ -488,6 +488,7 @@ impl FusedPpo {
         &mut self,
         cfg: &PpoConfig,
         learning_rate: f64,
+        actor_learns: bool,
         drive: impl FnOnce(&mut dyn FnMut(&Batch) -> Option<StepStats>) -> R,
     ) -> R {
         let parallel = self.parallel;
@@ -500,6 +501,7 @@ impl FusedPpo {
                 &mut scratch,
                 cfg,
                 learning_rate,
+                actor_learns,
                 drive,
             )
         } else {
@@ -508,9 +510,11 @@ impl FusedPpo {
                 if !stats.finite() {
                     return None;
                 }
-                actor
-                    .side
-                    .clip_and_adam(stats.grad_norm, cfg, learning_rate);
+                if actor_learns {
+                    actor
+                        .side
+                        .clip_and_adam(stats.grad_norm, cfg, learning_rate);
+                }
                 critic
                     .side
                     .clip_and_adam(stats.grad_norm, cfg, learning_rate);
@@ -725,6 +729,7 @@ fn side_by_side_steps<R>(
     scratch: &mut Scratch,
     cfg: &PpoConfig,
     learning_rate: f64,
+    actor_learns: bool,
     drive: impl FnOnce(&mut dyn FnMut(&Batch) -> Option<StepStats>) -> R,
 ) -> R {
     let handoff = Handoff::default();
@@ -781,9 +786,11 @@ fn side_by_side_steps<R>(
             if !finite {
                 return None;
             }
-            actor
-                .side
-                .clip_and_adam(stats.grad_norm, cfg, learning_rate);
+            if actor_learns {
+                actor
+                    .side
+                    .clip_and_adam(stats.grad_norm, cfg, learning_rate);
+            }
             Some(stats)
         });
         drop(stop);
@@ -1181,7 +1188,7 @@ mod tests {
         // Without the stop flag set on unwinding, the scope would wait for the spinning
         // thread for ever.
         let caught = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-            fused.run_steps(cfg, cfg.learning_rate, |step| {
+            fused.run_steps(cfg, cfg.learning_rate, true, |step| {
                 step(&mb).unwrap();
                 panic!("the trainer's heartbeat failed");
             })
@@ -1203,7 +1210,7 @@ mod tests {
         for step in 0..5 {
             let idx: Vec<usize> = (0..16).map(|i| (i * 3 + step * 5) % 32).collect();
             let mb = b.rows(&idx, cfg.norm_adv);
-            let (next, want) = burn_step(m, &mut optim, &mb, cfg, &device);
+            let (next, want) = burn_step(m, &mut optim, &mb, cfg, true, &device);
             m = next;
             let got = fused.step(&mb, cfg, cfg.learning_rate).unwrap();
             let want = want.unwrap();
@@ -1236,12 +1243,12 @@ mod tests {
         let mut m = model(Activation::Tanh, 9);
         let mut optim = adam(cfg);
         for s in 0..2 {
-            m = burn_step(m, &mut optim, &mb(s), cfg, &device).0;
+            m = burn_step(m, &mut optim, &mb(s), cfg, true, &device).0;
         }
         let record = optim.into_bytes().unwrap().to_vec();
         let mut fused = FusedPpo::from_model(&m, &p, OBS, ACT, Some(&record)).unwrap();
         assert!(fused.time.iter().all(|&t| t == 2));
-        let m = burn_step(m, &mut optim, &mb(2), cfg, &device).0;
+        let m = burn_step(m, &mut optim, &mb(2), cfg, true, &device).0;
         fused.step(&mb(2), cfg, cfg.learning_rate).unwrap();
         assert_close(&fused.params, &flat_parameters(&m), 1e-5, "burn → fused");
 
@@ -1251,49 +1258,66 @@ mod tests {
         let mut optim = adam(cfg)
             .from_bytes(Bytes::from_bytes_vec(fused.adam_record().unwrap()))
             .unwrap();
-        let m = burn_step(m, &mut optim, &mb(4), cfg, &device).0;
+        let m = burn_step(m, &mut optim, &mb(4), cfg, true, &device).0;
         fused.step(&mb(4), cfg, cfg.learning_rate).unwrap();
         assert_close(&fused.params, &flat_parameters(&m), 1e-5, "fused → burn");
     }
 
     #[test]
-    fn a_whole_update_matches_burns() {
-        // 10 epochs × 4 minibatches, the same shuffles: the two paths agree to rounding.
+    fn a_whole_update_matches_burns_with_and_without_the_actor() {
+        // 10 epochs × 4 minibatches, the same shuffles: the two paths agree to rounding,
+        // and an update of the critic alone (its warm-up) leaves the actor as it was.
         let device = Device::default().autodiff();
         let cfg = PpoConfig {
             minibatches: 4,
             ..PpoConfig::default()
         };
         let b = batch(64);
-        let m = model(Activation::Relu, 3);
-        let mut fused =
-            FusedPpo::from_model(&m, &preset(Activation::Relu), OBS, ACT, None).unwrap();
-        let mut optim = adam(&cfg);
-        let (m, want) = ppo::update(
-            m,
-            &mut optim,
-            &b,
-            &cfg,
-            &mut shuffle_rng(1),
-            &device,
-            &mut || {},
-        );
-        let mut beats = 0;
-        let got = ppo::update_fused(&mut fused, &b, &cfg, &mut shuffle_rng(1), &mut || {
-            beats += 1
-        });
-        assert_eq!(
-            (got.steps, got.epochs, beats),
-            (want.steps, want.epochs, 40)
-        );
-        assert_close(
-            &fused.params,
-            &flat_parameters(&m),
-            1e-4,
-            "weights after the update",
-        );
-        assert!((got.approx_kl - want.approx_kl).abs() < 1e-5);
-        assert!((got.value_loss - want.value_loss).abs() < 1e-4 * want.value_loss.max(1.0));
+        for actor_learns in [true, false] {
+            let m = model(Activation::Relu, 3);
+            let before = flat_parameters(&m);
+            let mut fused =
+                FusedPpo::from_model(&m, &preset(Activation::Relu), OBS, ACT, None).unwrap();
+            let mut optim = adam(&cfg);
+            let (m, want) = ppo::update(
+                m,
+                &mut optim,
+                &b,
+                &cfg,
+                actor_learns,
+                &mut shuffle_rng(1),
+                &device,
+                &mut || {},
+            );
+            let mut beats = 0;
+            let got = ppo::update_fused(
+                &mut fused,
+                &b,
+                &cfg,
+                actor_learns,
+                &mut shuffle_rng(1),
+                &mut || beats += 1,
+            );
+            assert_eq!(
+                (got.steps, got.epochs, beats),
+                (want.steps, want.epochs, 40)
+            );
+            let after = flat_parameters(&m);
+            assert_close(&fused.params, &after, 1e-4, "weights after the update");
+            assert!((got.approx_kl - want.approx_kl).abs() < 1e-5);
+            assert!((got.value_loss - want.value_loss).abs() < 1e-4 * want.value_loss.max(1.0));
+            let split = fused.critic_start;
+            let moved = |range: std::ops::Range<usize>| {
+                before[range.clone()] != after[range.clone()]
+                    && before[range.clone()] != fused.params[range]
+            };
+            assert_eq!(
+                moved(0..split),
+                actor_learns,
+                "the actor moved: {actor_learns}"
+            );
+            assert!(moved(split..before.len()), "the critic learns");
+        }
     }
 
     #[test]

@@ -57,6 +57,13 @@ pub struct PpoConfig {
     /// Which code runs the update: `auto` (the fused path on the CPU backend, burn's graph
     /// on the others).
     pub engine: Engine,
+    /// The critic's warm-up: the run's first this many updates train the critic alone and
+    /// hold the actor (its weights, log-std and Adam moments) as it started, so the actor's
+    /// first steps follow advantages from a critic that has fit the prior's returns rather
+    /// than from a random one: 60, measured under the detour prior (docs/learner.md; on
+    /// the one seed measured, the network alone learned better with 0). 0 trains both from
+    /// the first update, as the paper's Algorithm 1 does.
+    pub critic_warmup_updates: u64,
 }
 
 /// The code that runs a PPO update. Both compute the same losses, gradients and Adam steps
@@ -88,6 +95,12 @@ impl Engine {
 }
 
 impl PpoConfig {
+    /// Whether the update that makes policy version `version + 1` trains the actor: not
+    /// during the critic's warm-up.
+    pub fn trains_actor(&self, version: u64) -> bool {
+        version >= self.critic_warmup_updates
+    }
+
     /// Refuses values PPO cannot train with — a NaN, a non-positive rate or clip, a
     /// discount outside (0, 1] — naming the field (`ppo.<field>`).
     pub fn validate(&self) -> Result<(), String> {
@@ -148,6 +161,7 @@ impl Default for PpoConfig {
             target_kl: None,
             reward_clip: 10.0,
             engine: Engine::Auto,
+            critic_warmup_updates: 60,
         }
     }
 }
@@ -200,6 +214,16 @@ impl ModuleVisitor for Scale<'_> {
         if let Some(g) = self.grads.remove::<D>(param.id) {
             self.grads.register(param.id, g.mul_scalar(self.factor));
         }
+    }
+}
+
+struct Drop<'a> {
+    grads: &'a mut GradientsParams,
+}
+
+impl ModuleVisitor for Drop<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        self.grads.remove::<D>(param.id);
     }
 }
 
@@ -486,12 +510,14 @@ pub fn burn_loss(
 }
 
 /// One minibatch step on burn: [`burn_loss`], backward, the global gradient-norm clip and
-/// Adam — or, when a value is not finite, the model as it was and `None`.
+/// Adam — of the critic alone unless `actor_learns` — or, when a value is not finite, the
+/// model as it was and `None`.
 pub fn burn_step(
     model: ActorCritic,
     optim: &mut ModuleOptimizer,
     mb: &Batch,
     cfg: &PpoConfig,
+    actor_learns: bool,
     device: &Device,
 ) -> (ActorCritic, Option<StepStats>) {
     let (loss, mut stats) = burn_loss(&model, mb, cfg, device);
@@ -500,24 +526,33 @@ pub fn burn_step(
     if !stats.finite() {
         return (model, None);
     }
+    if !actor_learns {
+        // Adam steps only the parameters that have a gradient, and keeps no moments for
+        // the others.
+        model.actor.visit(&mut Drop { grads: &mut grads });
+    }
     (optim.step(cfg.learning_rate, model, grads), Some(stats))
 }
 
-/// Runs one PPO update on `model` (on an autodiff device) with burn's graph and optimiser;
-/// returns the updated model and the diagnostics. `on_step` is called before every
-/// minibatch step, taken or skipped (the trainer's heartbeat).
+/// Runs one PPO update on `model` (on an autodiff device) with burn's graph and optimiser —
+/// of the critic alone unless `actor_learns` —; returns the updated model and the
+/// diagnostics. `on_step` is called before every minibatch step, taken or skipped (the
+/// trainer's heartbeat).
+#[allow(clippy::too_many_arguments)] // the fused path's arguments, and burn's device
 pub fn update(
     model: ActorCritic,
     optim: &mut ModuleOptimizer,
     batch: &Batch,
     cfg: &PpoConfig,
+    actor_learns: bool,
     rng: &mut Pcg64Mcg,
     device: &Device,
     on_step: &mut dyn FnMut(),
 ) -> (ActorCritic, UpdateStats) {
     let mut model = Some(model);
     let stats = run_epochs(batch, cfg, rng, on_step, &mut |mb| {
-        let (m, stats) = burn_step(model.take().expect("model"), optim, mb, cfg, device);
+        let taken = model.take().expect("model");
+        let (m, stats) = burn_step(taken, optim, mb, cfg, actor_learns, device);
         model = Some(m);
         stats
     });
@@ -530,10 +565,11 @@ pub fn update_fused(
     fused: &mut FusedPpo,
     batch: &Batch,
     cfg: &PpoConfig,
+    actor_learns: bool,
     rng: &mut Pcg64Mcg,
     on_step: &mut dyn FnMut(),
 ) -> UpdateStats {
-    fused.run_steps(cfg, cfg.learning_rate, |step| {
+    fused.run_steps(cfg, cfg.learning_rate, actor_learns, |step| {
         run_epochs(batch, cfg, rng, on_step, step)
     })
 }
@@ -670,6 +706,7 @@ mod tests {
             &mut optim,
             &batch(-1e30),
             &cfg,
+            true,
             &mut rng,
             &device,
             &mut || beats += 1,
@@ -686,6 +723,7 @@ mod tests {
             &mut optim,
             &batch(-2.0),
             &cfg,
+            true,
             &mut rng,
             &device,
             &mut || {},

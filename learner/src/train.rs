@@ -809,11 +809,18 @@ impl Trainer {
         let t1 = Instant::now();
         let model = self.model.take().expect("model");
         let ppo = self.ppo_now();
+        let actor_learns = ppo.trains_actor(self.version);
         let heartbeat = self.heartbeat.clone();
         let (model, stats) = match &mut self.optim {
             Optimiser::Fused(fused) => {
-                let stats =
-                    ppo::update_fused(fused, &batch, &ppo, &mut self.rng, &mut || heartbeat.beat());
+                let stats = ppo::update_fused(
+                    fused,
+                    &batch,
+                    &ppo,
+                    actor_learns,
+                    &mut self.rng,
+                    &mut || heartbeat.beat(),
+                );
                 (fused.write_into(model), stats)
             }
             Optimiser::Burn(optim) => ppo::update(
@@ -821,6 +828,7 @@ impl Trainer {
                 optim,
                 &batch,
                 &ppo,
+                actor_learns,
                 &mut self.rng,
                 &self.device,
                 &mut || heartbeat.beat(),
@@ -842,6 +850,12 @@ impl Trainer {
             ));
         } else {
             self.heartbeat.recover();
+        }
+        if !actor_learns && ppo.trains_actor(self.version + 1) {
+            tracing::info!(
+                updates = ppo.critic_warmup_updates,
+                "the critic's warm-up is over: the actor learns from the next update"
+            );
         }
         if stats.skipped_steps > 0 {
             tracing::warn!(
@@ -1040,6 +1054,7 @@ mod tests {
             ppo: PpoConfig {
                 epochs: 1,
                 minibatches: 1,
+                critic_warmup_updates: 0,
                 ..PpoConfig::default()
             },
             ..TrainConfig::default()
@@ -1271,6 +1286,39 @@ mod tests {
             .fold(0.0, f32::max);
         assert!(worst < 1e-5, "the weights differ by {worst}");
         assert_ne!(a, flat_parameters(&with_prior(Prior::None).model()));
+    }
+
+    #[test]
+    fn the_critic_warms_up_alone_and_then_the_actor_learns() {
+        for engine in [Engine::Fused, Engine::Burn] {
+            let mut t = trainer(10);
+            t.cfg.ppo.critic_warmup_updates = 2;
+            t.cfg.ppo.engine = engine;
+            t.optim = Optimiser::new(
+                &t.cfg,
+                t.model.as_ref().unwrap(),
+                &t.cfg.validate().unwrap(),
+                None,
+            )
+            .unwrap();
+            for update in 1..=3 {
+                let (actor, critic) = (
+                    flat_parameters(&t.model().actor),
+                    flat_parameters(&t.model().critic),
+                );
+                let mut current = chunk();
+                current.policy_version = t.version();
+                t.iterate(&mut [current]).unwrap();
+                let after = t.model();
+                assert_ne!(
+                    flat_parameters(&after.critic),
+                    critic,
+                    "{engine:?} {update}"
+                );
+                let actor_moved = flat_parameters(&after.actor) != actor;
+                assert_eq!(actor_moved, update == 3, "{engine:?}: update {update}");
+            }
+        }
     }
 
     #[test]

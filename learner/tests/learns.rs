@@ -81,6 +81,7 @@ fn ppo_beats_random_on_a_short_task() {
             epochs: 4,
             minibatches: 4,
             clip_value_loss: true,
+            critic_warmup_updates: 0,
             ..PpoConfig::default()
         },
         sim: sim.clone(),
@@ -151,13 +152,13 @@ fn real_task() -> TrainConfig {
 }
 
 /// The real task with every default (the whole detour controller under the network, a
-/// learning rate of 3e-5). About 15 s on one core.
+/// learning rate of 3e-5, the critic's 60-update warm-up). About 15 s on one core.
 #[test]
 fn the_defaults_learn_to_navigate_env1() {
     let arrived = env1_test_arrivals(real_task());
-    // Measured: 50 of 50 (training: 931 arrivals, 48 crashes); with the surrogate's sign
-    // flipped, 0 (805 crashes in training) — the controller alone does not carry a policy
-    // that learns the wrong way.
+    // Measured: 50 of 50 (training: 943 arrivals, 34 crashes); with the surrogate's sign
+    // flipped, 0 (455 crashes in training) — the controller alone does not carry a policy
+    // that learns the wrong way, and neither does the warm-up.
     assert!(arrived >= 42, "{arrived} of 50 arrived");
 }
 
@@ -167,10 +168,12 @@ fn the_defaults_learn_to_navigate_env1() {
 fn the_network_alone_learns_to_navigate_env1() {
     let arrived = env1_test_arrivals(TrainConfig {
         prior: policy::Prior::None,
-        // The paper's rate, which the bound was measured with: slower rates suit a strong
-        // prior, not a network on its own.
+        // The paper's rate and no critic's warm-up, which the bound was measured with: a slow
+        // rate and a critic fit first suit a strong prior, not a network on its own (with the
+        // default 60-update warm-up this seed gave 43 of 50, training 561 / 158).
         ppo: PpoConfig {
             learning_rate: 1e-4,
+            critic_warmup_updates: 0,
             ..PpoConfig::default()
         },
         ..real_task()
@@ -201,6 +204,8 @@ fn the_first_updates_stay_close_to_the_behaviour_policy() {
             clip_value_loss: true,
             anneal_lr: false,
             learning_rate: 1e-4,
+            // The actor learns from the first update, so that its drift can be seen.
+            critic_warmup_updates: 0,
             ..PpoConfig::default()
         },
         ..TrainConfig::default()
