@@ -242,11 +242,14 @@ pub fn throughput(
     whole_loop: bool,
 ) -> anyhow::Result<ThroughputReport> {
     anyhow::ensure!(updates >= 1, "at least one update");
-    let cfg = TrainConfig {
+    let mut cfg = TrainConfig {
         actors: 1,
         max_policy_lag: 0,
         ..cfg.clone()
     };
+    // Every update as a run makes it after the critic's warm-up, with both networks' Adam
+    // steps: a bench of a few updates would otherwise time the critic's alone.
+    cfg.ppo.critic_warmup_updates = 0;
     let mut trainer = Trainer::new(cfg.clone())?;
     let end = in_process(2);
     end.publish(trainer.policy_update());

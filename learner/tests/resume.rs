@@ -25,6 +25,9 @@ fn config(steps: u64) -> TrainConfig {
         ppo: PpoConfig {
             epochs: 2,
             minibatches: 2,
+            // Short enough that the actor learns, and its Adam state is checkpointed, before
+            // the stop after 3 updates.
+            critic_warmup_updates: 2,
             ..PpoConfig::default()
         },
         ..TrainConfig::default()
@@ -91,6 +94,16 @@ fn resume_from_a_checkpoint_equals_the_uninterrupted_run() {
     // same budget, the schedule and so the run are the uninterrupted one's.
     let cfg = config(7 * UPDATE);
     assert!(cfg.ppo.anneal_lr);
+    let (whole, second) = whole_and_resumed(cfg, 7 * UPDATE, None);
+    assert_resumed_equals_whole(&whole, &second);
+}
+
+#[test]
+fn a_run_stopped_in_the_critics_warm_up_resumes_into_the_actors_first_steps_exactly() {
+    // Stopped after 3 updates of a 5-update warm-up: the checkpoint holds no Adam moments for
+    // the actor, and the resumed run starts them where the uninterrupted one does.
+    let mut cfg = config(7 * UPDATE);
+    cfg.ppo.critic_warmup_updates = 5;
     let (whole, second) = whole_and_resumed(cfg, 7 * UPDATE, None);
     assert_resumed_equals_whole(&whole, &second);
 }
