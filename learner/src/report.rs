@@ -132,16 +132,48 @@ impl Curves {
 
 pub(crate) type Series<'a> = (&'a str, &'a [f64], RGBColor, u32);
 
+/// A line chart of `series` over episodes, written to `path` (PNG).
 pub(crate) fn line_plot(
     path: &Path,
     title: &str,
     y_desc: &str,
     series: &[Series],
 ) -> Result<(), ReportError> {
+    line_panels(path, title, y_desc, &[("", series.to_vec())], (1200, 700))
+}
+
+/// One figure of `panels` side by side (two columns from two panels on), each a captioned
+/// [`line_plot`] of its series over episodes, with its own legend, under one `title`.
+pub(crate) fn line_panels(
+    path: &Path,
+    title: &str,
+    y_desc: &str,
+    panels: &[(&str, Vec<Series>)],
+    size: (u32, u32),
+) -> Result<(), ReportError> {
     let err = |e: String| ReportError::Plot {
         path: path.to_path_buf(),
         reason: e,
     };
+    let root = BitMapBackend::new(path, size).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
+    let body = root
+        .titled(title, ("sans-serif", 26))
+        .map_err(|e| err(e.to_string()))?;
+    let cols = if panels.len() > 1 { 2 } else { 1 };
+    let rows = panels.len().div_ceil(cols).max(1);
+    for ((caption, series), area) in panels.iter().zip(body.split_evenly((rows, cols))) {
+        draw_lines(&area, caption, y_desc, series).map_err(err)?;
+    }
+    root.present().map_err(|e| err(e.to_string()))
+}
+
+fn draw_lines<DB: DrawingBackend>(
+    area: &DrawingArea<DB, plotters::coord::Shift>,
+    caption: &str,
+    y_desc: &str,
+    series: &[Series],
+) -> Result<(), String> {
     let n = series.iter().map(|s| s.1.len()).max().unwrap_or(0).max(2);
     let (lo, hi) = series
         .iter()
@@ -155,15 +187,13 @@ pub(crate) fn line_plot(
     } else {
         (lo.min(0.0) - 1.0, hi.max(0.0) + 1.0)
     };
-    let root = BitMapBackend::new(path, (1200, 700)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
-    let mut chart = ChartBuilder::on(&root)
-        .caption(title, ("sans-serif", 26))
+    let mut chart = ChartBuilder::on(area)
+        .caption(caption, ("sans-serif", 20))
         .margin(20)
         .x_label_area_size(50)
         .y_label_area_size(70)
         .build_cartesian_2d(1f64..n as f64, lo..hi)
-        .map_err(|e| err(e.to_string()))?;
+        .map_err(|e| e.to_string())?;
     chart
         .configure_mesh()
         .x_desc("episode")
@@ -172,14 +202,14 @@ pub(crate) fn line_plot(
         .y_label_formatter(&|y| format!("{y:.0}"))
         .label_style(("sans-serif", 16))
         .draw()
-        .map_err(|e| err(e.to_string()))?;
+        .map_err(|e| e.to_string())?;
     for &(name, ys, color, width) in series {
         let drawn = chart
             .draw_series(LineSeries::new(
                 ys.iter().enumerate().map(|(i, y)| (i as f64 + 1.0, *y)),
                 color.stroke_width(width),
             ))
-            .map_err(|e| err(e.to_string()))?;
+            .map_err(|e| e.to_string())?;
         // An unnamed series (a band's edge) stays out of the legend.
         if !name.is_empty() {
             drawn.label(name).legend(move |(x, y)| {
@@ -194,8 +224,7 @@ pub(crate) fn line_plot(
         .border_style(BLACK)
         .label_font(("sans-serif", 16))
         .draw()
-        .map_err(|e| err(e.to_string()))?;
-    root.present().map_err(|e| err(e.to_string()))
+        .map_err(|e| e.to_string())
 }
 
 /// Writes Figures 5–8 of `curves` as PNGs into `dir`; returns their paths.

@@ -39,7 +39,7 @@
 //! starts. The results are `results.csv` and `results.json` (one row per trial),
 //! `summary.md` (settings ranked by mean test score over seeds, with the SD and the worst
 //! seed) and `curves.png` (each setting's arrival rate over training episodes, mean and
-//! ±1 SD over seeds).
+//! ±1 SD over seeds, one panel per environment).
 
 use plotters::style::RGBColor;
 use rand::{RngExt, SeedableRng};
@@ -55,7 +55,7 @@ use sim_core::{Table3, Table4};
 
 use crate::config::TrainConfig;
 use crate::progress::WINDOW;
-use crate::report::{Curves, read_episodes};
+use crate::report::{Curves, Series, read_episodes};
 use crate::run_dir::{RunDir, RunDirError};
 
 /// Why a sweep could not be planned, run or summarised.
@@ -920,8 +920,10 @@ pub fn arrival_band(curves: &[Vec<f64>]) -> Band {
     Band { mean, lo, hi }
 }
 
+/// One panel per environment, each setting's arrival-rate band in it: a study of several
+/// settings in four environments stays readable.
 fn plot_curves(out: &Path, results: &[TrialResult]) -> Result<(), SweepError> {
-    let mut groups: Vec<(String, Vec<Vec<f64>>)> = Vec::new();
+    let mut groups: Vec<(u8, String, Vec<Vec<f64>>)> = Vec::new();
     for r in results {
         let path = RunDir::new(out.join("trials").join(&r.id).join("run")).episodes();
         let rows = read_episodes(&path).map_err(|e| SweepError::Output {
@@ -929,42 +931,71 @@ fn plot_curves(out: &Path, results: &[TrialResult]) -> Result<(), SweepError> {
             reason: e.to_string(),
         })?;
         let curve = Curves::of(&rows, WINDOW).arrival_rate;
-        let name = if r.values.contains_key("env") {
-            r.setting.clone()
-        } else {
-            format!("Env {} · {}", r.env, r.setting)
-        };
-        match groups.iter_mut().find(|(k, _)| *k == name) {
-            Some((_, v)) => v.push(curve),
-            None => groups.push((name, vec![curve])),
+        let name = without_env(&r.setting, r.env);
+        match groups
+            .iter_mut()
+            .find(|(env, k, _)| *env == r.env && *k == name)
+        {
+            Some((_, _, v)) => v.push(curve),
+            None => groups.push((r.env, name, vec![curve])),
         }
     }
-    let bands: Vec<(String, Band)> = groups
+    let bands: Vec<(u8, String, Band)> = groups
         .into_iter()
-        .map(|(name, curves)| {
+        .map(|(env, name, curves)| {
             let label = format!("{name} ({} seeds)", curves.len());
-            (label, arrival_band(&curves))
+            (env, label, arrival_band(&curves))
         })
         .collect();
-    let mut series = Vec::new();
-    for (i, (name, band)) in bands.iter().enumerate() {
-        let color = PALETTE[i % PALETTE.len()];
-        series.push((name.as_str(), band.mean.as_slice(), color, 3));
-        series.push(("", band.lo.as_slice(), color, 1));
-        series.push(("", band.hi.as_slice(), color, 1));
-    }
+    let mut envs: Vec<u8> = bands.iter().map(|b| b.0).collect();
+    envs.sort_unstable();
+    envs.dedup();
+    let captions: Vec<String> = envs.iter().map(|e| format!("Env {e}")).collect();
+    let panels: Vec<(&str, Vec<Series>)> = envs
+        .iter()
+        .zip(&captions)
+        .map(|(&env, caption)| {
+            let mut series = Vec::new();
+            for (i, (_, name, band)) in bands.iter().filter(|b| b.0 == env).enumerate() {
+                let color = PALETTE[i % PALETTE.len()];
+                series.push((name.as_str(), band.mean.as_slice(), color, 3));
+                series.push(("", band.lo.as_slice(), color, 1));
+                series.push(("", band.hi.as_slice(), color, 1));
+            }
+            (caption.as_str(), series)
+        })
+        .collect();
     let path = out.join("curves.png");
+    let size = if panels.len() > 1 {
+        (1600, 500 * panels.len().div_ceil(2) as u32 + 60)
+    } else {
+        (1200, 700)
+    };
     sim_core::render::register_font();
-    crate::report::line_plot(
+    crate::report::line_panels(
         &path,
         "Arrival rate over training (last 100 episodes; mean, ±1 SD over seeds)",
         "arrival rate (%)",
-        &series,
+        &panels,
+        size,
     )
     .map_err(|e| SweepError::Output {
         path,
         reason: e.to_string(),
     })
+}
+
+/// `setting` without its `env=N` part, which the panel's caption says.
+fn without_env(setting: &str, env: u8) -> String {
+    let tag = format!("env={env}");
+    let cut = setting
+        .replace(&format!(" · {tag}, "), " · ")
+        .replace(&format!(" · {tag}"), "")
+        .replace(&format!(", {tag}"), "");
+    match cut.strip_prefix(&format!("{tag}, ")) {
+        Some(rest) => rest.to_string(),
+        None => cut,
+    }
 }
 
 #[cfg(test)]
@@ -1018,6 +1049,22 @@ set = { encoding = "raw", ppo = { learning_rate = 3e-4 } }
         assert_eq!(t[0].setting, "defaults · env=1, ppo.gamma=0.99");
         // Ids are stable: the same file plans the same trials.
         assert_eq!(f.trials().unwrap()[3].id, t[3].id);
+    }
+
+    #[test]
+    fn a_panels_labels_leave_out_the_environment_its_caption_names() {
+        assert_eq!(without_env("defaults · env=1", 1), "defaults");
+        assert_eq!(
+            without_env("defaults · env=1, ppo.gamma=0.99", 1),
+            "defaults · ppo.gamma=0.99"
+        );
+        assert_eq!(
+            without_env("raw · ppo.gamma=0.99, env=4", 4),
+            "raw · ppo.gamma=0.99"
+        );
+        assert_eq!(without_env("env=2, ppo.gamma=0.99", 2), "ppo.gamma=0.99");
+        assert_eq!(without_env("env=2", 2), "env=2");
+        assert_eq!(without_env("Env 3 · defaults", 3), "Env 3 · defaults");
     }
 
     #[test]
