@@ -217,11 +217,12 @@ impl ModuleVisitor for Scale<'_> {
     }
 }
 
-struct Drop<'a> {
+/// Removes every parameter of a module from `grads`, so that Adam leaves it as it is.
+struct DropGrads<'a> {
     grads: &'a mut GradientsParams,
 }
 
-impl ModuleVisitor for Drop<'_> {
+impl ModuleVisitor for DropGrads<'_> {
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
         self.grads.remove::<D>(param.id);
     }
@@ -529,7 +530,7 @@ pub fn burn_step(
     if !actor_learns {
         // Adam steps only the parameters that have a gradient, and keeps no moments for
         // the others.
-        model.actor.visit(&mut Drop { grads: &mut grads });
+        model.actor.visit(&mut DropGrads { grads: &mut grads });
     }
     (optim.step(cfg.learning_rate, model, grads), Some(stats))
 }

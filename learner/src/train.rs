@@ -1062,6 +1062,19 @@ mod tests {
         .unwrap()
     }
 
+    /// `t` with its update on `engine`: a fresh optimiser of that engine.
+    fn on_engine(mut t: Trainer, engine: Engine) -> Trainer {
+        t.cfg.ppo.engine = engine;
+        t.optim = Optimiser::new(
+            &t.cfg,
+            t.model.as_ref().unwrap(),
+            &t.cfg.validate().unwrap(),
+            None,
+        )
+        .unwrap();
+        t
+    }
+
     /// Two environments × two steps of version 0; env 1 crashes at its second step.
     pub(super) fn chunk() -> RolloutChunk {
         let state = [1.0, -0.5, 1.118, -0.46, 0.3, 0.1, 0.05, 0.5, 0.5, 0.4, 0.5];
@@ -1156,15 +1169,7 @@ mod tests {
             let with_mirror = |mirror| {
                 let mut t = trainer(10);
                 t.cfg.mirror = mirror;
-                t.cfg.ppo.engine = engine;
-                t.optim = Optimiser::new(
-                    &t.cfg,
-                    t.model.as_ref().unwrap(),
-                    &t.cfg.validate().unwrap(),
-                    None,
-                )
-                .unwrap();
-                t
+                on_engine(t, engine)
             };
             let device = Device::default();
             let mut original = chunk();
@@ -1293,14 +1298,7 @@ mod tests {
         for engine in [Engine::Fused, Engine::Burn] {
             let mut t = trainer(10);
             t.cfg.ppo.critic_warmup_updates = 2;
-            t.cfg.ppo.engine = engine;
-            t.optim = Optimiser::new(
-                &t.cfg,
-                t.model.as_ref().unwrap(),
-                &t.cfg.validate().unwrap(),
-                None,
-            )
-            .unwrap();
+            let mut t = on_engine(t, engine);
             for update in 1..=3 {
                 let (actor, critic) = (
                     flat_parameters(&t.model().actor),
