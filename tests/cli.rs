@@ -510,6 +510,36 @@ fn ctrl_c_stops_cleanly_with_a_final_checkpoint() {
 /// a restart that runs nothing and takes the labels of the edited file, and `learner
 /// summarize` over the output with a baseline beside it.
 #[test]
+fn a_report_into_a_pipe_whose_reader_has_gone_ends_quietly() {
+    use std::os::unix::process::ExitStatusExt;
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("sweep.toml");
+    std::fs::write(
+        &file,
+        "[sweep]\nseeds = [1, 2, 3]\n[base]\nenv = 1\nsteps = 1024\n",
+    )
+    .unwrap();
+    // `learner sweep FILE --plan | head -0`: the reader is gone before the first line.
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    let child = Command::new(env!("CARGO_BIN_EXE_fuzzynav-learner"))
+        .args(["sweep", file.to_str().unwrap(), "--plan"])
+        .stdout(writer)
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("learner runs");
+    let o = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert_eq!(
+        o.status.signal(),
+        Some(libc::SIGPIPE),
+        "{:?} {stderr}",
+        o.status
+    );
+}
+
+#[test]
 fn a_sweep_runs_its_trials_restarts_without_rerunning_them_and_summarizes() {
     let dir = std::env::temp_dir().join(format!("learner-sweep-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);

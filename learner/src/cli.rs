@@ -1152,6 +1152,42 @@ fn sweep(args: SweepArgs) -> Result<()> {
     Ok(())
 }
 
+impl Command {
+    /// Whether the command's product is what it writes (tables, plans, benchmarks, figures),
+    /// rather than a run, a sweep's trials, a server or an actor that must outlive its
+    /// terminal.
+    fn only_reports(&self) -> bool {
+        match self {
+            Command::Sweep(a) => a.plan,
+            Command::Summarize { .. }
+            | Command::Eval(_)
+            | Command::Bench(_)
+            | Command::Report(_)
+            | Command::Render(_) => true,
+            Command::Train(_)
+            | Command::Serve(_)
+            | Command::Actor(_)
+            | Command::Soak(_)
+            | Command::BenchTransport(_)
+            | Command::BenchPolicy(_) => false,
+        }
+    }
+}
+
+/// A command that only reports ends quietly when its reader goes away (`learner sweep FILE
+/// --plan | head`), as Unix tools end: Rust ignores SIGPIPE, and the next `println!` into
+/// the closed pipe would panic. The others keep ignoring it: a training run, a sweep's
+/// trials, a server or an actor must not die at once because a terminal or a socket's peer
+/// went away, and they see a closed peer as an error to handle instead.
+fn end_quietly_when_the_reader_goes() {
+    #[cfg(unix)]
+    // SAFETY: called before any thread starts; restoring a signal's default disposition
+    // touches nothing else of the process.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
 /// Parses the command line and runs the command.
 pub fn main() -> Result<()> {
     let cli = Cli::parse();
@@ -1161,6 +1197,9 @@ pub fn main() -> Result<()> {
     unsafe { std::env::set_var("BURN_DEVICE", device) };
     if let Some(threads) = cli.threads {
         crate::fused::set_threads(usize::from(threads));
+    }
+    if cli.command.only_reports() {
+        end_quietly_when_the_reader_goes();
     }
     match cli.command {
         Command::Sweep(a) => sweep(a),

@@ -31,6 +31,29 @@ fn write(dir: &std::path::Path, name: &str, text: &str) -> String {
 }
 
 #[test]
+fn a_report_into_a_pipe_whose_reader_has_gone_ends_quietly() {
+    use std::os::unix::process::ExitStatusExt;
+    // `navsim fuzzy --table | head -0`: the reader is gone before the first line.
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    let child = Command::new(env!("CARGO_BIN_EXE_navsim"))
+        .args(["fuzzy", "--table"])
+        .stdout(writer)
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("navsim runs");
+    let o = child.wait_with_output().unwrap();
+    assert!(!stderr(&o).contains("panicked"), "{}", stderr(&o));
+    assert_eq!(
+        o.status.signal(),
+        Some(libc::SIGPIPE),
+        "{:?} {}",
+        o.status,
+        stderr(&o)
+    );
+}
+
+#[test]
 fn fuzzy_prints_the_crisp_output_alone() {
     let o = navsim(&["fuzzy", "--de", "-99", "--dgamma", "-99", "--dtheta", "-99"]);
     assert!(o.status.success(), "{}", stderr(&o));

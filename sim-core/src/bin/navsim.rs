@@ -495,7 +495,20 @@ fn eval(args: EvalArgs) -> Result<()> {
     Ok(())
 }
 
+/// Every command here only writes its report, so a reader that goes away ends it quietly
+/// (`navsim fuzzy --table | head -1`), as Unix tools end: Rust ignores SIGPIPE, and the next
+/// `println!` into the closed pipe would panic.
+fn end_quietly_when_the_reader_goes() {
+    #[cfg(unix)]
+    // SAFETY: no other thread runs yet, and restoring a signal's default disposition touches
+    // nothing else of the process.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
 fn main() {
+    end_quietly_when_the_reader_goes();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Fuzzy(a) => fuzzy(a),
