@@ -876,11 +876,35 @@ pub fn write_results(out: &Path, results: &[TrialResult]) -> Result<(), SweepErr
     write_atomic(&out.join("results.json"), &json)?;
     let summaries = summarize(results);
     let md = format!(
-        "# Sweep results\n\nTest: Table 4 with the mean action; mean ± SD over seeds, and the seed with the fewest arrivals.{}",
+        "# Sweep results\n\nTest: Table 4 with the mean action; mean ± SD over seeds, and the seed with the fewest arrivals.{}{}",
+        shared_sample_note(results),
         markdown(&summaries)
     );
     write_atomic(&out.join("summary.md"), md.as_bytes())?;
     plot_curves(out, results)
+}
+
+/// When every trial is tested on the same layouts, what the SD over seeds leaves out: the
+/// binomial error of that one sample, which no number of seeds averages away.
+fn shared_sample_note(results: &[TrialResult]) -> String {
+    let Some(first) = results.first() else {
+        return String::new();
+    };
+    let (episodes, seed) = (first.test.episodes, first.test_seed);
+    let shared = results
+        .iter()
+        .all(|r| r.test.episodes == episodes && r.test_seed == seed);
+    let Some(seed) = seed.filter(|_| shared && episodes > 0) else {
+        return String::new();
+    };
+    let error = |p: f64| 100.0 * (p * (1.0 - p) / episodes as f64).sqrt();
+    format!(
+        " Every trial is tested on the same {episodes} layouts (test seed {seed}), so the SD \
+         over seeds leaves out that sample's own binomial error, √(p(1 − p)/n): ±{:.1} points \
+         at 98 % arrived, ±{:.1} at 90 %.",
+        error(0.98),
+        error(0.9)
+    )
 }
 
 const PALETTE: [RGBColor; 8] = [
@@ -1051,6 +1075,59 @@ set = { encoding = "raw", ppo = { learning_rate = 3e-4 } }
         assert_eq!(f.trials().unwrap()[3].id, t[3].id);
     }
 
+    /// A finished trial of setting `s` in Env 1 with `test` on the layouts of `test_seed`.
+    fn trial(seed: u64, test: Table4, test_seed: Option<u64>) -> TrialResult {
+        TrialResult {
+            id: format!("{seed}"),
+            setting: "s".into(),
+            variant: None,
+            values: BTreeMap::new(),
+            seed,
+            env: 1,
+            test,
+            test_seed,
+            table3: sim_core::table3(&[], 100),
+            env_steps: 0,
+            seconds: 60.0,
+        }
+    }
+
+    /// Table 4 of `episodes` test episodes with those arrivals and crashes.
+    fn test_of(episodes: usize, arrived: u32, crashed: u32) -> Table4 {
+        let timeouts = episodes as u32 - arrived - crashed;
+        Table4 {
+            episodes,
+            crashed,
+            arrived,
+            timeouts,
+            score: i64::from(arrived) - i64::from(crashed),
+            arrival_time: None,
+            distance: None,
+            outcomes: String::new(),
+        }
+    }
+
+    #[test]
+    fn the_summary_says_what_a_shared_test_sample_leaves_out_of_the_sd() {
+        let result = |seed, episodes, test_seed| trial(seed, test_of(episodes, 0, 0), test_seed);
+        let shared = [
+            result(1, 100, Some(1_000_000)),
+            result(2, 100, Some(1_000_000)),
+        ];
+        let note = shared_sample_note(&shared);
+        assert!(
+            note.contains("same 100 layouts (test seed 1000000)") && note.contains("±1.4 points"),
+            "{note}"
+        );
+        let thousand = [result(1, 1000, Some(3_000_000))];
+        assert!(shared_sample_note(&thousand).contains("±0.4 points"));
+        // Different samples, or one whose seed was not recorded, say nothing.
+        let mixed = [result(1, 100, Some(1)), result(2, 100, Some(2))];
+        assert_eq!(shared_sample_note(&mixed), "");
+        assert_eq!(shared_sample_note(&[result(1, 100, None)]), "");
+        assert_eq!(shared_sample_note(&[]), "");
+    }
+
     #[test]
     fn a_panels_labels_leave_out_the_environment_its_caption_names() {
         assert_eq!(without_env("defaults · env=1", 1), "defaults");
@@ -1131,28 +1208,7 @@ init_log_std = [0.0, -0.5, -1.0]
 
     #[test]
     fn summaries_give_mean_sd_and_the_worst_seed() {
-        let result = |seed, arrived, crashed| TrialResult {
-            id: format!("{seed}"),
-            setting: "s".into(),
-            variant: None,
-            values: BTreeMap::new(),
-            seed,
-            env: 1,
-            test: Table4 {
-                episodes: 100,
-                crashed,
-                arrived,
-                timeouts: 100 - arrived - crashed,
-                score: arrived as i64 - crashed as i64,
-                arrival_time: None,
-                distance: None,
-                outcomes: String::new(),
-            },
-            test_seed: None,
-            table3: sim_core::table3(&[], 100),
-            env_steps: 0,
-            seconds: 60.0,
-        };
+        let result = |seed, arrived, crashed| trial(seed, test_of(100, arrived, crashed), None);
         let s = summarize(&[result(1, 90, 5), result(2, 100, 0), result(3, 95, 2)]);
         assert_eq!(s.len(), 1);
         assert!((s[0].arrived.0 - 95.0).abs() < 1e-9 && (s[0].arrived.1 - 5.0).abs() < 1e-9);
