@@ -506,9 +506,7 @@ fn ctrl_c_stops_cleanly_with_a_final_checkpoint() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// `learner sweep` as a user runs it: two tiny trials as child processes, the result files,
-/// a restart that runs nothing and takes the labels of the edited file, and `learner
-/// summarize` over the output with a baseline beside it.
+/// A report-only command whose reader has gone ends as Unix tools do, not with a panic.
 #[test]
 fn a_report_into_a_pipe_whose_reader_has_gone_ends_quietly() {
     use std::os::unix::process::ExitStatusExt;
@@ -539,6 +537,9 @@ fn a_report_into_a_pipe_whose_reader_has_gone_ends_quietly() {
     );
 }
 
+/// `learner sweep` as a user runs it: two tiny trials as child processes, the result files,
+/// a restart that runs nothing and takes the labels of the edited file, and `learner
+/// summarize` over the output with a baseline beside it.
 #[test]
 fn a_sweep_runs_its_trials_restarts_without_rerunning_them_and_summarizes() {
     let dir = std::env::temp_dir().join(format!("learner-sweep-{}", std::process::id()));
