@@ -18,15 +18,19 @@
 //! to the midpoint is `clearance` away has its centre h = (d² − c²)/2c beyond the midpoint
 //! on the other side, and leaves the start at θ = atan2(d, h) from the line to the goal
 //! (90° when d = c: the circle round the midpoint). It turns on the spot until the goal
-//! bears that way — to the side it already bears to — and sets off. Wherever anything is
-//! within `seen` (a wall the arc bulges into, an obstacle it meets) the baseline's straight
-//! approach and boundary following take over, and in the band between `seen` and
-//! `caution_distance` in front it turns away while creeping, as the baseline does. Near the
-//! goal (within `direct_within`: the goal's own orbit in Env 3 and 4) the baseline drives
-//! too, but backs off from what it sees ahead at `goal_danger_distance` rather than at
-//! the baseline's 0.2 m, which lets the orbiting obstacle pass.
+//! bears that way — to the side it already bears to — and sets off. On the arc, an inner
+//! rear sector (the midpoint's side) under `flee_at` with the outer side clear is the
+//! orbiting obstacle beside or behind: the robot runs from it at the cruise speed, faster
+//! than the obstacle, turning outward if it shows in front as well. Elsewhere, wherever
+//! anything is within `seen` (a wall the arc bulges into, an obstacle it meets) the
+//! baseline's straight approach and boundary following take over, and in the band between
+//! `seen` and `caution_distance` in front it turns away while creeping, as the baseline
+//! does. Near the goal (within `direct_within`: the goal's own orbit in Env 3 and 4) the
+//! baseline drives too, but backs off from what it sees ahead at `goal_danger_distance`
+//! rather than at the baseline's 0.2 m, which lets the orbiting obstacle pass.
 //!
-//! The tuning was chosen on the tuning test episodes (seed 2 000 000, docs/baseline.md).
+//! The tuning was chosen on the tuning test episodes (seed 2 000 000, docs/baseline.md),
+//! and running from the orbit checked on 5 000 layouts no setting was chosen on.
 
 use serde::{Deserialize, Serialize};
 
@@ -56,6 +60,16 @@ pub struct DetourConfig {
     pub start_speed: f32,
     /// How far from the planned bearing a standing robot may set off (rad).
     pub start_tolerance: f32,
+    /// On the arc, the inner rear sector (the midpoint's side) reading under this, with
+    /// nothing within `seen` on the outer side, makes the robot run from it (m); 0 never
+    /// does (the detour as it was until 2026-12-22).
+    pub flee_at: f32,
+    /// While it runs, how fast it turns outward when the inner front sector reads under
+    /// `flee_at` too (rad/s).
+    pub flee_turn: f32,
+    /// The goal bears at least this far off the heading on the arc (rad): nearer the
+    /// heading there is no inner side to run from.
+    pub flee_min_bearing: f32,
     /// The baseline it falls back on, and whose speeds and limits it drives with.
     pub baseline: BaselineConfig,
 }
@@ -70,6 +84,9 @@ impl Default for DetourConfig {
             goal_danger_distance: 0.4,
             start_speed: 0.05,
             start_tolerance: 0.15,
+            flee_at: 0.3,
+            flee_turn: 0.1,
+            flee_min_bearing: 0.2,
             baseline: BaselineConfig::default(),
         }
     }
@@ -124,10 +141,13 @@ impl Detour {
         if distance < c.direct_within {
             return self.near_goal.target_velocity(s);
         }
+        let bearing = wrap_angle(theta1 - heading);
+        if let Some(run) = self.flee(bearing, [rear_left, front_left, front_right, rear_right]) {
+            return run;
+        }
         if nearest < c.seen {
             return self.baseline.target_velocity(s);
         }
-        let bearing = wrap_angle(theta1 - heading);
         if vx < c.start_speed {
             let side = if bearing >= 0.0 { 1.0 } else { -1.0 };
             let off = bearing - side * self.start_bearing(distance);
@@ -148,6 +168,42 @@ impl Detour {
             speed = wmax / curvature.abs();
         }
         (speed, (speed * curvature).clamp(-wmax, wmax))
+    }
+
+    /// Running from what the arc's inner side shows behind (Vx m/s, Wz rad/s), or `None`.
+    ///
+    /// The goal bearing's side is the arc's inner side, where the midpoint and its orbit
+    /// lie, so what an inner rear sector shows is most likely the orbiting obstacle beside
+    /// or behind the robot. The baseline would creep and turn for the goal — into the orbit
+    /// — while the robot at the cruise speed (0.2 m/s) outruns an obstacle of at most
+    /// 0.19 m/s; turning outward when it shows in front as well widens the gap. With
+    /// anything on the outer side too (a wall the arc bulges into) the baseline decides.
+    fn flee(
+        &self,
+        bearing: f32,
+        [rear_left, front_left, front_right, rear_right]: [f32; 4],
+    ) -> Option<(f32, f32)> {
+        let c = &self.cfg;
+        if bearing.abs() <= c.flee_min_bearing {
+            return None;
+        }
+        // The goal to the left: the arc turns left and its inner side is the left.
+        let (inner_front, inner_rear, outer) = if bearing > 0.0 {
+            (front_left, rear_left, front_right.min(rear_right))
+        } else {
+            (front_right, rear_right, front_left.min(rear_left))
+        };
+        if inner_rear >= c.flee_at || outer < c.seen {
+            return None;
+        }
+        let [vmax, wmax] = c.baseline.max_speed;
+        let outward = -bearing.signum() * c.flee_turn.min(wmax);
+        let turn = if inner_front < c.flee_at {
+            outward
+        } else {
+            0.0
+        };
+        Some((c.baseline.cruise_speed.min(vmax), turn))
     }
 
     /// The action (policy units, [−1, 1]²) that moves the velocity towards the target.
@@ -214,6 +270,32 @@ mod tests {
         s[5] = 0.2;
         let (v, w) = d.target_velocity(&s);
         assert!((w / v - 2.0 * 0.6f32.sin() / 4.0).abs() < 1e-6, "{v} {w}");
+    }
+
+    #[test]
+    fn on_its_arc_it_runs_from_what_its_inner_side_shows_behind() {
+        let d = Detour::default();
+        let b = Baseline::default();
+        for side in [1.0f32, -1.0] {
+            // The goal bears left (right): the inner sectors are the left (right) ones.
+            let mut s = standing(4.0, 0.6 * side);
+            s[5] = 0.1;
+            let (inner_rear, inner_front, outer_front) =
+                if side > 0.0 { (7, 8, 9) } else { (10, 9, 8) };
+            s[inner_rear] = 0.25;
+            assert_eq!(d.target_velocity(&s), (0.2, 0.0), "{side}");
+            s[inner_front] = 0.25;
+            let (v, w) = d.target_velocity(&s);
+            assert!(v == 0.2 && w * side < 0.0, "{side}: {v} {w}");
+            // Hemmed in on the outer side too, the baseline decides.
+            s[outer_front] = 0.25;
+            assert_eq!(d.target_velocity(&s), b.target_velocity(&s), "{side}");
+        }
+        // Heading straight for the goal there is no inner side.
+        let mut s = standing(4.0, 0.1);
+        s[5] = 0.1;
+        s[7] = 0.25;
+        assert_eq!(d.target_velocity(&s), b.target_velocity(&s));
     }
 
     #[test]
