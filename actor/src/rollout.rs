@@ -330,6 +330,7 @@ mod tests {
             encoding: Encoding::Egocentric,
             prior: policy::Prior::None,
             prior_gain: policy::prior::FULL_GAIN,
+            prior_revision: policy::prior::PRIOR_REVISION,
             obs_dim: STATE_DIM,
             action_dim: ACTION_DIM,
             version,

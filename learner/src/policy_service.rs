@@ -335,6 +335,7 @@ mod tests {
             encoding: policy::Encoding::Raw,
             prior: policy::Prior::None,
             prior_gain: policy::prior::FULL_GAIN,
+            prior_revision: policy::prior::PRIOR_REVISION,
             obs_dim: STATE_DIM,
             action_dim: ACTION_DIM,
             version,

@@ -25,7 +25,7 @@ use actor::ActorResume;
 use policy::gaussian::log_prob_f32;
 use policy::{
     ActorCritic, Device, LoadedPolicy, ObsNormalizer, PolicyBlob, PolicyHeader, Preset,
-    flat_parameters,
+    flat_parameters, prior::PRIOR_REVISION,
 };
 use proto::{EpisodeOutcome, EpisodeReport, PolicyUpdate, RolloutChunk};
 use sim_core::{
@@ -429,7 +429,7 @@ impl Trainer {
             STATE_DIM,
             ACTION_DIM,
         )?
-        .with_prior(self.cfg.prior, self.cfg.prior_gain))
+        .with_prior(self.cfg.prior, self.cfg.prior_gain, PRIOR_REVISION))
     }
 
     /// The current policy as an encoded blob.
@@ -440,6 +440,7 @@ impl Trainer {
             encoding: self.cfg.encoding,
             prior: self.cfg.prior,
             prior_gain: self.cfg.prior_gain,
+            prior_revision: PRIOR_REVISION,
             obs_dim: STATE_DIM,
             action_dim: ACTION_DIM,
             version: self.version,
@@ -676,6 +677,7 @@ impl Trainer {
             let at = batch.actions.len();
             batch.actions.extend_from_slice(&chunk.actions);
             self.cfg.prior.add(
+                PRIOR_REVISION,
                 self.cfg.prior_gain,
                 &chunk.observations,
                 STATE_DIM,
@@ -731,9 +733,14 @@ impl Trainer {
             .chunks_exact(ACTION_DIM)
             .flat_map(|a| mirror_action(a.try_into().expect("checked action width")))
             .collect();
-        self.cfg
-            .prior
-            .add(self.cfg.prior_gain, &states, STATE_DIM, &mut actions, -1.0);
+        self.cfg.prior.add(
+            PRIOR_REVISION,
+            self.cfg.prior_gain,
+            &states,
+            STATE_DIM,
+            &mut actions,
+            -1.0,
+        );
         let (means, log_std, values) = match &mut self.optim {
             Optimiser::Fused(fused) => (
                 fused.means(&observations, len),
@@ -1272,6 +1279,7 @@ mod tests {
         // residual run's network as the plain run's (to the rounding of a + b − b).
         let mut shifted = chunk();
         Prior::Baseline.add(
+            PRIOR_REVISION,
             gain,
             &shifted.observations,
             STATE_DIM,

@@ -56,6 +56,14 @@ pub struct PolicyHeader {
         skip_serializing_if = "crate::prior::is_full_gain"
     )]
     pub prior_gain: [f32; 2],
+    /// The revision of the prior's controller the network was trained with
+    /// ([`crate::prior::PRIOR_REVISION`]); absent when it is the first, as in every blob
+    /// written before revisions existed.
+    #[serde(
+        default = "first_revision",
+        skip_serializing_if = "crate::prior::is_first_revision"
+    )]
+    pub prior_revision: u32,
     /// State length (11 for fuzzynav's state S(k)); the network reads
     /// [`PolicyHeader::input_dim`] features computed from it.
     pub obs_dim: usize,
@@ -65,6 +73,10 @@ pub struct PolicyHeader {
     pub version: u64,
     /// The normaliser of the encoded features the weights were trained with.
     pub normalizer: ObsNormalizer,
+}
+
+fn first_revision() -> u32 {
+    crate::prior::FIRST_REVISION
 }
 
 fn full_gain() -> [f32; 2] {
@@ -201,6 +213,7 @@ impl PolicyBlob {
         h.encoding.check(h.obs_dim)?;
         h.prior.check(h.obs_dim, h.action_dim)?;
         crate::prior::check_gain(h.prior_gain)?;
+        crate::prior::check_revision(h.prior_revision)?;
         // Before anything is allocated for it: the network the header describes must fit
         // in the weights that came with it (4 bytes a parameter, and burnpack's framing),
         // so a hostile header cannot make a loader build a network of any size.
@@ -270,6 +283,7 @@ mod tests {
             encoding: Encoding::Raw,
             prior: Prior::None,
             prior_gain: crate::prior::FULL_GAIN,
+            prior_revision: crate::prior::PRIOR_REVISION,
             obs_dim: 11,
             action_dim: 2,
             version,
@@ -437,6 +451,16 @@ mod tests {
         json["prior"] = "oracle".into();
         let e = PolicyBlob::decode(&frame(&json, &with.weights)).unwrap_err();
         assert!(e.to_string().contains("oracle"), "{e}");
+        // A blob from before revisions existed keeps the first revision of its controller;
+        // one from a newer build is refused by name.
+        let mut json = serde_json::to_value(&with.header).unwrap();
+        assert_eq!(json["prior_revision"], crate::prior::PRIOR_REVISION);
+        json.as_object_mut().unwrap().remove("prior_revision");
+        let old = PolicyBlob::decode(&frame(&json, &with.weights)).unwrap();
+        assert_eq!(old.header.prior_revision, crate::prior::FIRST_REVISION);
+        json["prior_revision"] = (crate::prior::PRIOR_REVISION + 1).into();
+        let e = PolicyBlob::decode(&frame(&json, &with.weights)).unwrap_err();
+        assert!(e.to_string().contains("prior revision 3"), "{e}");
     }
 
     #[test]

@@ -22,6 +22,8 @@ pub struct LoadedPolicy {
     pub prior: Prior,
     /// The share of the controller's action (ΔVx, ΔWz) its means include.
     pub prior_gain: [f32; 2],
+    /// The revision of the prior's controller ([`crate::prior::PRIOR_REVISION`]).
+    pub prior_revision: u32,
     /// The normaliser of those features.
     pub normalizer: ObsNormalizer,
     /// Its version.
@@ -60,7 +62,7 @@ impl LoadedPolicy {
             state_dim,
             action_dim,
         )?
-        .with_prior(h.prior, h.prior_gain))
+        .with_prior(h.prior, h.prior_gain, h.prior_revision))
     }
 
     /// A policy of an actor in memory (a trainer's own), without encoding it into a blob:
@@ -86,6 +88,7 @@ impl LoadedPolicy {
             encoding,
             prior: Prior::None,
             prior_gain: crate::prior::FULL_GAIN,
+            prior_revision: crate::prior::PRIOR_REVISION,
             normalizer,
             version,
             state_dim,
@@ -94,11 +97,12 @@ impl LoadedPolicy {
         })
     }
 
-    /// The same policy with `prior`'s action times `gain` (per component) added to its
-    /// means.
-    pub fn with_prior(mut self, prior: Prior, gain: [f32; 2]) -> Self {
+    /// The same policy with `prior`'s action at `revision` times `gain` (per component)
+    /// added to its means.
+    pub fn with_prior(mut self, prior: Prior, gain: [f32; 2], revision: u32) -> Self {
         self.prior = prior;
         self.prior_gain = gain;
+        self.prior_revision = revision;
         self
     }
 
@@ -117,8 +121,14 @@ impl LoadedPolicy {
     /// network's output plus the prior's action.
     pub fn means(&self, raw: &[f32], device: &Device) -> Vec<f32> {
         let mut means = self.network_means(raw, device);
-        self.prior
-            .add(self.prior_gain, raw, self.state_dim, &mut means, 1.0);
+        self.prior.add(
+            self.prior_revision,
+            self.prior_gain,
+            raw,
+            self.state_dim,
+            &mut means,
+            1.0,
+        );
         means
     }
 
@@ -176,6 +186,7 @@ mod tests {
             encoding,
             prior,
             prior_gain,
+            prior_revision: crate::prior::PRIOR_REVISION,
             obs_dim: 11,
             action_dim: 2,
             version: 7,

@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 use std::fmt;
 use std::str::FromStr;
 
-use sim_core::{Baseline, Controller, Detour, STATE_DIM};
+use sim_core::{Baseline, Controller, Detour, DetourConfig, STATE_DIM};
 
 use crate::error::PolicyError;
 
@@ -38,6 +38,35 @@ pub enum Prior {
     /// then the baseline near the goal and by obstacles; docs/baseline.md), for the same
     /// action scale and limits.
     Detour,
+}
+
+/// The revision of the controllers this build writes into blob headers and acts with.
+///
+/// A trained network is a correction to one controller, so a blob keeps the controller it
+/// was trained with. Revision 1 is the detour as it was until 2026-12-22, without running
+/// from what its arc's inner side shows ([`DetourConfig::flee_at`] 0); revision 2 runs.
+/// The baseline is the same in both. A blob without a revision (written before revisions
+/// existed) is revision 1.
+pub const PRIOR_REVISION: u32 = 2;
+
+/// The revision of a blob that names none.
+pub const FIRST_REVISION: u32 = 1;
+
+/// Whether `revision` is one this build can act with ([`PRIOR_REVISION`]).
+pub fn check_revision(revision: u32) -> Result<(), PolicyError> {
+    if (FIRST_REVISION..=PRIOR_REVISION).contains(&revision) {
+        Ok(())
+    } else {
+        Err(PolicyError::Shape(format!(
+            "prior revision {revision}: this build knows revisions {FIRST_REVISION} to \
+             {PRIOR_REVISION}"
+        )))
+    }
+}
+
+/// Whether `revision` is the first (the header leaves it out then).
+pub fn is_first_revision(revision: &u32) -> bool {
+    *revision == FIRST_REVISION
 }
 
 /// The gain a blob without one was written with: the controller's whole action.
@@ -97,21 +126,35 @@ impl Prior {
         }
     }
 
-    /// Adds the prior's action times `gain` (per component) for each row of `states` (rows
-    /// of `state_dim` values) to the matching row of `actions` (rows of `action_dim`
-    /// values); `sign` −1 takes it away.
+    /// The prior's controller at `revision` ([`PRIOR_REVISION`]); none for [`Prior::None`].
+    fn controller(self, revision: u32) -> Option<Box<dyn Controller>> {
+        match self {
+            Prior::None => None,
+            Prior::Baseline => Some(Box::new(Baseline::default())),
+            Prior::Detour if revision == FIRST_REVISION => {
+                Some(Box::new(Detour::new(DetourConfig {
+                    flee_at: 0.0,
+                    ..DetourConfig::default()
+                })))
+            }
+            Prior::Detour => Some(Box::new(Detour::default())),
+        }
+    }
+
+    /// Adds the prior's action at `revision` times `gain` (per component) for each row of
+    /// `states` (rows of `state_dim` values) to the matching row of `actions` (rows of
+    /// `action_dim` values); `sign` −1 takes it away.
     pub fn add(
         self,
+        revision: u32,
         gain: [f32; 2],
         states: &[f32],
         state_dim: usize,
         actions: &mut [f32],
         sign: f32,
     ) {
-        let controller: Box<dyn Controller> = match self {
-            Prior::None => return,
-            Prior::Baseline => Box::new(Baseline::default()),
-            Prior::Detour => Box::new(Detour::default()),
+        let Some(controller) = self.controller(revision) else {
+            return;
         };
         for (s, a) in states
             .chunks_exact(state_dim)
@@ -157,14 +200,14 @@ mod tests {
         let want = Baseline::default().act(&s);
         assert!(want[0] != 0.0 && want[1] != 0.0, "{want:?}");
         let mut a = [0.25f32, -0.5];
-        Prior::Baseline.add(FULL_GAIN, &s, STATE_DIM, &mut a, 1.0);
+        Prior::Baseline.add(PRIOR_REVISION, FULL_GAIN, &s, STATE_DIM, &mut a, 1.0);
         assert_eq!(a, [0.25 + want[0], -0.5 + want[1]]);
-        Prior::Baseline.add(FULL_GAIN, &s, STATE_DIM, &mut a, -1.0);
+        Prior::Baseline.add(PRIOR_REVISION, FULL_GAIN, &s, STATE_DIM, &mut a, -1.0);
         assert_eq!(a, [0.25, -0.5]);
-        Prior::None.add(FULL_GAIN, &s, STATE_DIM, &mut a, 1.0);
+        Prior::None.add(PRIOR_REVISION, FULL_GAIN, &s, STATE_DIM, &mut a, 1.0);
         assert_eq!(a, [0.25, -0.5]);
         // The gain scales each component on its own: here half the push, none of the turn.
-        Prior::Baseline.add([0.5, 0.0], &s, STATE_DIM, &mut a, 1.0);
+        Prior::Baseline.add(PRIOR_REVISION, [0.5, 0.0], &s, STATE_DIM, &mut a, 1.0);
         assert_eq!(a, [0.25 + 0.5 * want[0], -0.5]);
     }
 
@@ -202,7 +245,33 @@ mod tests {
         let want = Detour::default().act(&s);
         assert_ne!(want, Baseline::default().act(&s));
         let mut a = [0.0f32; 2];
-        Prior::Detour.add([0.5, 0.5], &s, STATE_DIM, &mut a, 1.0);
+        Prior::Detour.add(PRIOR_REVISION, [0.5, 0.5], &s, STATE_DIM, &mut a, 1.0);
         assert_eq!(a, [0.5 * want[0], 0.5 * want[1]]);
+    }
+
+    #[test]
+    fn a_blob_keeps_the_detour_it_was_trained_with() {
+        // On its arc (the goal 0.6 rad to the left, moving) with something behind on the
+        // left, the arc's inner side: revision 2 runs from it, revision 1 lets the baseline
+        // turn for the goal, as the detour did before revisions existed.
+        let mut s = [0.5f32; STATE_DIM];
+        s[2] = 4.0;
+        s[3] = 0.6;
+        s[4] = 0.0;
+        s[5] = 0.1;
+        s[7] = 0.25;
+        let act = |revision| {
+            let mut a = [0.0f32; 2];
+            Prior::Detour.add(revision, FULL_GAIN, &s, STATE_DIM, &mut a, 1.0);
+            a
+        };
+        assert_eq!(act(PRIOR_REVISION), Detour::default().act(&s));
+        assert_eq!(act(FIRST_REVISION), Baseline::default().act(&s));
+        assert_ne!(act(FIRST_REVISION), act(PRIOR_REVISION));
+        assert!(check_revision(FIRST_REVISION).is_ok() && check_revision(PRIOR_REVISION).is_ok());
+        for bad in [0, PRIOR_REVISION + 1] {
+            let e = check_revision(bad).unwrap_err().to_string();
+            assert!(e.contains(&format!("prior revision {bad}")), "{e}");
+        }
     }
 }

@@ -20,6 +20,7 @@ fn blob() -> Vec<u8> {
         encoding: Encoding::Raw,
         prior: policy::Prior::None,
         prior_gain: policy::prior::FULL_GAIN,
+        prior_revision: policy::prior::PRIOR_REVISION,
         obs_dim: 11,
         action_dim: 2,
         version: 3,
