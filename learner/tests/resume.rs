@@ -5,7 +5,7 @@
 use std::sync::atomic::AtomicBool;
 
 use learner::{Checkpoint, PpoConfig, TrainConfig, Trainer};
-use policy::flat_parameters;
+use policy::{PolicyBlob, flat_parameters};
 
 /// Steps of one update: actors × envs × horizon.
 const UPDATE: u64 = 2 * 4 * 32;
@@ -353,4 +353,23 @@ fn stopped_after_three_updates(cfg: TrainConfig) -> Checkpoint {
         })
         .unwrap();
     Checkpoint::load(&ckpt).unwrap()
+}
+
+/// A checkpoint's policy names the revision of the controller under its network; a resumed
+/// run learns on top of that one, not the build's newest, and the blobs it writes say so.
+#[test]
+fn a_resumed_run_keeps_the_controller_revision_it_was_trained_on() {
+    use policy::prior::{FIRST_REVISION, PRIOR_REVISION};
+    let revision = |blob: &[u8]| PolicyBlob::decode(blob).unwrap().header.prior_revision;
+    let mut a = Trainer::new(config(2 * UPDATE)).unwrap();
+    run(&mut a);
+    let mut ckpt = a.checkpoint().unwrap();
+    assert_eq!(revision(&ckpt.policy), PRIOR_REVISION);
+    let mut old = PolicyBlob::decode(&ckpt.policy).unwrap();
+    old.header.prior_revision = FIRST_REVISION;
+    ckpt.policy = old.encode();
+    let mut b = Trainer::resume(ckpt, None, Some(3 * UPDATE)).unwrap();
+    run(&mut b);
+    assert_eq!(revision(&b.policy_blob()), FIRST_REVISION);
+    assert_eq!(revision(&b.checkpoint().unwrap().policy), FIRST_REVISION);
 }
