@@ -460,7 +460,8 @@ mod tests {
         assert_eq!(old.header.prior_revision, crate::prior::FIRST_REVISION);
         json["prior_revision"] = (crate::prior::PRIOR_REVISION + 1).into();
         let e = PolicyBlob::decode(&frame(&json, &with.weights)).unwrap_err();
-        assert!(e.to_string().contains("prior revision 3"), "{e}");
+        let newer = format!("prior revision {}", crate::prior::PRIOR_REVISION + 1);
+        assert!(e.to_string().contains(&newer), "{e}");
     }
 
     #[test]

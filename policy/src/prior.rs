@@ -43,11 +43,16 @@ pub enum Prior {
 /// The revision of the controllers this build writes into blob headers and acts with.
 ///
 /// A trained network is a correction to one controller, so a blob keeps the controller it
-/// was trained with. Revision 1 is the detour as it was until 2026-12-22, without running
-/// from what its arc's inner side shows ([`DetourConfig::flee_at`] 0); revision 2 runs.
-/// The baseline is the same in both. A blob without a revision (written before revisions
+/// was trained with. The detour's revisions (docs/baseline.md):
+/// - 1, until 2026-12-22: it does not run from what its arc's inner side shows
+///   ([`DetourConfig::flee_at`] 0) and backs off near the goal at 0.4 m
+///   ([`DetourConfig::goal_danger_distance`]);
+/// - 2, until 2026-12-23: it runs, and still backs off at 0.4 m;
+/// - 3: it backs off at 0.45 m.
+///
+/// The baseline is the same in all. A blob without a revision (written before revisions
 /// existed) is revision 1.
-pub const PRIOR_REVISION: u32 = 2;
+pub const PRIOR_REVISION: u32 = 3;
 
 /// The revision of a blob that names none.
 pub const FIRST_REVISION: u32 = 1;
@@ -131,13 +136,7 @@ impl Prior {
         match self {
             Prior::None => None,
             Prior::Baseline => Some(Box::new(Baseline::default())),
-            Prior::Detour if revision == FIRST_REVISION => {
-                Some(Box::new(Detour::new(DetourConfig {
-                    flee_at: 0.0,
-                    ..DetourConfig::default()
-                })))
-            }
-            Prior::Detour => Some(Box::new(Detour::default())),
+            Prior::Detour => Some(Box::new(Detour::new(detour_at(revision)))),
         }
     }
 
@@ -165,6 +164,23 @@ impl Prior {
             a[0] += sign * gain[0] * b[0];
             a[1] += sign * gain[1] * b[1];
         }
+    }
+}
+
+/// The detour's tuning at `revision` ([`PRIOR_REVISION`]).
+fn detour_at(revision: u32) -> DetourConfig {
+    let now = DetourConfig::default();
+    match revision {
+        FIRST_REVISION => DetourConfig {
+            flee_at: 0.0,
+            goal_danger_distance: 0.4,
+            ..now
+        },
+        2 => DetourConfig {
+            goal_danger_distance: 0.4,
+            ..now
+        },
+        _ => now,
     }
 }
 
@@ -251,24 +267,38 @@ mod tests {
 
     #[test]
     fn a_blob_keeps_the_detour_it_was_trained_with() {
+        let act = |revision, s: &[f32; STATE_DIM]| {
+            let mut a = [0.0f32; 2];
+            Prior::Detour.add(revision, FULL_GAIN, s, STATE_DIM, &mut a, 1.0);
+            a
+        };
         // On its arc (the goal 0.6 rad to the left, moving) with something behind on the
         // left, the arc's inner side: revision 2 runs from it, revision 1 lets the baseline
         // turn for the goal, as the detour did before revisions existed.
-        let mut s = [0.5f32; STATE_DIM];
-        s[2] = 4.0;
-        s[3] = 0.6;
-        s[4] = 0.0;
-        s[5] = 0.1;
-        s[7] = 0.25;
-        let act = |revision| {
-            let mut a = [0.0f32; 2];
-            Prior::Detour.add(revision, FULL_GAIN, &s, STATE_DIM, &mut a, 1.0);
-            a
-        };
-        assert_eq!(act(PRIOR_REVISION), Detour::default().act(&s));
-        assert_eq!(act(FIRST_REVISION), Baseline::default().act(&s));
-        assert_ne!(act(FIRST_REVISION), act(PRIOR_REVISION));
-        assert!(check_revision(FIRST_REVISION).is_ok() && check_revision(PRIOR_REVISION).is_ok());
+        let mut arc = [0.5f32; STATE_DIM];
+        arc[2] = 4.0;
+        arc[3] = 0.6;
+        arc[4] = 0.0;
+        arc[5] = 0.1;
+        arc[7] = 0.25;
+        assert_eq!(act(FIRST_REVISION, &arc), Baseline::default().act(&arc));
+        assert_ne!(act(FIRST_REVISION, &arc), act(2, &arc));
+        // Near the goal, something ahead at 0.42 m: revision 3 backs off, 1 and 2 creep on.
+        let mut near = [0.5f32; STATE_DIM];
+        near[2] = 1.0;
+        near[3] = 0.0;
+        near[4] = 0.0;
+        near[5] = 0.1;
+        near[6] = 0.0;
+        near[9] = 0.42;
+        let (back, on) = (act(PRIOR_REVISION, &near), act(2, &near));
+        assert!(back[0] < 0.0 && on[0] > 0.0, "{back:?} {on:?}");
+        assert_eq!(act(FIRST_REVISION, &near), on);
+        assert_eq!(act(PRIOR_REVISION, &arc), Detour::default().act(&arc));
+        assert_eq!(act(PRIOR_REVISION, &near), Detour::default().act(&near));
+        for revision in FIRST_REVISION..=PRIOR_REVISION {
+            assert!(check_revision(revision).is_ok());
+        }
         for bad in [0, PRIOR_REVISION + 1] {
             let e = check_revision(bad).unwrap_err().to_string();
             assert!(e.contains(&format!("prior revision {bad}")), "{e}");

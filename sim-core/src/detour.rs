@@ -53,8 +53,8 @@ pub struct DetourConfig {
     pub caution_distance: f32,
     /// Within `direct_within` of the goal, a front sector under this makes the robot back
     /// off (m): the baseline's danger distance there. The obstacle that orbits the goal
-    /// crosses the robot's path at up to 0.19 m/s; backing off from it at 0.4 m instead of
-    /// the baseline's 0.2 lets it pass.
+    /// crosses the robot's path at up to 0.19 m/s; backing off from it at 0.45 m instead of
+    /// the baseline's 0.2 lets it pass (0.4 until 2026-12-23).
     pub goal_danger_distance: f32,
     /// Below this forward speed the robot is standing and plans its arc (m/s).
     pub start_speed: f32,
@@ -81,7 +81,7 @@ impl Default for DetourConfig {
             direct_within: 1.8,
             seen: 0.3,
             caution_distance: 0.4,
-            goal_danger_distance: 0.4,
+            goal_danger_distance: 0.45,
             start_speed: 0.05,
             start_tolerance: 0.15,
             flee_at: 0.3,
@@ -307,10 +307,10 @@ mod tests {
         let mut blocked = standing(4.0, 0.7);
         blocked[9] = 0.25;
         assert_eq!(d.target_velocity(&blocked), b.target_velocity(&blocked));
-        // Near the goal it backs off from what it sees ahead at 0.4 m, not at the
+        // Near the goal it backs off from what it sees ahead at 0.45 m, not at the
         // baseline's 0.2 m.
         let mut ahead = standing(1.0, 0.0);
-        ahead[9] = 0.35;
+        ahead[9] = 0.42;
         let (v, _) = d.target_velocity(&ahead);
         assert!(v < 0.0 && b.target_velocity(&ahead).0 > 0.0, "{v}");
     }
