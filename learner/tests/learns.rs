@@ -156,8 +156,8 @@ fn real_task() -> TrainConfig {
 #[test]
 fn the_defaults_learn_to_navigate_env1() {
     let arrived = env1_test_arrivals(real_task());
-    // Measured: 50 of 50 (training: 956 arrivals, 29 crashes); with the surrogate's sign
-    // flipped, 0 (287 crashes in training) — the controller alone does not carry a policy
+    // Measured: 50 of 50 (training: 969 arrivals, 19 crashes); with the surrogate's sign
+    // flipped, 0 (419 crashes in training) — the controller alone does not carry a policy
     // that learns the wrong way, and neither does the warm-up.
     assert!(arrived >= 42, "{arrived} of 50 arrived");
 }
