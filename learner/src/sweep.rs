@@ -923,14 +923,15 @@ const PALETTE: [RGBColor; 8] = [
 pub struct Band {
     /// Mean over runs.
     pub mean: Vec<f64>,
-    /// Mean − SD.
+    /// Mean − SD, no lower than 0 %.
     pub lo: Vec<f64>,
-    /// Mean + SD.
+    /// Mean + SD, no higher than 100 %.
     pub hi: Vec<f64>,
 }
 
 /// Mean and ±1 SD over runs of each episode's arrival rate (last 100 episodes, %), up to
-/// the shortest run.
+/// the shortest run. The edges stay within 0–100 %: early in a run, when every seed has
+/// arrived in its first episode or none has, the SD would otherwise draw rates that cannot be.
 pub fn arrival_band(curves: &[Vec<f64>]) -> Band {
     let n = curves.iter().map(Vec::len).min().unwrap_or(0);
     let mut mean = Vec::with_capacity(n);
@@ -938,8 +939,8 @@ pub fn arrival_band(curves: &[Vec<f64>]) -> Band {
     for i in 0..n {
         let (m, sd) = mean_sd(&curves.iter().map(|c| c[i]).collect::<Vec<_>>());
         mean.push(m);
-        lo.push(m - sd);
-        hi.push(m + sd);
+        lo.push((m - sd).max(0.0));
+        hi.push((m + sd).min(100.0));
     }
     Band { mean, lo, hi }
 }
@@ -1220,5 +1221,7 @@ init_log_std = [0.0, -0.5, -1.0]
         let band = arrival_band(&[vec![10.0, 20.0], vec![30.0, 40.0, 50.0]]);
         assert_eq!(band.mean, vec![20.0, 30.0]);
         assert!(band.lo[0] < 20.0 && band.hi[0] > 20.0);
+        let edge = arrival_band(&[vec![100.0, 0.0], vec![50.0, 10.0]]);
+        assert_eq!((edge.hi[0], edge.lo[1]), (100.0, 0.0));
     }
 }
