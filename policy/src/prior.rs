@@ -275,22 +275,19 @@ mod tests {
         // On its arc (the goal 0.6 rad to the left, moving) with something behind on the
         // left, the arc's inner side: revision 2 runs from it, revision 1 lets the baseline
         // turn for the goal, as the detour did before revisions existed.
-        let mut arc = [0.5f32; STATE_DIM];
-        arc[2] = 4.0;
-        arc[3] = 0.6;
-        arc[4] = 0.0;
-        arc[5] = 0.1;
-        arc[7] = 0.25;
+        // Every sector clear (0.5 m) unless set: (index, value) pairs of the 11-value state.
+        let state = |set: &[(usize, f32)]| {
+            let mut s = [0.5f32; STATE_DIM];
+            for &(i, v) in set {
+                s[i] = v;
+            }
+            s
+        };
+        let arc = state(&[(2, 4.0), (3, 0.6), (4, 0.0), (5, 0.1), (7, 0.25)]);
         assert_eq!(act(FIRST_REVISION, &arc), Baseline::default().act(&arc));
         assert_ne!(act(FIRST_REVISION, &arc), act(2, &arc));
         // Near the goal, something ahead at 0.42 m: revision 3 backs off, 1 and 2 creep on.
-        let mut near = [0.5f32; STATE_DIM];
-        near[2] = 1.0;
-        near[3] = 0.0;
-        near[4] = 0.0;
-        near[5] = 0.1;
-        near[6] = 0.0;
-        near[9] = 0.42;
+        let near = state(&[(2, 1.0), (3, 0.0), (4, 0.0), (5, 0.1), (6, 0.0), (9, 0.42)]);
         let (back, on) = (act(PRIOR_REVISION, &near), act(2, &near));
         assert!(back[0] < 0.0 && on[0] > 0.0, "{back:?} {on:?}");
         assert_eq!(act(FIRST_REVISION, &near), on);
