@@ -351,8 +351,8 @@ struct RunSettings {
     /// Network preset: `cpu`, `paper` or widths like `128,128`.
     #[arg(long, conflicts_with = "resume")]
     preset: Option<String>,
-    /// The network's input features: `egocentric` (the state plus the goal in the robot's
-    /// frame) or `raw` (the 11 values alone).
+    /// The network's input features: `raw` (the default: the 11 values alone) or
+    /// `egocentric` (the state plus the goal in the robot's frame).
     #[arg(long, conflicts_with = "resume")]
     encoding: Option<policy::Encoding>,
     /// The hidden layers' nonlinearity: `relu` (the paper's) or `tanh`.

@@ -21,9 +21,10 @@ pub struct TrainConfig {
     pub steps: Option<u64>,
     /// Network preset: `paper`, `cpu` or comma-separated widths.
     pub preset: String,
-    /// The network's input features, computed from the 11-value state: `egocentric` (the
-    /// state plus the bearing error's sin and cos and the goal in the robot's frame) or
-    /// `raw` (the state alone). Part of the policy: its blob names it. See docs/learner.md.
+    /// The network's input features, computed from the 11-value state: `raw` (the default:
+    /// the state alone) or `egocentric` (the state plus the bearing error's sin and cos and
+    /// the goal in the robot's frame). Part of the policy: its blob names it. See
+    /// docs/learner.md.
     pub encoding: Encoding,
     /// The hidden layers' nonlinearity, `relu` (the paper's) or `tanh`. Part of the policy:
     /// its blob names it. See docs/learner.md.
@@ -96,7 +97,7 @@ impl Default for TrainConfig {
             episodes: Some(1000),
             steps: None,
             preset: "cpu".into(),
-            encoding: Encoding::Egocentric,
+            encoding: Encoding::Raw,
             activation: Activation::Relu,
             prior: Prior::Detour,
             prior_gain: [1.0, 1.0],

@@ -27,8 +27,8 @@
 //! [[variant]]              # each variant is crossed with the grid
 //! name = "defaults"
 //! [[variant]]
-//! name = "raw state"
-//! set = { encoding = "raw" }
+//! name = "egocentric encoding"
+//! set = { encoding = "egocentric" }
 //! ```
 //!
 //! Each trial — a setting (variant, grid values, random draw) and a seed — runs as
@@ -1048,24 +1048,24 @@ env = [1, 4]
 [[variant]]
 name = "defaults"
 [[variant]]
-name = "raw"
-set = { encoding = "raw", ppo = { learning_rate = 3e-4 } }
+name = "egocentric"
+set = { encoding = "egocentric", ppo = { learning_rate = 3e-4 } }
 "#,
         )
         .unwrap();
         let t = f.trials().unwrap();
         assert_eq!(t.len(), 2 * 2 * 2 * 2);
-        let raw: Vec<&Trial> = t
+        let ego: Vec<&Trial> = t
             .iter()
-            .filter(|t| t.variant.as_deref() == Some("raw"))
+            .filter(|t| t.variant.as_deref() == Some("egocentric"))
             .collect();
         assert!(
-            raw.iter()
-                .all(|t| t.config.encoding == policy::Encoding::Raw)
+            ego.iter()
+                .all(|t| t.config.encoding == policy::Encoding::Egocentric)
         );
         // A nested override merges into [ppo]: the grid's γ survives beside it.
-        assert!(raw.iter().all(|t| t.config.ppo.learning_rate == 3e-4));
-        assert!(raw.iter().any(|t| t.config.ppo.gamma == 0.995));
+        assert!(ego.iter().all(|t| t.config.ppo.learning_rate == 3e-4));
+        assert!(ego.iter().any(|t| t.config.ppo.gamma == 0.995));
         assert!(t.iter().all(|t| t.config.episodes == Some(50)));
         let mut ids: Vec<&str> = t.iter().map(|t| t.id.as_str()).collect();
         ids.sort_unstable();

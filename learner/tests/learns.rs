@@ -151,14 +151,16 @@ fn real_task() -> TrainConfig {
     }
 }
 
-/// The real task with every default (the whole detour controller under the network, a
-/// learning rate of 3e-5, the critic's 60-update warm-up). About 15 s on one core.
+/// The real task with every default (the whole detour controller under the network, which
+/// reads the raw state, a learning rate of 3e-5, the critic's 60-update warm-up). About
+/// 15 s on one core.
 #[test]
 fn the_defaults_learn_to_navigate_env1() {
     let arrived = env1_test_arrivals(real_task());
-    // Measured: 50 of 50 (training: 969 arrivals, 19 crashes); with the surrogate's sign
-    // flipped, 0 (419 crashes in training) — the controller alone does not carry a policy
-    // that learns the wrong way, and neither does the warm-up.
+    // Measured: 50 of 50 (training: 933 arrivals, 41 crashes); with the surrogate's sign
+    // flipped, 0 (409 crashes in training) — the controller alone does not carry a policy
+    // that learns the wrong way, and neither does the warm-up. (With the egocentric
+    // encoding, the default until 2026-12-23: 50 and 0, training 969 / 19 and 419 crashes.)
     assert!(arrived >= 42, "{arrived} of 50 arrived");
 }
 
@@ -168,6 +170,9 @@ fn the_defaults_learn_to_navigate_env1() {
 fn the_network_alone_learns_to_navigate_env1() {
     let arrived = env1_test_arrivals(TrainConfig {
         prior: policy::Prior::None,
+        // The network alone needs the goal in its own frame; the raw state, the default under
+        // the detour, leaves it stalling in front of the obstacle (docs/learner.md).
+        encoding: policy::Encoding::Egocentric,
         // The paper's rate and no critic's warm-up, which the bound was measured with: a slow
         // rate and a critic fit first suit a strong prior, not a network on its own (with the
         // default 60-update warm-up this seed gave 43 of 50, training 561 / 158).
