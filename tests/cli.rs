@@ -166,10 +166,10 @@ fn train_writes_a_run_directory_and_eval_reads_it() {
 
 /// A run that validates writes the policy validation chose as `policy.blob` (what `eval`,
 /// `serve` and sweeps read) and its last policy beside it; `summary.json` and
-/// `updates.jsonl` say which validations there were. The network alone (no prior) at the
-/// paper's learning rate and without the critic's warm-up, so that every update moves the
-/// policy: with this seed its best validation is an earlier policy than its last, which the
-/// test needs.
+/// `updates.jsonl` say which validations there were. The network alone (no prior, with the
+/// egocentric encoding it needs) at the paper's learning rate and without the critic's
+/// warm-up, so that every update moves the policy: with this seed its best validation is an
+/// earlier policy than its last, which the test needs.
 #[test]
 fn a_validating_run_writes_the_selected_policy_and_the_last_one() {
     let dir = tempfile::tempdir().unwrap();
@@ -179,7 +179,8 @@ fn a_validating_run_writes_the_selected_policy_and_the_last_one() {
         &config,
         "env = 1\nsteps = 4096\nenvs_per_actor = 8\nhorizon = 64\npreset = \"16\"\n\
          transport = \"inproc\"\nvalidation_episodes = 4\nvalidate_every = 3\nseed = 5\n\
-         prior = \"none\"\n[ppo]\nlearning_rate = 1e-4\ncritic_warmup_updates = 0\n",
+         prior = \"none\"\nencoding = \"egocentric\"\n[ppo]\nlearning_rate = 1e-4\n\
+         critic_warmup_updates = 0\n",
     )
     .unwrap();
     let o = learner(&[
