@@ -367,6 +367,10 @@ struct RunSettings {
     /// (default 1,1).
     #[arg(long, conflicts_with = "resume", value_name = "VX,WZ", value_parser = parse_gain)]
     prior_gain: Option<[f32; 2]>,
+    /// The revision of the prior's controller (default: the newest); an earlier one
+    /// reproduces runs trained on it (docs/learner.md).
+    #[arg(long, conflicts_with = "resume", value_name = "N")]
+    prior_revision: Option<u32>,
     /// Train on every transition's mirror image too (`true` or `false`): twice the rows per
     /// update from the same episodes.
     #[arg(long, conflicts_with = "resume", value_name = "BOOL")]
@@ -515,6 +519,7 @@ fn resolve(args: &RunSettings, episodes: Option<u64>, steps: Option<u64>) -> Res
         activation,
         prior,
         prior_gain,
+        prior_revision,
         mirror,
         actors,
         envs_per_actor,

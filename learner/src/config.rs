@@ -40,6 +40,10 @@ pub struct TrainConfig {
     /// network to learn the rest and arrives 4–12 points less often; with the `baseline`
     /// prior half was the better share, docs/learner.md). Unused without a prior.
     pub prior_gain: [f32; 2],
+    /// The revision of the prior's controller (`policy::prior::PRIOR_REVISION`, the
+    /// newest, by default): an earlier one reproduces a run trained on it. Part of the
+    /// policy: its blob names it. See docs/learner.md.
+    pub prior_revision: u32,
     /// Train on every transition's mirror image too (the world reflected in its x axis,
     /// `sim_core::symmetry`): the same episodes give twice the rows per update, and a
     /// lesson learnt turning left is learnt turning right. Part of the learner, not of the
@@ -101,6 +105,7 @@ impl Default for TrainConfig {
             activation: Activation::Relu,
             prior: Prior::Detour,
             prior_gain: [1.0, 1.0],
+            prior_revision: policy::prior::PRIOR_REVISION,
             mirror: false,
             init_log_std: -0.5,
             actors: 1,
@@ -174,6 +179,8 @@ impl TrainConfig {
             self.prior_gain,
             policy::prior::GAIN_RANGE
         );
+        policy::prior::check_revision(self.prior_revision)
+            .map_err(|e| anyhow::anyhow!("prior_revision: {e}"))?;
         if !self.prior.is_none() {
             let w = &self.sim.world;
             let c = sim_core::BaselineConfig::default();
@@ -258,6 +265,26 @@ mod tests {
         assert!(cfg.validate().is_err());
         cfg.prior = Prior::None;
         assert!(cfg.validate().is_ok());
+    }
+
+    #[test]
+    fn a_prior_revision_this_build_does_not_know_is_refused() {
+        for revision in [0, policy::prior::PRIOR_REVISION + 1] {
+            let cfg = TrainConfig {
+                prior_revision: revision,
+                ..TrainConfig::default()
+            };
+            let e = cfg.validate().unwrap_err().to_string();
+            assert!(
+                e.contains("prior_revision") && e.contains(&format!("prior revision {revision}")),
+                "{e}"
+            );
+        }
+        let earlier = TrainConfig {
+            prior_revision: 3,
+            ..TrainConfig::default()
+        };
+        assert!(earlier.validate().is_ok());
     }
 
     #[test]

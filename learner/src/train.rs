@@ -25,7 +25,7 @@ use actor::ActorResume;
 use policy::gaussian::log_prob_f32;
 use policy::{
     ActorCritic, Device, LoadedPolicy, ObsNormalizer, PolicyBlob, PolicyHeader, Preset,
-    flat_parameters, prior::PRIOR_REVISION,
+    flat_parameters,
 };
 use proto::{EpisodeOutcome, EpisodeReport, PolicyUpdate, RolloutChunk};
 use sim_core::{
@@ -98,9 +98,6 @@ pub struct Trainer {
     heartbeat: Arc<Heartbeat>,
     /// The best validated policy so far and its validation (runs that validate).
     selected: Option<(Validation, Vec<u8>)>,
-    /// The revision of the prior's controller the network learns on top of
-    /// ([`PRIOR_REVISION`] for a fresh run; a resumed run keeps its checkpoint's).
-    prior_revision: u32,
 }
 
 /// A chunk's mirror images: the batch rows, and the features the normaliser learns from.
@@ -242,7 +239,6 @@ impl Trainer {
             checkpoint_dir: None,
             heartbeat: Heartbeat::new(None),
             selected: None,
-            prior_revision: PRIOR_REVISION,
             cfg,
         })
     }
@@ -269,7 +265,7 @@ impl Trainer {
         s.config.activation = header.preset.activation;
         // Likewise the controller under the network: the one it was trained on, so that a
         // resumed run goes on as it would have without the stop.
-        let prior_revision = header.prior_revision;
+        s.config.prior_revision = header.prior_revision;
         let preset = s.config.validate()?;
         // The blob's widths are checked against its weights; the config's are only text, and
         // the zeroed model below is allocated from them.
@@ -346,7 +342,6 @@ impl Trainer {
             checkpoint_dir: None,
             heartbeat: Heartbeat::new(None),
             selected,
-            prior_revision,
             cfg: s.config,
         })
     }
@@ -437,7 +432,7 @@ impl Trainer {
             STATE_DIM,
             ACTION_DIM,
         )?
-        .with_prior(self.cfg.prior, self.cfg.prior_gain, self.prior_revision))
+        .with_prior(self.cfg.prior, self.cfg.prior_gain, self.cfg.prior_revision))
     }
 
     /// The current policy as an encoded blob.
@@ -448,7 +443,7 @@ impl Trainer {
             encoding: self.cfg.encoding,
             prior: self.cfg.prior,
             prior_gain: self.cfg.prior_gain,
-            prior_revision: self.prior_revision,
+            prior_revision: self.cfg.prior_revision,
             obs_dim: STATE_DIM,
             action_dim: ACTION_DIM,
             version: self.version,
@@ -685,7 +680,7 @@ impl Trainer {
             let at = batch.actions.len();
             batch.actions.extend_from_slice(&chunk.actions);
             self.cfg.prior.add(
-                self.prior_revision,
+                self.cfg.prior_revision,
                 self.cfg.prior_gain,
                 &chunk.observations,
                 STATE_DIM,
@@ -742,7 +737,7 @@ impl Trainer {
             .flat_map(|a| mirror_action(a.try_into().expect("checked action width")))
             .collect();
         self.cfg.prior.add(
-            self.prior_revision,
+            self.cfg.prior_revision,
             self.cfg.prior_gain,
             &states,
             STATE_DIM,
@@ -1060,6 +1055,7 @@ impl Trainer {
 mod tests {
     use super::*;
     use policy::Prior;
+    use policy::prior::PRIOR_REVISION;
     use proto::FORMAT_VERSION;
 
     fn trainer(episodes: u64) -> Trainer {

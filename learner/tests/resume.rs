@@ -372,4 +372,16 @@ fn a_resumed_run_keeps_the_controller_revision_it_was_trained_on() {
     run(&mut b);
     assert_eq!(revision(&b.policy_blob()), FIRST_REVISION);
     assert_eq!(revision(&b.checkpoint().unwrap().policy), FIRST_REVISION);
+    assert_eq!(
+        b.checkpoint().unwrap().state.config.prior_revision,
+        FIRST_REVISION
+    );
+    // A fresh run trains on the revision its config names.
+    let mut c = Trainer::new(TrainConfig {
+        prior_revision: 3,
+        ..config(2 * UPDATE)
+    })
+    .unwrap();
+    run(&mut c);
+    assert_eq!(revision(&c.checkpoint().unwrap().policy), 3);
 }

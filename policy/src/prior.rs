@@ -48,11 +48,13 @@ pub enum Prior {
 ///   ([`DetourConfig::flee_at`] 0) and backs off near the goal at 0.4 m
 ///   ([`DetourConfig::goal_danger_distance`]);
 /// - 2, until 2026-12-23: it runs, and still backs off at 0.4 m;
-/// - 3: it backs off at 0.45 m.
+/// - 3, until 2026-12-24: it backs off at 0.45 m, and goes on towards the wall its arc
+///   meets ([`DetourConfig::turn_back_at`] 0);
+/// - 4: early on its arc it turns back from that wall and goes round the other side.
 ///
 /// The baseline is the same in all. A blob without a revision (written before revisions
 /// existed) is revision 1.
-pub const PRIOR_REVISION: u32 = 3;
+pub const PRIOR_REVISION: u32 = 4;
 
 /// The revision of a blob that names none.
 pub const FIRST_REVISION: u32 = 1;
@@ -174,10 +176,16 @@ fn detour_at(revision: u32) -> DetourConfig {
         FIRST_REVISION => DetourConfig {
             flee_at: 0.0,
             goal_danger_distance: 0.4,
+            turn_back_at: 0.0,
             ..now
         },
         2 => DetourConfig {
             goal_danger_distance: 0.4,
+            turn_back_at: 0.0,
+            ..now
+        },
+        3 => DetourConfig {
+            turn_back_at: 0.0,
             ..now
         },
         _ => now,
@@ -286,13 +294,20 @@ mod tests {
         let arc = state(&[(2, 4.0), (3, 0.6), (4, 0.0), (5, 0.1), (7, 0.25)]);
         assert_eq!(act(FIRST_REVISION, &arc), Baseline::default().act(&arc));
         assert_ne!(act(FIRST_REVISION, &arc), act(2, &arc));
-        // Near the goal, something ahead at 0.42 m: revision 3 backs off, 1 and 2 creep on.
+        // Near the goal, something ahead at 0.42 m: revisions 3 and 4 back off, 1 and 2 creep on.
         let near = state(&[(2, 1.0), (3, 0.0), (4, 0.0), (5, 0.1), (6, 0.0), (9, 0.42)]);
         let (back, on) = (act(PRIOR_REVISION, &near), act(2, &near));
         assert!(back[0] < 0.0 && on[0] > 0.0, "{back:?} {on:?}");
         assert_eq!(act(FIRST_REVISION, &near), on);
+        // Early on its arc, driving, with something ahead on the outer side at 0.42 m:
+        // revision 4 stops to go round the other way, 3 drives on.
+        let wall = state(&[(2, 4.0), (3, 0.8), (4, 0.0), (5, 0.2), (6, 0.0), (9, 0.42)]);
+        let (stop, on) = (act(PRIOR_REVISION, &wall), act(3, &wall));
+        assert!(stop[0] < 0.0 && on[0] == 0.0, "{stop:?} {on:?}");
+        assert_eq!(act(2, &wall), on);
         assert_eq!(act(PRIOR_REVISION, &arc), Detour::default().act(&arc));
         assert_eq!(act(PRIOR_REVISION, &near), Detour::default().act(&near));
+        assert_eq!(act(PRIOR_REVISION, &wall), Detour::default().act(&wall));
         for revision in FIRST_REVISION..=PRIOR_REVISION {
             assert!(check_revision(revision).is_ok());
         }

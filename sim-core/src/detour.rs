@@ -29,6 +29,16 @@
 //! baseline drives too, but backs off from what it sees ahead at `goal_danger_distance`
 //! rather than at the baseline's 0.2 m, which lets the orbiting obstacle pass.
 //!
+//! Which way round to go the state cannot say: it holds no absolute position, so the arc
+//! takes the side the goal already bears to, and on about one layout in twenty that side's
+//! bulge runs into a wall, where the baseline's straight approach leads through the orbit.
+//! So early on the arc (the first 30 % of its turn), something on the outer side ahead
+//! within `turn_back_at` stops the robot, and a standing robot that sees something within
+//! that distance, with nothing in front within the baseline's danger distance, plans its arc
+//! the other way round, bulging away from what it sees, at the wider `turn_back_clearance`;
+//! turning on the spot for it, it leaves the step to the baseline when the rear sector its
+//! turn sweeps reads under `seen`.
+//!
 //! The tuning was chosen on the tuning test episodes (seed 2 000 000, docs/baseline.md),
 //! and running from the orbit checked on 5 000 layouts no setting was chosen on.
 
@@ -70,6 +80,18 @@ pub struct DetourConfig {
     /// The goal bears at least this far off the heading on the arc (rad): nearer the
     /// heading there is no inner side to run from.
     pub flee_min_bearing: f32,
+    /// Early on the arc, the outer front sector reading under this, with the inner front
+    /// clear (at least `seen`), makes the robot stop and go round the other side (m): the
+    /// wall its bulge is about to meet. 0 never does (the detour until 2026-12-24).
+    pub turn_back_at: f32,
+    /// How early on the arc it turns back: while the goal bears more than this share of
+    /// the start bearing of the circle the robot is on (0–1), that is, on the first
+    /// 1 − `turn_back_before` of the circle's turn.
+    pub turn_back_before: f32,
+    /// The clearance of the arc a standing robot plans away from what it sees within
+    /// `turn_back_at` (m): wider than `clearance`, because the start–goal midpoint is no
+    /// longer the midpoint of robot and goal.
+    pub turn_back_clearance: f32,
     /// The baseline it falls back on, and whose speeds and limits it drives with.
     pub baseline: BaselineConfig,
 }
@@ -87,6 +109,9 @@ impl Default for DetourConfig {
             flee_at: 0.3,
             flee_turn: 0.1,
             flee_min_bearing: 0.2,
+            turn_back_at: 0.45,
+            turn_back_before: 0.7,
+            turn_back_clearance: 1.9,
             baseline: BaselineConfig::default(),
         }
     }
@@ -126,9 +151,7 @@ impl Detour {
     /// from it sets off (rad, ≥ 0): the tangent at the start of the arc that passes the
     /// midpoint at the clearance.
     pub fn start_bearing(&self, distance: f32) -> f32 {
-        let c = self.cfg.clearance;
-        let d = distance / 2.0;
-        d.atan2((d * d - c * c) / (2.0 * c))
+        start_bearing(distance, self.cfg.clearance)
     }
 
     /// The target body velocity (Vx m/s, Wz rad/s) for state S(k).
@@ -145,14 +168,38 @@ impl Detour {
         if let Some(run) = self.flee(bearing, [rear_left, front_left, front_right, rear_right]) {
             return run;
         }
-        if nearest < c.seen {
+        let sectors = [rear_left, front_left, front_right, rear_right];
+        if vx >= c.start_speed && self.meets_wall_early(distance, bearing, sectors) {
+            return (0.0, 0.0);
+        }
+        let standing = vx < c.start_speed;
+        let front = front_left.min(front_right);
+        let turning_back =
+            standing && nearest < c.turn_back_at && front >= c.baseline.danger_distance;
+        if nearest < c.seen && !turning_back {
             return self.baseline.target_velocity(s);
         }
-        if vx < c.start_speed {
-            let side = if bearing >= 0.0 { 1.0 } else { -1.0 };
-            let off = bearing - side * self.start_bearing(distance);
+        if standing {
+            let (side, clearance) = if turning_back {
+                (
+                    away_side(bearing, sectors, c.turn_back_at),
+                    c.turn_back_clearance,
+                )
+            } else if bearing >= 0.0 {
+                (1.0, c.clearance)
+            } else {
+                (-1.0, c.clearance)
+            };
+            let off = bearing - side * start_bearing(distance, clearance);
             if off.abs() > c.start_tolerance {
                 let turn = 2.0 * c.baseline.heading_gain * off;
+                // Turning on the spot sweeps the rear sector on the far side of the turn
+                // into the direction the crash rule reads (SPEC §7): with something there
+                // the baseline decides.
+                let swept = if turn > 0.0 { rear_right } else { rear_left };
+                if turning_back && swept < c.seen {
+                    return self.baseline.target_velocity(s);
+                }
                 return (0.0, turn.clamp(-wmax, wmax));
             }
         }
@@ -206,9 +253,72 @@ impl Detour {
         Some((c.baseline.cruise_speed.min(vmax), turn))
     }
 
+    /// Whether the robot, `distance` (m) from the goal that bears `bearing` (rad) from its
+    /// heading, is on the first part of its arc and sees something ahead on the arc's
+    /// outer side: most likely the wall its bulge runs into.
+    ///
+    /// On a circle of radius R the goal bears θ with ΔE = 2R·sin θ, falling from the start
+    /// bearing θ0 to 0, and the circle that passes the midpoint at the clearance c starts
+    /// at cos θ0 = 1 − c/R; so θ/θ0 is the share of the circle's turn still ahead.
+    fn meets_wall_early(
+        &self,
+        distance: f32,
+        bearing: f32,
+        [_, front_left, front_right, _]: [f32; 4],
+    ) -> bool {
+        let c = &self.cfg;
+        if c.turn_back_at <= 0.0 || bearing.abs() <= c.flee_min_bearing {
+            return false;
+        }
+        let (inner_front, outer_front) = if bearing > 0.0 {
+            (front_left, front_right)
+        } else {
+            (front_right, front_left)
+        };
+        if outer_front >= c.turn_back_at || inner_front < c.seen {
+            return false;
+        }
+        let radius = distance / (2.0 * bearing.sin().abs());
+        let start = (1.0 - c.clearance / radius).clamp(-1.0, 1.0).acos();
+        bearing.abs() > c.turn_back_before * start
+    }
+
     /// The action (policy units, [−1, 1]²) that moves the velocity towards the target.
     pub fn act(&self, s: &[f32; STATE_DIM]) -> [f32; 2] {
         self.baseline.action_towards(self.target_velocity(s), s)
+    }
+}
+
+/// The bearing of the goal from the heading (rad, ≥ 0) at which a robot `distance` (m) from
+/// it sets off on the circle through robot and goal whose nearest point to their midpoint
+/// is `clearance` (m) away: the centre lies h = (d² − c²)/2c beyond the midpoint, d half
+/// the distance.
+fn start_bearing(distance: f32, clearance: f32) -> f32 {
+    let d = distance / 2.0;
+    d.atan2((d * d - clearance * clearance) / (2.0 * clearance))
+}
+
+/// The side (+1 left, −1 right) the goal should bear to on an arc that bulges away from what
+/// the sectors show within `within` (m), the goal bearing `bearing` (rad).
+///
+/// An arc on which the goal bears left bulges to the right of the line to the goal. What the
+/// sectors show, weighted by how near it is, lies at some angle to that line, and that angle
+/// stays the same while the robot turns on the spot, so the choice does not flip as it turns.
+fn away_side(bearing: f32, sectors: [f32; 4], within: f32) -> f32 {
+    use std::f32::consts::FRAC_PI_4;
+    // Body-frame directions of the sectors' middles (SPEC §3): rear-left, front-left,
+    // front-right, rear-right.
+    let directions = [3.0 * FRAC_PI_4, FRAC_PI_4, -FRAC_PI_4, -3.0 * FRAC_PI_4];
+    let (mut x, mut y) = (0.0f32, 0.0f32);
+    for (reading, direction) in sectors.into_iter().zip(directions) {
+        let weight = (within - reading).max(0.0);
+        x += weight * direction.cos();
+        y += weight * direction.sin();
+    }
+    if (y.atan2(x) - bearing).sin() > 0.0 {
+        1.0
+    } else {
+        -1.0
     }
 }
 
@@ -299,13 +409,73 @@ mod tests {
     }
 
     #[test]
+    fn early_on_its_arc_it_stops_for_what_its_outer_side_shows_ahead() {
+        let d = Detour::default();
+        for side in [1.0f32, -1.0] {
+            // The goal 0.8 rad to the left (right) at 4 m: the first part of a circle whose
+            // start bearing is ≈ 1.05 rad. The outer front sector is the right (left) one.
+            let (outer_front, inner_front) = if side > 0.0 { (9, 8) } else { (8, 9) };
+            let mut s = standing(4.0, 0.8 * side);
+            s[5] = 0.2;
+            s[outer_front] = 0.42;
+            assert_eq!(d.target_velocity(&s), (0.0, 0.0), "{side}");
+            // Later on the arc (0.3 rad of a ≈ 0.66 rad start bearing) it drives on.
+            let mut late = s;
+            late[3] = 0.3 * side;
+            assert!(d.target_velocity(&late).0 > 0.0, "{side}");
+            // With the inner side close as well the wall is not what it sees.
+            s[inner_front] = 0.25;
+            assert_ne!(d.target_velocity(&s), (0.0, 0.0), "{side}");
+        }
+        // Revision 3's tuning never stops for it.
+        let plain = Detour::new(DetourConfig {
+            turn_back_at: 0.0,
+            ..DetourConfig::default()
+        });
+        let mut s = standing(4.0, 0.8);
+        s[5] = 0.2;
+        s[9] = 0.42;
+        assert!(plain.target_velocity(&s).0 > 0.0);
+    }
+
+    #[test]
+    fn a_standing_robot_that_sees_something_plans_its_arc_away_from_it() {
+        let d = Detour::default();
+        // The goal 0.3 rad to the left and something 0.4 m off on the front right: the plain
+        // plan turns right to set off with the goal on the left, bulging right, into it; the
+        // robot turns left instead, to bulge left.
+        let mut s = standing(4.0, 0.3);
+        assert!(d.target_velocity(&s).1 < 0.0);
+        s[9] = 0.4;
+        let (v, w) = d.target_velocity(&s);
+        assert!(v == 0.0 && w > 0.0, "{v} {w}");
+        // A radian later into the turn the same thing shows on the rear right, and the
+        // robot keeps turning the same way.
+        let mut turned = standing(4.0, 0.3 - 1.0);
+        turned[10] = 0.4;
+        let (v, w) = d.target_velocity(&turned);
+        assert!(v == 0.0 && w > 0.0, "{v} {w}");
+        // Something close behind on the side the turn sweeps, or ahead within the baseline's
+        // danger distance: the baseline decides.
+        let b = Baseline::default();
+        let mut swept = s;
+        swept[10] = 0.25;
+        assert_eq!(d.target_velocity(&swept), b.target_velocity(&swept));
+        let mut ahead = standing(4.0, 0.3);
+        ahead[9] = 0.15;
+        assert_eq!(d.target_velocity(&ahead), b.target_velocity(&ahead));
+    }
+
+    #[test]
     fn near_the_goal_or_an_obstacle_the_baseline_drives() {
         let d = Detour::default();
         let b = Baseline::default();
         let near = standing(1.0, 0.7);
         assert_eq!(d.target_velocity(&near), b.target_velocity(&near));
+        // Driving, with something close ahead on the arc's inner side.
         let mut blocked = standing(4.0, 0.7);
-        blocked[9] = 0.25;
+        blocked[5] = 0.1;
+        blocked[8] = 0.25;
         assert_eq!(d.target_velocity(&blocked), b.target_velocity(&blocked));
         // Near the goal it backs off from what it sees ahead at 0.45 m, not at the
         // baseline's 0.2 m.
