@@ -367,7 +367,7 @@ struct RunSettings {
     /// (default 1,1).
     #[arg(long, conflicts_with = "resume", value_name = "VX,WZ", value_parser = parse_gain)]
     prior_gain: Option<[f32; 2]>,
-    /// The revision of the prior's controller (default: the newest); an earlier one
+    /// The revision of the prior's controller (default: the newest, 4); an earlier one
     /// reproduces runs trained on it (docs/learner.md).
     #[arg(long, conflicts_with = "resume", value_name = "N")]
     prior_revision: Option<u32>,

@@ -40,9 +40,10 @@ pub struct TrainConfig {
     /// network to learn the rest and arrives 4–12 points less often; with the `baseline`
     /// prior half was the better share, docs/learner.md). Unused without a prior.
     pub prior_gain: [f32; 2],
-    /// The revision of the prior's controller (`policy::prior::PRIOR_REVISION`, the
-    /// newest, by default): an earlier one reproduces a run trained on it. Part of the
-    /// policy: its blob names it. See docs/learner.md.
+    /// The revision of the prior's controller (`policy::prior::PRIOR_REVISION`, the newest,
+    /// by default: the detour that turns back from the wall its arc meets); an earlier one
+    /// reproduces runs trained on it. Part of the policy: its blob names it. See
+    /// docs/learner.md.
     pub prior_revision: u32,
     /// Train on every transition's mirror image too (the world reflected in its x axis,
     /// `sim_core::symmetry`): the same episodes give twice the rows per update, and a
@@ -280,11 +281,13 @@ mod tests {
                 "{e}"
             );
         }
-        let earlier = TrainConfig {
-            prior_revision: 3,
-            ..TrainConfig::default()
-        };
-        assert!(earlier.validate().is_ok());
+        for revision in 1..=policy::prior::PRIOR_REVISION {
+            let known = TrainConfig {
+                prior_revision: revision,
+                ..TrainConfig::default()
+            };
+            assert!(known.validate().is_ok(), "{revision}");
+        }
     }
 
     #[test]

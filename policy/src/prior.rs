@@ -40,7 +40,8 @@ pub enum Prior {
     Detour,
 }
 
-/// The revision of the controllers this build writes into blob headers and acts with.
+/// The newest revision of the controllers: the one a fresh run trains on unless its config
+/// names another (`prior_revision`), and the one a policy without a prior is given.
 ///
 /// A trained network is a correction to one controller, so a blob keeps the controller it
 /// was trained with. The detour's revisions (docs/baseline.md):
@@ -133,7 +134,8 @@ impl Prior {
         }
     }
 
-    /// The prior's controller at `revision` ([`PRIOR_REVISION`]); none for [`Prior::None`].
+    /// The prior's controller at `revision` ([`PRIOR_REVISION`] at most); none for
+    /// [`Prior::None`].
     fn controller(self, revision: u32) -> Option<Box<dyn Controller>> {
         match self {
             Prior::None => None,
@@ -169,7 +171,7 @@ impl Prior {
     }
 }
 
-/// The detour's tuning at `revision` ([`PRIOR_REVISION`]).
+/// The detour's tuning at `revision` ([`PRIOR_REVISION`] at most).
 fn detour_at(revision: u32) -> DetourConfig {
     let now = DetourConfig::default();
     match revision {
@@ -305,6 +307,7 @@ mod tests {
         let (stop, on) = (act(PRIOR_REVISION, &wall), act(3, &wall));
         assert!(stop[0] < 0.0 && on[0] == 0.0, "{stop:?} {on:?}");
         assert_eq!(act(2, &wall), on);
+        assert_eq!(act(3, &arc), act(PRIOR_REVISION, &arc));
         assert_eq!(act(PRIOR_REVISION, &arc), Detour::default().act(&arc));
         assert_eq!(act(PRIOR_REVISION, &near), Detour::default().act(&near));
         assert_eq!(act(PRIOR_REVISION, &wall), Detour::default().act(&wall));

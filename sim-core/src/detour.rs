@@ -30,14 +30,14 @@
 //! rather than at the baseline's 0.2 m, which lets the orbiting obstacle pass.
 //!
 //! Which way round to go the state cannot say: it holds no absolute position, so the arc
-//! takes the side the goal already bears to, and on about one layout in twenty that side's
+//! takes the side the goal already bears to, and on a few layouts in a hundred that side's
 //! bulge runs into a wall, where the baseline's straight approach leads through the orbit.
-//! So early on the arc (the first 30 % of its turn), something on the outer side ahead
-//! within `turn_back_at` stops the robot, and a standing robot that sees something within
-//! that distance, with nothing in front within the baseline's danger distance, plans its arc
-//! the other way round, bulging away from what it sees, at the wider `turn_back_clearance`;
-//! turning on the spot for it, it leaves the step to the baseline when the rear sector its
-//! turn sweeps reads under `seen`.
+//! So early on the arc (the first 30 % of its turn), something ahead on the outer side
+//! within `turn_back_at`, with nothing there behind, stops the robot, and a standing
+//! robot that sees something within it, with nothing in front within the baseline's danger
+//! distance, plans its arc the other way round, bulging away from what it sees, at the wider
+//! `turn_back_clearance`; turning on the spot for it, it leaves the step to the baseline
+//! when the rear sector its turn sweeps reads under `seen`.
 //!
 //! The tuning was chosen on the tuning test episodes (seed 2 000 000, docs/baseline.md),
 //! and running from the orbit checked on 5 000 layouts no setting was chosen on.
@@ -80,9 +80,11 @@ pub struct DetourConfig {
     /// The goal bears at least this far off the heading on the arc (rad): nearer the
     /// heading there is no inner side to run from.
     pub flee_min_bearing: f32,
-    /// Early on the arc, the outer front sector reading under this, with the inner front
-    /// clear (at least `seen`), makes the robot stop and go round the other side (m): the
-    /// wall its bulge is about to meet. 0 never does (the detour until 2026-12-24).
+    /// Early on the arc, the outer front sector reading under this, with the outer rear
+    /// sector reading at least this and the inner front at least `seen`, makes the robot
+    /// stop and go round the other side (m): the wall its bulge is about to meet, ahead
+    /// rather than alongside. 0 never does (the detour until 2026-12-24, the prior's third
+    /// revision; docs/baseline.md, "Turning back from the wall").
     pub turn_back_at: f32,
     /// How early on the arc it turns back: while the goal bears more than this share of
     /// the start bearing of the circle the robot is on (0–1), that is, on the first
@@ -255,7 +257,7 @@ impl Detour {
 
     /// Whether the robot, `distance` (m) from the goal that bears `bearing` (rad) from its
     /// heading, is on the first part of its arc and sees something ahead on the arc's
-    /// outer side: most likely the wall its bulge runs into.
+    /// outer side and nothing behind there: most likely the wall its bulge runs into.
     ///
     /// On a circle of radius R the goal bears θ with ΔE = 2R·sin θ, falling from the start
     /// bearing θ0 to 0, and the circle that passes the midpoint at the clearance c starts
@@ -264,18 +266,18 @@ impl Detour {
         &self,
         distance: f32,
         bearing: f32,
-        [_, front_left, front_right, _]: [f32; 4],
+        [rear_left, front_left, front_right, rear_right]: [f32; 4],
     ) -> bool {
         let c = &self.cfg;
         if c.turn_back_at <= 0.0 || bearing.abs() <= c.flee_min_bearing {
             return false;
         }
-        let (inner_front, outer_front) = if bearing > 0.0 {
-            (front_left, front_right)
+        let (inner_front, outer_front, outer_rear) = if bearing > 0.0 {
+            (front_left, front_right, rear_right)
         } else {
-            (front_right, front_left)
+            (front_right, front_left, rear_left)
         };
-        if outer_front >= c.turn_back_at || inner_front < c.seen {
+        if outer_front >= c.turn_back_at || outer_rear < c.turn_back_at || inner_front < c.seen {
             return false;
         }
         let radius = distance / (2.0 * bearing.sin().abs());
@@ -408,6 +410,14 @@ mod tests {
         assert_eq!(d.target_velocity(&s), b.target_velocity(&s));
     }
 
+    /// The detour that does not turn back (`turn_back_at` 0).
+    fn on_regardless() -> Detour {
+        Detour::new(DetourConfig {
+            turn_back_at: 0.0,
+            ..DetourConfig::default()
+        })
+    }
+
     #[test]
     fn early_on_its_arc_it_stops_for_what_its_outer_side_shows_ahead() {
         let d = Detour::default();
@@ -423,19 +433,19 @@ mod tests {
             let mut late = s;
             late[3] = 0.3 * side;
             assert!(d.target_velocity(&late).0 > 0.0, "{side}");
-            // With the inner side close as well the wall is not what it sees.
+            // Alongside as well, or with the inner side close too, it is not a wall ahead.
+            let outer_rear = if side > 0.0 { 10 } else { 7 };
+            let mut alongside = s;
+            alongside[outer_rear] = 0.42;
+            assert_ne!(d.target_velocity(&alongside), (0.0, 0.0), "{side}");
             s[inner_front] = 0.25;
             assert_ne!(d.target_velocity(&s), (0.0, 0.0), "{side}");
         }
-        // Revision 3's tuning never stops for it.
-        let plain = Detour::new(DetourConfig {
-            turn_back_at: 0.0,
-            ..DetourConfig::default()
-        });
+        // Without turning back (the tuning until 2026-12-24) it never stops for it.
         let mut s = standing(4.0, 0.8);
         s[5] = 0.2;
         s[9] = 0.42;
-        assert!(plain.target_velocity(&s).0 > 0.0);
+        assert!(on_regardless().target_velocity(&s).0 > 0.0);
     }
 
     #[test]
@@ -464,6 +474,8 @@ mod tests {
         let mut ahead = standing(4.0, 0.3);
         ahead[9] = 0.15;
         assert_eq!(d.target_velocity(&ahead), b.target_velocity(&ahead));
+        // Without turning back it plans its arc as before, on the side the goal bears to.
+        assert!(on_regardless().target_velocity(&s).1 < 0.0);
     }
 
     #[test]
