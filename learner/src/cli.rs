@@ -545,6 +545,9 @@ fn start(args: &TrainArgs) -> Result<(Trainer, RunDir)> {
         return Ok((trainer, dir));
     }
     let cfg = resolve(&args.settings, args.episodes, args.steps)?;
+    for advice in cfg.advice() {
+        tracing::warn!("{advice}");
+    }
     let dir = args
         .run_dir
         .clone()

@@ -137,6 +137,22 @@ impl TrainConfig {
         self.batch_transitions() * if self.mirror { 2 } else { 1 }
     }
 
+    /// Settings that are valid but that a run is unlikely to learn well with, as advice for
+    /// the user (docs/learner.md); empty for the defaults.
+    pub fn advice(&self) -> Vec<String> {
+        let mut advice = Vec::new();
+        if self.prior.is_none() && self.encoding == Encoding::Raw {
+            advice.push(
+                "the network alone on the raw state seldom learns to navigate within 1 000 \
+                 episodes (it stalls before the static obstacle); give it the goal in its own \
+                 frame with `encoding = \"egocentric\"` (--encoding egocentric), as the results' \
+                 network-alone rows do (docs/learner.md)"
+                    .into(),
+            );
+        }
+        advice
+    }
+
     /// Checks everything a run needs before it starts; returns the network preset.
     pub fn validate(&self) -> anyhow::Result<Preset> {
         EnvKind::from_number(self.env)?;
@@ -266,6 +282,25 @@ mod tests {
         assert!(cfg.validate().is_err());
         cfg.prior = Prior::None;
         assert!(cfg.validate().is_ok());
+    }
+
+    #[test]
+    fn the_network_alone_on_the_raw_state_gets_advice_and_the_defaults_none() {
+        assert!(TrainConfig::default().advice().is_empty());
+        let alone = TrainConfig {
+            prior: Prior::None,
+            ..TrainConfig::default()
+        };
+        let advice = alone.advice();
+        assert!(
+            advice.len() == 1 && advice[0].contains("egocentric"),
+            "{advice:?}"
+        );
+        let egocentric = TrainConfig {
+            encoding: Encoding::Egocentric,
+            ..alone
+        };
+        assert!(egocentric.advice().is_empty());
     }
 
     #[test]
