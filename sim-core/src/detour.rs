@@ -167,10 +167,10 @@ impl Detour {
             return self.near_goal.target_velocity(s);
         }
         let bearing = wrap_angle(theta1 - heading);
-        if let Some(run) = self.flee(bearing, [rear_left, front_left, front_right, rear_right]) {
+        let sectors = [rear_left, front_left, front_right, rear_right];
+        if let Some(run) = self.flee(bearing, sectors) {
             return run;
         }
-        let sectors = [rear_left, front_left, front_right, rear_right];
         if vx >= c.start_speed && self.meets_wall_early(distance, bearing, sectors) {
             return (0.0, 0.0);
         }
@@ -227,27 +227,18 @@ impl Detour {
     /// — while the robot at the cruise speed (0.2 m/s) outruns an obstacle of at most
     /// 0.19 m/s; turning outward when it shows in front as well widens the gap. With
     /// anything on the outer side too (a wall the arc bulges into) the baseline decides.
-    fn flee(
-        &self,
-        bearing: f32,
-        [rear_left, front_left, front_right, rear_right]: [f32; 4],
-    ) -> Option<(f32, f32)> {
+    fn flee(&self, bearing: f32, sectors: [f32; 4]) -> Option<(f32, f32)> {
         let c = &self.cfg;
         if bearing.abs() <= c.flee_min_bearing {
             return None;
         }
-        // The goal to the left: the arc turns left and its inner side is the left.
-        let (inner_front, inner_rear, outer) = if bearing > 0.0 {
-            (front_left, rear_left, front_right.min(rear_right))
-        } else {
-            (front_right, rear_right, front_left.min(rear_left))
-        };
-        if inner_rear >= c.flee_at || outer < c.seen {
+        let arc = ArcSides::of(bearing, sectors);
+        if arc.inner_rear >= c.flee_at || arc.outer_front.min(arc.outer_rear) < c.seen {
             return None;
         }
         let [vmax, wmax] = c.baseline.max_speed;
         let outward = -bearing.signum() * c.flee_turn.min(wmax);
-        let turn = if inner_front < c.flee_at {
+        let turn = if arc.inner_front < c.flee_at {
             outward
         } else {
             0.0
@@ -262,22 +253,16 @@ impl Detour {
     /// On a circle of radius R the goal bears θ with ΔE = 2R·sin θ, falling from the start
     /// bearing θ0 to 0, and the circle that passes the midpoint at the clearance c starts
     /// at cos θ0 = 1 − c/R; so θ/θ0 is the share of the circle's turn still ahead.
-    fn meets_wall_early(
-        &self,
-        distance: f32,
-        bearing: f32,
-        [rear_left, front_left, front_right, rear_right]: [f32; 4],
-    ) -> bool {
+    fn meets_wall_early(&self, distance: f32, bearing: f32, sectors: [f32; 4]) -> bool {
         let c = &self.cfg;
         if c.turn_back_at <= 0.0 || bearing.abs() <= c.flee_min_bearing {
             return false;
         }
-        let (inner_front, outer_front, outer_rear) = if bearing > 0.0 {
-            (front_left, front_right, rear_right)
-        } else {
-            (front_right, front_left, rear_left)
-        };
-        if outer_front >= c.turn_back_at || outer_rear < c.turn_back_at || inner_front < c.seen {
+        let arc = ArcSides::of(bearing, sectors);
+        if arc.outer_front >= c.turn_back_at
+            || arc.outer_rear < c.turn_back_at
+            || arc.inner_front < c.seen
+        {
             return false;
         }
         let radius = distance / (2.0 * bearing.sin().abs());
@@ -288,6 +273,35 @@ impl Detour {
     /// The action (policy units, [−1, 1]²) that moves the velocity towards the target.
     pub fn act(&self, s: &[f32; STATE_DIM]) -> [f32; 2] {
         self.baseline.action_towards(self.target_velocity(s), s)
+    }
+}
+
+/// The sector readings (m) on the arc's two sides: the goal to the left (`bearing` > 0)
+/// means the arc turns left, and its inner side — the midpoint's — is the left.
+struct ArcSides {
+    inner_front: f32,
+    inner_rear: f32,
+    outer_front: f32,
+    outer_rear: f32,
+}
+
+impl ArcSides {
+    fn of(bearing: f32, [rear_left, front_left, front_right, rear_right]: [f32; 4]) -> Self {
+        if bearing > 0.0 {
+            Self {
+                inner_front: front_left,
+                inner_rear: rear_left,
+                outer_front: front_right,
+                outer_rear: rear_right,
+            }
+        } else {
+            Self {
+                inner_front: front_right,
+                inner_rear: rear_right,
+                outer_front: front_left,
+                outer_rear: rear_left,
+            }
+        }
     }
 }
 
