@@ -152,17 +152,18 @@ fn real_task() -> TrainConfig {
 }
 
 /// The real task with every default (the whole detour controller under the network, in its
-/// fourth revision, which turns back from walls; the network reads the raw state; a
-/// learning rate of 3e-5, the critic's 60-update warm-up). About
-/// 15 s on one core.
+/// fifth revision, which turns back from walls its arc would come near; the network reads
+/// the raw state; a learning rate of 3e-5, the critic's 60-update warm-up). About 15 s on
+/// one core.
 #[test]
 fn the_defaults_learn_to_navigate_env1() {
     let arrived = env1_test_arrivals(real_task());
-    // Measured: 50 of 50 (training: 931 arrivals, 28 crashes); with the surrogate's sign
-    // flipped, 0 (403 crashes in training) — the controller alone does not carry a policy
-    // that learns the wrong way, and neither does the warm-up. (Under the detour's third
-    // revision: 50 and 0, training 933 / 41 and 409 crashes; with the egocentric encoding,
-    // the default until 2026-12-23: 50 and 0, training 969 / 19 and 419 crashes.)
+    // Measured: 50 of 50 (training: 896 arrivals, 66 crashes); with the surrogate's sign
+    // flipped, 0 (519 crashes in training) — the controller alone does not carry a policy
+    // that learns the wrong way, and neither does the warm-up. (Under the detour's fourth
+    // revision: 50 and 0, training 931 / 28 and 403 crashes; under the third: 50 and 0,
+    // training 933 / 41 and 409 crashes; with the egocentric encoding, the default until
+    // 2026-12-23: 50 and 0, training 969 / 19 and 419 crashes.)
     assert!(arrived >= 42, "{arrived} of 50 arrived");
 }
 

@@ -51,11 +51,14 @@ pub enum Prior {
 /// - 2, until 2026-12-23: it runs, and still backs off at 0.4 m;
 /// - 3, until 2026-12-24: it backs off at 0.45 m, and goes on towards the wall its arc
 ///   meets ([`DetourConfig::turn_back_at`] 0);
-/// - 4: early on its arc it turns back from that wall and goes round the other side.
+/// - 4, until 2026-12-24: early on its arc it turns back from that wall and goes round the
+///   other side;
+/// - 5: it turns back only when its arc would bring the wall within 0.3 m
+///   ([`DetourConfig::turn_back_within`]), not from a wall it would pass.
 ///
 /// The baseline is the same in all. A blob without a revision (written before revisions
 /// existed) is revision 1.
-pub const PRIOR_REVISION: u32 = 4;
+pub const PRIOR_REVISION: u32 = 5;
 
 /// The revision of a blob that names none.
 pub const FIRST_REVISION: u32 = 1;
@@ -190,6 +193,10 @@ fn detour_at(revision: u32) -> DetourConfig {
             turn_back_at: 0.0,
             ..now
         },
+        4 => DetourConfig {
+            turn_back_within: now.turn_back_at,
+            ..now
+        },
         _ => now,
     }
 }
@@ -302,11 +309,25 @@ mod tests {
         assert!(back[0] < 0.0 && on[0] > 0.0, "{back:?} {on:?}");
         assert_eq!(act(FIRST_REVISION, &near), on);
         // Early on its arc, driving, with something ahead on the outer side at 0.42 m:
-        // revision 4 stops to go round the other way, 3 drives on.
+        // revisions 4 and 5 stop to go round the other way, 3 drives on.
         let wall = state(&[(2, 4.0), (3, 0.8), (4, 0.0), (5, 0.2), (6, 0.0), (9, 0.42)]);
         let (stop, on) = (act(PRIOR_REVISION, &wall), act(3, &wall));
         assert!(stop[0] < 0.0 && on[0] == 0.0, "{stop:?} {on:?}");
         assert_eq!(act(2, &wall), on);
+        assert_eq!(act(4, &wall), stop);
+        // The same wall at a shallow angle, its rear reading 0.45 m, which the arc passes:
+        // revision 4 stops for it, 5 drives on.
+        let shallow = state(&[
+            (2, 4.0),
+            (3, 0.8),
+            (4, 0.0),
+            (5, 0.2),
+            (6, 0.0),
+            (9, 0.44),
+            (10, 0.45),
+        ]);
+        let (stop, on) = (act(4, &shallow), act(PRIOR_REVISION, &shallow));
+        assert!(stop[0] < 0.0 && on[0] == 0.0, "{stop:?} {on:?}");
         assert_eq!(act(3, &arc), act(PRIOR_REVISION, &arc));
         assert_eq!(act(PRIOR_REVISION, &arc), Detour::default().act(&arc));
         assert_eq!(act(PRIOR_REVISION, &near), Detour::default().act(&near));

@@ -33,9 +33,11 @@
 //! takes the side the goal already bears to, and on a few layouts in a hundred that side's
 //! bulge runs into a wall, where the baseline's straight approach leads through the orbit.
 //! So early on the arc (the first 30 % of its turn), something ahead on the outer side
-//! within `turn_back_at`, with nothing there behind, stops the robot, and a standing
-//! robot that sees something within it, with nothing in front within the baseline's danger
-//! distance, plans its arc the other way round, bulging away from what it sees, at the wider
+//! within `turn_back_at`, with nothing there behind, stops the robot if the arc would bring
+//! it within `turn_back_within` (a wall at the angle the outer front and rear sectors give
+//! it, which the circle turns parallel to), and a standing robot that sees something within
+//! `turn_back_at`, with nothing in front within the baseline's danger distance, plans its
+//! arc the other way round, bulging away from what it sees, at the wider
 //! `turn_back_clearance`; turning on the spot for it, it leaves the step to the baseline
 //! when the rear sector its turn sweeps reads under `seen`.
 //!
@@ -82,8 +84,8 @@ pub struct DetourConfig {
     pub flee_min_bearing: f32,
     /// Early on the arc, the outer front sector reading under this, with the outer rear
     /// sector reading at least this and the inner front at least `seen`, makes the robot
-    /// stop and go round the other side (m): the wall its bulge is about to meet, ahead
-    /// rather than alongside. 0 never does (the detour until 2026-12-24, the prior's third
+    /// stop and go round the other side (m) where its arc would bring it within
+    /// `turn_back_within`: the wall its bulge is about to meet, ahead rather than alongside. 0 never does (the detour until 2026-12-24, the prior's third
     /// revision; docs/baseline.md, "Turning back from the wall").
     pub turn_back_at: f32,
     /// How early on the arc it turns back: while the goal bears more than this share of
@@ -94,6 +96,11 @@ pub struct DetourConfig {
     /// `turn_back_at` (m): wider than `clearance`, because the start–goal midpoint is no
     /// longer the midpoint of robot and goal.
     pub turn_back_clearance: f32,
+    /// It turns back only when the wall would come nearer than this on the arc (m): the
+    /// nearest reading the circle would bring, estimated from the wall's angle to the
+    /// heading (`wall_ahead_on_arc`). At `turn_back_at` or more every wall it stops
+    /// for counts (the prior's fourth revision).
+    pub turn_back_within: f32,
     /// The baseline it falls back on, and whose speeds and limits it drives with.
     pub baseline: BaselineConfig,
 }
@@ -114,6 +121,7 @@ impl Default for DetourConfig {
             turn_back_at: 0.45,
             turn_back_before: 0.7,
             turn_back_clearance: 1.9,
+            turn_back_within: 0.3,
             baseline: BaselineConfig::default(),
         }
     }
@@ -248,7 +256,8 @@ impl Detour {
 
     /// Whether the robot, `distance` (m) from the goal that bears `bearing` (rad) from its
     /// heading, is on the first part of its arc and sees something ahead on the arc's
-    /// outer side and nothing behind there: most likely the wall its bulge runs into.
+    /// outer side and nothing behind there, which the circle would bring within
+    /// `turn_back_within`: most likely the wall its bulge runs into.
     ///
     /// On a circle of radius R the goal bears θ with ΔE = 2R·sin θ, falling from the start
     /// bearing θ0 to 0, and the circle that passes the midpoint at the clearance c starts
@@ -268,6 +277,7 @@ impl Detour {
         let radius = distance / (2.0 * bearing.sin().abs());
         let start = (1.0 - c.clearance / radius).clamp(-1.0, 1.0).acos();
         bearing.abs() > c.turn_back_before * start
+            && wall_ahead_on_arc(radius, arc.outer_front, arc.outer_rear) < c.turn_back_within
     }
 
     /// The action (policy units, [−1, 1]²) that moves the velocity towards the target.
@@ -312,6 +322,19 @@ impl ArcSides {
 fn start_bearing(distance: f32, clearance: f32) -> f32 {
     let d = distance / 2.0;
     d.atan2((d * d - clearance * clearance) / (2.0 * clearance))
+}
+
+/// The nearest the outer side's wall comes (m) while the robot follows a circle of `radius`
+/// (m) turning away from it, read off its outer `front` and `rear` sectors (m).
+///
+/// A straight wall the heading converges on at an angle α is nearest, at p, in the front
+/// sector, and crosses the rear sector's edge, the beam square to the heading, at
+/// p / cos α; so cos α = front / rear (a rear reading saturated at 0.5 m underestimates α).
+/// The circle turns the heading parallel to the wall after turning α, by then
+/// R·(1 − cos α) nearer to it.
+fn wall_ahead_on_arc(radius: f32, front: f32, rear: f32) -> f32 {
+    let cos_angle = (front / rear).min(1.0);
+    front - radius * (1.0 - cos_angle)
 }
 
 /// The side (+1 left, −1 right) the goal should bear to on an arc that bulges away from what
@@ -452,6 +475,18 @@ mod tests {
             let mut alongside = s;
             alongside[outer_rear] = 0.42;
             assert_ne!(d.target_velocity(&alongside), (0.0, 0.0), "{side}");
+            // A wall ahead at a shallow angle (≈ 12°, the rear edge beam meeting it at
+            // 0.45 m) that the circle turns parallel to 0.06 m nearer, well outside
+            // `seen`: it drives on, where the fourth revision stopped.
+            let mut shallow = s;
+            shallow[outer_front] = 0.44;
+            shallow[outer_rear] = 0.45;
+            assert!(d.target_velocity(&shallow).0 > 0.0, "{side}");
+            let fourth = Detour::new(DetourConfig {
+                turn_back_within: DetourConfig::default().turn_back_at,
+                ..DetourConfig::default()
+            });
+            assert_eq!(fourth.target_velocity(&shallow), (0.0, 0.0), "{side}");
             s[inner_front] = 0.25;
             assert_ne!(d.target_velocity(&s), (0.0, 0.0), "{side}");
         }
@@ -460,6 +495,33 @@ mod tests {
         s[5] = 0.2;
         s[9] = 0.42;
         assert!(on_regardless().target_velocity(&s).0 > 0.0);
+    }
+
+    #[test]
+    fn the_wall_ahead_comes_as_near_as_the_circle_brings_it() {
+        // The robot at the origin heading +x turns left on a circle of radius R; a straight
+        // wall on its right, p away, converges on the heading at α. Walk the circle's first
+        // quarter and take the nearest the wall comes.
+        let p = 0.4f32;
+        for radius in [2.0f32, 3.5, 6.0] {
+            for angle in [0.05f32, 0.2, 0.4, 0.7] {
+                let normal = (angle.sin(), -angle.cos());
+                let nearest = (0..=1000)
+                    .map(|i| {
+                        let turned = i as f32 / 1000.0 * std::f32::consts::FRAC_PI_2;
+                        let (x, y) = (radius * turned.sin(), radius * (1.0 - turned.cos()));
+                        p - (normal.0 * x + normal.1 * y)
+                    })
+                    .fold(f32::INFINITY, f32::min);
+                let estimate = wall_ahead_on_arc(radius, p, p / angle.cos());
+                assert!(
+                    (estimate - nearest).abs() < 1e-3,
+                    "{radius} {angle}: {estimate} {nearest}"
+                );
+            }
+        }
+        // A wall alongside (the rear reading the front's) stays as near as it is.
+        assert_eq!(wall_ahead_on_arc(3.0, 0.4, 0.4), 0.4);
     }
 
     #[test]
