@@ -907,7 +907,8 @@ fn shared_sample_note(results: &[TrialResult]) -> String {
     )
 }
 
-const PALETTE: [RGBColor; 8] = [
+/// Ten colours, so that the study's nine settings each get their own.
+const PALETTE: [RGBColor; 10] = [
     RGBColor(31, 119, 180),
     RGBColor(214, 39, 40),
     RGBColor(44, 160, 44),
@@ -916,6 +917,8 @@ const PALETTE: [RGBColor; 8] = [
     RGBColor(140, 86, 75),
     RGBColor(227, 119, 194),
     RGBColor(23, 190, 207),
+    RGBColor(127, 127, 127),
+    RGBColor(188, 189, 34),
 ];
 
 /// A curve's mean over runs with its ±1 SD edges, one value per episode.
