@@ -367,8 +367,8 @@ struct RunSettings {
     /// (default 1,1).
     #[arg(long, conflicts_with = "resume", value_name = "VX,WZ", value_parser = parse_gain)]
     prior_gain: Option<[f32; 2]>,
-    /// The revision of the prior's controller (default: the newest, 4); an earlier one
-    /// reproduces runs trained on it (docs/learner.md).
+    /// The revision of the prior's controller (default: the newest this build knows); an
+    /// earlier one reproduces runs trained on it (docs/learner.md).
     #[arg(long, conflicts_with = "resume", value_name = "N")]
     prior_revision: Option<u32>,
     /// Train on every transition's mirror image too (`true` or `false`): twice the rows per

@@ -41,9 +41,9 @@ pub struct TrainConfig {
     /// prior half was the better share, docs/learner.md). Unused without a prior.
     pub prior_gain: [f32; 2],
     /// The revision of the prior's controller (`policy::prior::PRIOR_REVISION`, the newest,
-    /// by default: the detour that turns back from the wall its arc meets); an earlier one
-    /// reproduces runs trained on it. Part of the policy: its blob names it. See
-    /// docs/learner.md.
+    /// by default: the detour that turns back from a wall its arc would come near); an
+    /// earlier one reproduces runs trained on it. Part of the policy: its blob names it.
+    /// See docs/learner.md.
     pub prior_revision: u32,
     /// Train on every transition's mirror image too (the world reflected in its x axis,
     /// `sim_core::symmetry`): the same episodes give twice the rows per update, and a

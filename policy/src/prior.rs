@@ -303,7 +303,7 @@ mod tests {
         let arc = state(&[(2, 4.0), (3, 0.6), (4, 0.0), (5, 0.1), (7, 0.25)]);
         assert_eq!(act(FIRST_REVISION, &arc), Baseline::default().act(&arc));
         assert_ne!(act(FIRST_REVISION, &arc), act(2, &arc));
-        // Near the goal, something ahead at 0.42 m: revisions 3 and 4 back off, 1 and 2 creep on.
+        // Near the goal, something ahead at 0.42 m: revisions 3 to 5 back off, 1 and 2 creep on.
         let near = state(&[(2, 1.0), (3, 0.0), (4, 0.0), (5, 0.1), (6, 0.0), (9, 0.42)]);
         let (back, on) = (act(PRIOR_REVISION, &near), act(2, &near));
         assert!(back[0] < 0.0 && on[0] > 0.0, "{back:?} {on:?}");

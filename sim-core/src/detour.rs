@@ -85,8 +85,9 @@ pub struct DetourConfig {
     /// Early on the arc, the outer front sector reading under this, with the outer rear
     /// sector reading at least this and the inner front at least `seen`, makes the robot
     /// stop and go round the other side (m) where its arc would bring it within
-    /// `turn_back_within`: the wall its bulge is about to meet, ahead rather than alongside. 0 never does (the detour until 2026-12-24, the prior's third
-    /// revision; docs/baseline.md, "Turning back from the wall").
+    /// `turn_back_within`: the wall its bulge is about to meet, ahead rather than alongside.
+    /// 0 never does (the detour until 2026-12-24, the prior's third revision;
+    /// docs/baseline.md, "Turning back from the wall").
     pub turn_back_at: f32,
     /// How early on the arc it turns back: while the goal bears more than this share of
     /// the start bearing of the circle the robot is on (0–1), that is, on the first
